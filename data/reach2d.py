@@ -1,0 +1,209 @@
+"""Reach2D: a toy 2D world where an instruction names one of several coloured targets.
+
+Pure numpy. No physics engine: the agent's position integrates the commanded displacement, which the
+world clips to a bounded speed. Everything an episode does follows from its seed.
+
+- arena: the square [-1, 1]^2; the image is IMG x IMG RGB, uint8
+- state (D_s = 4): the agent's position and velocity (velocity = the last displacement)
+- action (D_a = 2): a displacement per step, clipped to speed VMAX
+- targets: 3 discs of distinct colours; the instruction names one, the others are distractors
+- success: at rest (speed < V_STOP) inside the named target for HOLD steps in a row
+- failure: touching a distractor, or MAX_STEPS without success
+
+The expert is a state-feedback controller, so a policy that re-plans from what it sees can imitate it:
+its next action depends only on (position, velocity, goal). It accelerates with bounded acceleration,
+cruises at VMAX and brakes so that it stops on the target, so an action chunk has temporal structure.
+"""
+import numpy as np
+
+IMG = 32                      # image side in pixels
+VMAX = 0.12                   # max speed (arena units per step)
+AMAX = 0.03                   # expert's max change of velocity per step
+R_TARGET = 0.12               # target disc radius
+R_AGENT = 0.06                # agent disc radius (drawing only; the agent is a point)
+V_STOP = 0.01                 # "at rest" speed
+HOLD = 3                      # steps at rest inside the target to succeed
+MAX_STEPS = 60                # episode step limit
+N_TARGETS = 3
+COLOURS = {"red": (230, 40, 40), "green": (40, 200, 60), "blue": (50, 90, 240), "yellow": (235, 215, 40)}
+COLOUR_NAMES = tuple(COLOURS)
+PHRASES = ("reach the {} target", "go to the {} target", "move to the {} one", "touch the {} dot")
+BACKGROUND = (30, 30, 34)
+AGENT_RGB = (245, 245, 245)
+TRAIN_SEED_MIN = 1_000_000    # training scenes use seeds >= this; evaluation uses seeds 0, 1, 2, ...
+VOCAB = tuple(sorted({w for p in PHRASES for w in p.format("").split()} | set(COLOUR_NAMES)))  # instruction words
+
+
+def _seg_dist(p, a, b):
+    """Distance from point p to the segment a-b."""
+    ab = b - a
+    t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def sample_scene(seed):
+    """A scene from its seed: start, target positions and colours, the goal index and the instruction.
+
+    Rejection sampling keeps targets apart and keeps the straight path to the goal clear of distractors,
+    so the expert succeeds on every seed.
+    """
+    rng = np.random.default_rng(seed)
+    for _ in range(1000):
+        targets = rng.uniform(-0.8, 0.8, size=(N_TARGETS, 2))
+        d = np.linalg.norm(targets[:, None] - targets[None], axis=-1) + np.eye(N_TARGETS) * 9
+        if d.min() < 0.45:
+            continue
+        start = rng.uniform(-0.9, 0.9, size=2)
+        if np.linalg.norm(targets - start, axis=-1).min() < 0.4:
+            continue
+        goal = int(rng.integers(N_TARGETS))
+        clear = all(_seg_dist(targets[j], start, targets[goal]) > R_TARGET + 0.13
+                    for j in range(N_TARGETS) if j != goal)
+        if not clear:
+            continue
+        colours = [COLOUR_NAMES[i] for i in rng.permutation(len(COLOUR_NAMES))[:N_TARGETS]]
+        task = PHRASES[int(rng.integers(len(PHRASES)))].format(colours[goal])
+        return dict(start=start, targets=targets, colours=colours, goal=goal, task=task)
+    raise RuntimeError(f"could not place a scene for seed {seed}")
+
+
+def expert_action(pos, vel, goal):
+    """Expert displacement for arrays of shape [..., 2]: brake-to-stop speed profile, bounded accel."""
+    delta = goal - pos
+    dist = np.linalg.norm(delta, axis=-1, keepdims=True)
+    # speed from which the remaining distance is enough to brake at AMAX, never past the goal
+    speed = np.minimum(np.minimum(VMAX, np.sqrt(2 * AMAX * dist)), dist)
+    desired = delta / np.maximum(dist, 1e-9) * speed
+    dv = desired - vel
+    dv_norm = np.linalg.norm(dv, axis=-1, keepdims=True)
+    return vel + dv * np.minimum(1.0, AMAX / np.maximum(dv_norm, 1e-9))
+
+
+def clip_speed(action):
+    n = np.linalg.norm(action, axis=-1, keepdims=True)
+    return action * np.minimum(1.0, VMAX / np.maximum(n, 1e-12))
+
+
+def render(pos, targets, colours, background=BACKGROUND):
+    """Images [N, IMG, IMG, 3] uint8 for agent positions [N, 2], targets [N, T, 2], colours [N][T].
+
+    Discs have a one-pixel soft edge, so positions are visible to sub-pixel precision.
+    """
+    pos, targets = np.asarray(pos, np.float32), np.asarray(targets, np.float32)
+    n = pos.shape[0]
+    px = ((np.arange(IMG) + 0.5) / IMG * 2 - 1).astype(np.float32)                     # pixel centres in arena units
+    gx, gy = np.meshgrid(px, -px)                                  # image row 0 is the top (y = +1)
+    img = np.empty((n, IMG, IMG, 3), np.float32); img[:] = np.asarray(background, np.float32)
+    scale = IMG / 2                                                # pixels per arena unit
+
+    def disc(centre, radius, rgb):                                 # centre [N, 2], rgb [N, 3]
+        d = np.sqrt((gx[None] - centre[:, 0, None, None]) ** 2 + (gy[None] - centre[:, 1, None, None]) ** 2)
+        alpha = np.clip((radius - d) * scale + 0.5, 0.0, 1.0)[..., None]   # [N, IMG, IMG, 1]
+        img[:] = img * (1 - alpha) + alpha * rgb[:, None, None, :]
+
+    for j in range(targets.shape[1]):
+        disc(targets[:, j], R_TARGET, np.array([COLOURS[c[j]] for c in colours], np.float32))
+    disc(pos, R_AGENT, np.tile(np.array(AGENT_RGB, np.float32), (n, 1)))
+    return np.round(img).astype(np.uint8)
+
+
+class Reach2D:
+    """The world as a gymnasium-style environment with LeRobot observation keys."""
+
+    def __init__(self, max_steps=MAX_STEPS):
+        self.max_steps = max_steps
+        self.scene = None
+
+    def reset(self, seed):
+        self.scene = sample_scene(seed)
+        self.pos = self.scene["start"].copy()
+        self.vel = np.zeros(2)
+        self.t, self.rest = 0, 0
+        self.done = False
+        return self._obs()
+
+    def _obs(self):
+        s = self.scene
+        image = render(self.pos[None], s["targets"][None], [s["colours"]])[0]
+        state = np.concatenate([self.pos, self.vel]).astype(np.float32)
+        return {"observation.image": image, "observation.state": state, "task": s["task"]}
+
+    @property
+    def goal(self):
+        return self.scene["targets"][self.scene["goal"]]
+
+    def expert(self):
+        return expert_action(self.pos, self.vel, self.goal)
+
+    def step(self, action):
+        if self.scene is None:
+            raise RuntimeError("call reset(seed) before step()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,):
+            raise ValueError(f"action must have shape (2,), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        a = clip_speed(a)
+        self.pos = np.clip(self.pos + a, -1.0, 1.0)
+        self.vel = a
+        self.t += 1
+        d = np.linalg.norm(self.scene["targets"] - self.pos, axis=-1)
+        touched = any(d[j] < R_TARGET for j in range(N_TARGETS) if j != self.scene["goal"])
+        at_rest = d[self.scene["goal"]] < R_TARGET and np.linalg.norm(self.vel) < V_STOP
+        self.rest = self.rest + 1 if at_rest else 0
+        success = self.rest >= HOLD and not touched
+        terminated = success or touched
+        truncated = not terminated and self.t >= self.max_steps
+        info = {"is_success": bool(success), "touched_distractor": bool(touched)}
+        return self._obs(), float(success), bool(terminated), bool(truncated), info
+
+
+def grounding_labels(targets, colours):
+    """Per palette colour: (x, y) of that colour's target and whether it is present. [N, C, 2], [N, C]."""
+    n = len(colours)
+    xy = np.zeros((n, len(COLOUR_NAMES), 2), np.float32)
+    present = np.zeros((n, len(COLOUR_NAMES)), bool)
+    for i in range(n):
+        for j, c in enumerate(colours[i]):
+            k = COLOUR_NAMES.index(c)
+            xy[i, k], present[i, k] = targets[i][j], True
+    return xy, present
+
+
+def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, rest_steps=4):
+    """`n` fresh training samples from training seeds: one random frame of one rollout per scene.
+
+    The frame's time is uniform over the scene's approach time plus `rest_steps`, so frames of an agent
+    already parked on the target stay rare (a fixed window of 40 steps made half the frames "at rest",
+    and the policy learned to stand still). A fraction `noise_frac` of the rollouts are driven by the expert plus Gaussian action noise, so the
+    policy sees states off the expert's path; the labels are always the clean expert's next `horizon`
+    actions from the frame's state.
+    Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2],
+    ground_xy [n, C, 2], ground_present [n, C], and the list of task strings.
+    """
+    seeds = rng.integers(TRAIN_SEED_MIN, 2**31 - 1, size=n)
+    scenes = [sample_scene(int(s)) for s in seeds]
+    pos = np.stack([s["start"] for s in scenes])
+    goal = np.stack([s["targets"][s["goal"]] for s in scenes])
+    vel = np.zeros_like(pos)
+    dist = np.linalg.norm(goal - pos, axis=-1)
+    t_frame = np.floor(rng.random(n) * (np.ceil(dist / VMAX + VMAX / AMAX) + rest_steps)).astype(int)
+    noisy = (rng.random(n) < noise_frac)[:, None]
+    for t in range(int(t_frame.max(initial=0))):
+        live = (t < t_frame)[:, None]
+        a = expert_action(pos, vel, goal) + noisy * rng.normal(0, noise_std, size=pos.shape)
+        a = clip_speed(a)
+        pos = np.where(live, np.clip(pos + a, -1, 1), pos)
+        vel = np.where(live, a, vel)
+    state = np.concatenate([pos, vel], axis=-1)
+    targets = np.stack([s["targets"] for s in scenes])
+    colours = [s["colours"] for s in scenes]
+    image = render(pos, targets, colours)
+    actions, p, v = [], pos.copy(), vel.copy()
+    for _ in range(horizon):                    # the clean expert's next `horizon` actions
+        a = clip_speed(expert_action(p, v, goal))
+        actions.append(a)
+        p, v = np.clip(p + a, -1, 1), a
+    xy, present = grounding_labels(targets, colours)
+    return dict(image=image, state=state.astype(np.float32), action=np.stack(actions, 1).astype(np.float32),
+                ground_xy=xy, ground_present=present, task=[s["task"] for s in scenes])

@@ -1,0 +1,167 @@
+"""Evaluate a trained TBD-VLA checkpoint in closed loop on held-out Reach2D episodes.
+
+    python sample.py                                   # 200 episodes, paper defaults (n_d=2, expectation)
+    python sample.py --latency=4 --rtc=rtc             # simulated inference latency with real-time chunking
+    python sample.py --episodes 200 --json out/eval.json --gif out/rollouts.gif
+
+Prints the success rate with its 95% Wilson interval, the median latency per chunk (batch 1) and the
+forward passes per chunk (counted); --json writes the same numbers, --gif an animation of rollouts that
+shows each chunk being decoded block by block.
+"""
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+import torch
+
+from data import reach2d
+from tbd_vla import TBDPolicy, load_checkpoint
+
+
+def pick_device(device):
+    if device != "auto":
+        return device
+    if torch.cuda.is_available():
+        return "cuda"
+    if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+        return "mps"
+    return "cpu"
+
+
+def wilson_interval(successes, n, z=1.96):
+    """95% Wilson score interval for a binomial proportion."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def to_batch(obs_list, device):
+    """Stack a list of env observations into one batched observation of tensors."""
+    return {"observation.image": torch.from_numpy(np.stack([o["observation.image"] for o in obs_list])).to(device),
+            "observation.state": torch.from_numpy(np.stack([o["observation.state"] for o in obs_list])).to(device),
+            "task": [o["task"] for o in obs_list]}
+
+
+def evaluate(policy, seeds, device="cpu"):
+    """Run one episode per seed, all in one batch, and return (successes, per-episode success list)."""
+    envs = [reach2d.Reach2D() for _ in seeds]
+    obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
+    done, success = [False] * len(envs), [False] * len(envs)
+    policy.reset()
+    while not all(done):
+        actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
+        for i, env in enumerate(envs):
+            if done[i]:
+                continue
+            obs[i], _, terminated, truncated, info = env.step(actions[i])
+            done[i], success[i] = terminated or truncated, info["is_success"]
+    return sum(success), success
+
+
+def chunk_latency_ms(model, seeds, n_d=None, decoding=None, horizon=None, warmup=5, repeats=50, device="cpu"):
+    """Median wall time of one predict_action_chunk call at batch 1, after warm-up."""
+    env = reach2d.Reach2D()
+    obs = [to_batch([env.reset(int(s))], device) for s in seeds[: max(1, min(len(seeds), repeats))]]
+    times = []
+    for i in range(warmup + repeats):
+        t0 = time.perf_counter()
+        model.predict_action_chunk(obs[i % len(obs)], horizon=horizon, n_d=n_d, decoding=decoding)
+        if device == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return 1000 * float(np.median(times[warmup:]))
+
+
+def run_eval(model, episodes=200, n_d=None, decoding=None, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0):
+    seeds = list(range(seed_offset, seed_offset + episodes))           # held-out: below TRAIN_SEED_MIN
+    if max(seeds) >= reach2d.TRAIN_SEED_MIN:
+        raise ValueError(f"evaluation seeds must stay below {reach2d.TRAIN_SEED_MIN} (training seeds)")
+    policy = TBDPolicy(model, H_a=H_a, n_d=n_d, decoding=decoding, latency=latency, rtc=rtc)
+    wins, _ = evaluate(policy, seeds, device)
+    lo, hi = wilson_interval(wins, len(seeds))
+    horizon = policy.H_a + (latency if rtc != "none" else 0)
+    return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
+            "latency_ms_median": chunk_latency_ms(model, seeds, n_d, decoding, horizon, device=device),
+            "forward_passes_per_chunk": policy.passes / max(policy.chunks, 1),
+            "n_d": n_d or model.cfg.n_d, "decoding": decoding or model.cfg.decoding, "H_a": policy.H_a,
+            "latency": latency, "rtc": rtc, "threads": torch.get_num_threads(), "device": device}
+
+
+def format_result(r):
+    return (f"success {r['success_rate']:.1%} over {r['episodes']} episodes (95% CI {r['ci95'][0]:.1%}-{r['ci95'][1]:.1%}) | "
+            f"latency/chunk {r['latency_ms_median']:.1f} ms (median, batch 1, {r['threads']} threads, {r['device']}) | "
+            f"forward passes/chunk {r['forward_passes_per_chunk']:.2f}")
+
+
+def write_gif(model, path, seeds, n_d=None, decoding=None, scale=6):
+    """Animate rollouts: at each re-plan, one frame per denoising step shows the committed waypoints."""
+    from PIL import Image, ImageDraw
+    block_rgb = [(255, 120, 0), (0, 220, 220), (220, 0, 220), (160, 255, 0)]
+    frames, size = [], reach2d.IMG * scale
+    to_px = lambda xy: ((xy[0] + 1) / 2 * size, (1 - xy[1]) / 2 * size)
+    for seed in seeds:
+        env, policy = reach2d.Reach2D(), TBDPolicy(model, n_d=n_d, decoding=decoding)
+        obs, done, info = env.reset(int(seed)), False, {}
+        while not done:
+            trace = []
+            policy.trace = trace
+            action = policy.select_action(to_batch([obs], "cpu"))[0].numpy()
+            for step in trace:                                  # a new chunk was decoded this step
+                tokens = step["tokens"][0]
+                committed = (tokens.view(-1, model.cfg.D_a) >= 0).all(-1)   # [K_exec*B] -> [K_exec*m, D_a]
+                u = model.centres[tokens.clamp_min(0)].view(-1, model.cfg.D_a)
+                acts = ((u + 1) / 2 * (model.action_hi - model.action_lo) + model.action_lo).numpy()
+                img = Image.fromarray(obs["observation.image"]).resize((size, size), Image.NEAREST)
+                draw, p = ImageDraw.Draw(img), env.pos.copy()
+                for t, a in enumerate(acts):
+                    p = p + a
+                    if committed[t]:
+                        x, y = to_px(p)
+                        draw.ellipse([x - 2, y - 2, x + 2, y + 2], fill=block_rgb[(t // model.cfg.m) % 4])
+                draw.text((2, 2), f"{obs['task']}  block {step['block']} step {step['step'] + 1}", fill=(255, 255, 255))
+                frames.append(img)
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+            img = Image.fromarray(obs["observation.image"]).resize((size, size), Image.NEAREST)
+            ImageDraw.Draw(img).text((2, 2), f"{obs['task']}  t={env.t}" + ("  success" if info.get("is_success") else ""),
+                                     fill=(255, 255, 255))
+            frames.append(img)
+        policy.trace = None
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=120, loop=0)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--ckpt", default="out/ckpt.pt")
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--n_d", type=int, default=None, help="denoising steps per block (default: the checkpoint's)")
+    ap.add_argument("--decoding", choices=["expectation", "argmax"], default=None)
+    ap.add_argument("--H_a", type=int, default=None, help="executed actions per chunk")
+    ap.add_argument("--latency", type=int, default=0, help="simulated inference latency L in env steps")
+    ap.add_argument("--rtc", choices=["none", "naive", "rtc"], default="rtc", help="what to do with latency")
+    ap.add_argument("--json", default=None, help="write the results as JSON to this path")
+    ap.add_argument("--gif", default=None, help="write an animated GIF of a few rollouts to this path")
+    ap.add_argument("--gif_episodes", type=int, default=3)
+    ap.add_argument("--device", default="auto")
+    args = ap.parse_args(argv)
+    device = pick_device(args.device)
+    model, _ = load_checkpoint(args.ckpt, device)
+    model.eval()
+    r = run_eval(model, args.episodes, args.n_d, args.decoding, args.H_a, args.latency, args.rtc, device)
+    print(format_result(r))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(r, f, indent=2)
+    if args.gif:
+        write_gif(model.cpu(), args.gif, list(range(args.gif_episodes)), args.n_d, args.decoding)
+        print(f"wrote {args.gif}")
+    return r
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,594 @@
+"""TBD-VLA: Temporal Block Diffusion for Vision-Language-Action models, in one file.
+
+A policy reads an image, a proprioceptive state and an instruction, and writes a chunk of H_p future
+actions as discrete tokens. The chunk is cut into K temporal blocks of m timesteps. Blocks are generated
+left to right (temporal autoregression); the tokens inside a block are generated in parallel by masked
+discrete diffusion, in n_d confidence-ordered steps (paper Sec. 3-4).
+
+Dimension legend (used in every shape comment):
+    N    batch
+    H_p  timesteps per chunk (prediction horizon);  H_a  timesteps executed per chunk
+    m    timesteps per block;  K = H_p / m  blocks per chunk
+    D_a  action dims;  D_s  state dims
+    B    tokens per block = m * D_a   (timestep-major: (t0,d0), (t0,d1), (t1,d0), ...)
+    N_b  bins per dimension, shared by state and actions
+    V    visual tokens;  P  prefix tokens (visual + grounding queries + prompt)
+    L    training sequence length = P + 2 * K * B   (the doubled layout)
+    T    tokens in one inference pass;  C  tokens held in the KV cache
+    d    model width;  h  heads;  hd = d / h
+
+Imports only torch and the standard library, so it can be copied alone.
+"""
+import math
+import os
+from dataclasses import asdict, dataclass, fields
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class TBDConfig:
+    # chunking (paper Table "Shared hyperparameters": H_p=16, m=4, n_d=2)
+    H_p: int = 16              # timesteps per chunk
+    m: int = 4                 # timesteps per block
+    D_a: int = 2               # action dims
+    D_s: int = 4               # state dims
+    N_b: int = 64              # bins per dimension (paper: 512; 64 suffices for the toy world)
+    n_d: int = 2               # denoising steps per block at inference
+    H_a: int = 8               # executed timesteps per chunk (paper: 8-12)
+    decoding: str = "expectation"  # 'expectation' (paper) or 'argmax' (ablation)
+    # inputs
+    image_size: int = 32       # square RGB image side
+    vision_layers: int = 3     # stride-2 convs: V = (image_size / 2**vision_layers)**2 visual tokens
+    max_text: int = 10         # instruction tokens (padded with PAD)
+    words: tuple = ()          # word vocabulary; any other word is spelled in UTF-8 bytes
+    ground_colours: tuple = () # grounding questions "where is the <colour> target?" (stand-in for VLM pre-training)
+    # transformer
+    d_model: int = 64
+    n_layer: int = 3
+    n_head: int = 4
+    mlp_ratio: int = 4
+    # forward process (masking) and loss
+    mask_rule: str = "block"   # 'token': t_{k,i} ~ U(0,1) per token (paper, literal); 'block': one t_k per block
+    p_full: float = 0.25       # 'block' rule: probability that a block is fully masked
+    p_full_first: float = 0.5  # 'block' rule: further probability that block 0 is fully masked
+    ground_weight: float = 1.0 # weight of the grounding loss
+
+    def __post_init__(self):
+        self.words, self.ground_colours = tuple(self.words), tuple(self.ground_colours)
+        problems = []
+        if self.H_p % self.m:
+            problems.append(f"H_p={self.H_p} is not divisible by m={self.m}")
+        if not 1 <= self.H_a <= self.H_p:
+            problems.append(f"H_a={self.H_a} must lie in [1, H_p={self.H_p}]")
+        if not 1 <= self.n_d <= self.m * self.D_a:
+            problems.append(f"n_d={self.n_d} must lie in [1, B={self.m * self.D_a}]")
+        if self.decoding not in ("expectation", "argmax"):
+            problems.append(f"decoding={self.decoding!r} is not 'expectation' or 'argmax'")
+        if self.mask_rule not in ("token", "block"):
+            problems.append(f"mask_rule={self.mask_rule!r} is not 'token' or 'block'")
+        if self.d_model % (2 * self.n_head):
+            problems.append(f"d_model={self.d_model} must be divisible by 2*n_head={2 * self.n_head}")
+        if self.image_size % (2 ** self.vision_layers):
+            problems.append(f"image_size={self.image_size} is not divisible by 2**vision_layers")
+        if problems:
+            raise ValueError("invalid TBDConfig: " + "; ".join(problems))
+
+    @classmethod
+    def from_dict(cls, d):
+        valid = [f.name for f in fields(cls)]
+        unknown = sorted(set(d) - set(valid))
+        if unknown:
+            raise ValueError(f"unknown TBDConfig keys {unknown}; valid keys: {valid}")
+        return cls(**d)
+
+    def to_dict(self):
+        d = asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}  # plain types only
+
+
+# ----------------------------------------------------------------------------------------------------
+# Tokenization (paper Sec. 4.1 "Base Model and Tokenization"): MinMax to [-1, 1], N_b uniform bins
+# shared by state and actions, decoded to bin centres.
+
+def normalize(x, lo, hi):
+    """Per-dimension MinMax to [-1, 1], clipped (never wrapped) outside the training range."""
+    return (2 * (x - lo) / (hi - lo).clamp_min(1e-8) - 1).clamp(-1, 1)
+
+
+def denormalize(u, lo, hi):
+    return (u + 1) / 2 * (hi - lo) + lo
+
+
+def to_bins(u, N_b):
+    """[-1, 1] -> bin index in [0, N_b); N_b uniform intervals of width 2 / N_b."""
+    return ((u + 1) / 2 * N_b).floor().long().clamp(0, N_b - 1)
+
+
+def bin_centres(N_b):
+    """Exactly N_b centres (not linspace(-1, 1, N_b), which gives edges)."""
+    return -1 + (2 * torch.arange(N_b, dtype=torch.float32) + 1) / N_b
+
+
+class Tokenizer:
+    """Vocabulary: [256 bytes | prompt words + cfg.words | N_b bins | ABSENT MASK PAD PH | grounding queries]."""
+    PROMPT_WORDS = ("State:", ",", "Task:", "Actions:")
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.words = list(self.PROMPT_WORDS) + [w for w in cfg.words if w not in self.PROMPT_WORDS]
+        self.word_id = {w: 256 + i for i, w in enumerate(self.words)}
+        self.bin0 = 256 + len(self.words)                       # first bin token
+        self.ABSENT, self.MASK, self.PAD, self.PH = (self.bin0 + cfg.N_b + i for i in range(4))
+        self.where0 = self.bin0 + cfg.N_b + 4                   # 2 queries (x, y) per grounding colour
+        self.vocab_size = self.where0 + 2 * len(cfg.ground_colours)
+
+    def encode_text(self, text):
+        """Known words map to one token; any other word is spelled as UTF-8 byte tokens (0..255)."""
+        ids, spelled = [], False
+        for w in text.split():
+            if w in self.word_id:
+                ids.append(self.word_id[w]); spelled = False
+            else:
+                ids += ([32] if spelled else []) + list(w.encode("utf-8")); spelled = True
+        return ids
+
+    def decode_text(self, ids):
+        out, buf = [], bytearray()
+        for i in list(ids) + [None]:
+            if i is not None and i < 256:
+                buf.append(i); continue
+            if buf:
+                out += buf.decode("utf-8", errors="replace").split(" "); buf = bytearray()
+            if i is not None and i != self.PAD:
+                out.append(self.words[i - 256])
+        return " ".join(out)
+
+    def prompt_ids(self, state_bins, tasks):
+        """`State: {state tokens} , Task: {instruction} , Actions: {placeholders}`, as [N, P - V] ids.
+
+        The grounding queries come first (they only look at the image). The K placeholders, one per
+        action block, tell how many action tokens follow (K * B); one per token would cost 25% more
+        compute per training step and carry the same information. The instruction is padded with PAD to max_text tokens.
+        """
+        c, w = self.cfg, self.word_id
+        rows = []
+        for sb, task in zip(state_bins.tolist(), tasks):
+            if not isinstance(task, str) or not task.strip():
+                raise ValueError(f"task must be a non-empty string, got {task!r}")
+            text = self.encode_text(task)
+            if len(text) > c.max_text:
+                raise ValueError(f"instruction {task!r} is {len(text)} tokens, longer than max_text={c.max_text}")
+            rows.append(list(range(self.where0, self.vocab_size)) + [w["State:"]] + [self.bin0 + b for b in sb]
+                        + [w[","], w["Task:"]] + text + [self.PAD] * (c.max_text - len(text))
+                        + [w[","], w["Actions:"]] + [self.PH] * (c.H_p // c.m))
+        return torch.tensor(rows, dtype=torch.long, device=state_bins.device)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The doubled layout (paper Sec. 4.2, Fig. 2B): [prefix | clean stream | noisy stream].
+
+def block_diffusion_mask(prefix_len, num_blocks, block_len):
+    """Attention mask (L, L), True = may attend, for the layout [prefix | K clean slots | K noisy slots].
+
+    - prefix -> prefix: causal, like the VLM backbone; the prefix sees no action slot
+    - clean slot j -> prefix and clean slots <= j (bidirectional inside a slot)
+    - noisy slot k -> prefix, clean slots <= k (anchor + x0[0..k-1]) and noisy slot k itself
+    """
+    P, K, B = prefix_len, num_blocks, block_len
+    L = P + 2 * K * B
+    i = torch.arange(L)
+    is_prefix, is_clean = i < P, (i >= P) & (i < P + K * B)
+    slot = torch.where(is_prefix, -1, ((i - P) % (K * B)) // B)     # block slot of each index
+    q, k = i[:, None], i[None, :]
+    causal = is_prefix[:, None] & is_prefix[None, :] & (k <= q)
+    to_prefix = ~is_prefix[:, None] & is_prefix[None, :]
+    to_clean = ~is_prefix[:, None] & is_clean[None, :] & (slot[None, :] <= slot[:, None])
+    noisy_q, noisy_k = ~is_prefix & ~is_clean, ~is_prefix & ~is_clean
+    same_noisy = noisy_q[:, None] & noisy_k[None, :] & (slot[None, :] == slot[:, None])
+    return causal | to_prefix | to_clean | same_noisy
+
+
+def layout_positions(prefix_len, num_blocks, block_len):
+    """RoPE positions (L,). Clean slot k and noisy slot k share P + k*B + j: the temporal-level token
+    shift (paper Sec. 4.2), since noisy block k predicts x0[k] at the positions of the block before it."""
+    P, KB = prefix_len, num_blocks * block_len
+    return torch.cat([torch.arange(P), P + torch.arange(KB), P + torch.arange(KB)])
+
+
+def mask_grid(prefix_len, num_blocks, block_len):
+    """The mask as text: one row per query, '#' = may attend. Row labels: p prefix, cK clean, nK noisy."""
+    M, P, K, B = block_diffusion_mask(prefix_len, num_blocks, block_len), prefix_len, num_blocks, block_len
+    labels = ["p "] * P + [f"c{(i // B)}" for i in range(K * B)] + [f"n{(i // B)}" for i in range(K * B)]
+    return "\n".join(f"{labels[r]} " + "".join("#" if x else "." for x in row.tolist()) for r, row in enumerate(M))
+
+
+def shift_blocks(x0, block_len, anchor_id):
+    """Temporal-level token shift: clean stream = [anchor s | x0 without its last block]. [N, K*B]."""
+    anchor = torch.full_like(x0[:, :block_len], anchor_id)
+    return torch.cat([anchor, x0[:, :-block_len]], dim=1)
+
+
+def mask_tokens(x0, block_len, mask_id, rule="block", p_full=0.25, p_full_first=0.5, generator=None):
+    """Forward process (paper Eq. 1): mask token i of block k with probability t.
+
+    'token': t_{k,i} ~ U(0,1) per token, as the paper writes it (each token masked with prob. 1/2 overall).
+    'block': one t_k ~ U(0,1) per block, and whole blocks fully masked with probability p_full (block 0:
+    a further p_full_first), since inference starts every block fully masked.
+    Returns the corrupted tokens xt and the boolean mask, both [N, K*B].
+    """
+    N, KB = x0.shape
+    K = KB // block_len
+    rand = lambda *s: torch.rand(*s, generator=generator, device=x0.device)
+    if rule == "token":
+        t = rand(N, K, block_len)
+    elif rule == "block":
+        full = rand(N, K, 1) < p_full
+        full[:, 0] |= rand(N, 1) < p_full_first
+        t = torch.where(full, torch.ones(()), rand(N, K, 1))
+    else:
+        raise ValueError(f"unknown mask rule {rule!r}")
+    masked = (rand(N, K, block_len) < t).view(N, KB)                # [N, K, B] -> [N, K*B]
+    return torch.where(masked, torch.full_like(x0, mask_id), x0), masked
+
+
+def masked_cross_entropy(logits, target, masked):
+    """Paper's loss: cross-entropy averaged over masked tokens only; 0 (with a gradient) if none is masked."""
+    ce = F.cross_entropy(logits.flatten(0, 1), target.flatten(), reduction="none").view_as(target)
+    return (ce * masked).sum() / masked.sum().clamp_min(1)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Decoding (paper Sec. 4.3): confidence-ordered commits and expectation decoding.
+
+def commit_count(remaining, steps_left):
+    """Tokens to commit this step: ceil(remaining / steps_left); the last step commits all."""
+    return -(-remaining // steps_left)
+
+
+def confidence_commit(probs, masked, n):
+    """Commit the n most confident masked tokens (confidence = top bin probability).
+
+    probs [N, B, N_b], masked [N, B] -> (commit [N, B] bool, argmax tokens [N, B])."""
+    conf, tokens = probs.max(-1)
+    conf = conf.masked_fill(~masked, -1.0)
+    top = conf.topk(n, dim=1).indices
+    commit = torch.zeros_like(masked).scatter_(1, top, True) & masked
+    return commit, tokens
+
+
+def expectation_decode(probs, centres):
+    """a = sum_x p(x) c(x) over the N_b bins (paper Sec. 4.3). probs [..., N_b] -> [...] in [-1, 1]."""
+    return probs @ centres
+
+
+def argmax_decode(probs, centres):
+    return centres[probs.argmax(-1)]
+
+
+# ----------------------------------------------------------------------------------------------------
+# The network: a conv stem for vision, a pre-norm transformer with RoPE and an explicit boolean mask.
+
+def rope_angles(pos, hd):
+    """cos, sin [T, hd/2] of the rotary embedding at integer positions pos [T]; computed once per pass."""
+    freq = 1.0 / (10000 ** (torch.arange(0, hd, 2, device=pos.device, dtype=torch.float32) / hd))
+    ang = pos.to(torch.float32)[:, None] * freq[None]                 # [T, hd/2]
+    return ang.cos(), ang.sin()
+
+
+def rope(x, rot):
+    """Rotate x [N, h, T, hd] by the angles rot = (cos, sin) (rotate-half form)."""
+    cos, sin = (r.to(x.dtype) for r in rot)
+    x1, x2 = x.chunk(2, dim=-1)
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+
+
+class Attention(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        self.h = cfg.n_head
+        self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model, bias=False)
+        self.proj = nn.Linear(cfg.d_model, cfg.d_model, bias=False)
+
+    def forward(self, x, rot, mask, cache=None, n_write=0):
+        """x [N, T, d]; rot from rope_angles; mask [T, C + T] over (cached keys, new keys). The first n_write new tokens'
+        keys and values are appended to `cache` (a dict), so query-only passes never write it."""
+        N, T, d = x.shape
+        q, k, v = self.qkv(x).view(N, T, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)  # 3 x [N, h, T, hd]
+        q, k = rope(q, rot), rope(k, rot)
+        if cache is not None and "k" in cache:
+            k_all, v_all = torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 2)
+        else:
+            k_all, v_all = k, v
+        if cache is not None and n_write:
+            cache["k"], cache["v"] = k_all[:, :, : k_all.shape[2] - T + n_write], v_all[:, :, : v_all.shape[2] - T + n_write]
+        y = F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask)
+        return self.proj(y.transpose(1, 2).reshape(N, T, d))          # [N, h, T, hd] -> [N, T, d]
+
+
+class Block(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        self.n1, self.n2 = nn.RMSNorm(cfg.d_model), nn.RMSNorm(cfg.d_model)
+        self.attn = Attention(cfg)
+        self.mlp = nn.Sequential(nn.Linear(cfg.d_model, cfg.mlp_ratio * cfg.d_model), nn.GELU(),
+                                 nn.Linear(cfg.mlp_ratio * cfg.d_model, cfg.d_model))
+
+    def forward(self, x, rot, mask, cache=None, n_write=0):
+        x = x + self.attn(self.n1(x), rot, mask, cache, n_write)
+        return x + self.mlp(self.n2(x))
+
+
+class VisionEncoder(nn.Module):
+    """Stride-2 conv stem over RGB + two coordinate channels; each cell of the last map is a visual token.
+
+    Targets are a few pixels on a flat background, so the input is centred per image and channel, and
+    GroupNorm keeps those sparse responses from being drowned by the constant background."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        chans = [5] + [min(32 * 2 ** i, cfg.d_model) for i in range(cfg.vision_layers - 1)] + [cfg.d_model]
+        layers = []
+        for a, b in zip(chans[:-1], chans[1:]):
+            layers += [nn.Conv2d(a, b, 3, stride=2, padding=1), nn.GroupNorm(8, b), nn.GELU()]
+        self.net = nn.Sequential(*layers[:-2])
+        g = torch.linspace(-1, 1, cfg.image_size)
+        self.register_buffer("coords", torch.stack(torch.meshgrid(g, g, indexing="ij")), persistent=False)
+
+    def forward(self, image):
+        """image uint8 [N, H, W, 3] -> visual tokens [N, V, d]."""
+        x = image.permute(0, 3, 1, 2).float() / 255.0                 # [N, H, W, 3] -> [N, 3, H, W]
+        x = (x - x.mean((2, 3), keepdim=True)) * 4
+        x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], 1)
+        return self.net(x).flatten(2).transpose(1, 2)                 # [N, d, h', w'] -> [N, V, d]
+
+
+class TBDVLA(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg, self.tok = cfg, Tokenizer(cfg)
+        self.B, self.K = cfg.m * cfg.D_a, cfg.H_p // cfg.m
+        self.V = (cfg.image_size // 2 ** cfg.vision_layers) ** 2
+        self.G = 2 * len(cfg.ground_colours)
+        self.P = self.V + self.G + 1 + cfg.D_s + 2 + cfg.max_text + 2 + self.K
+        self.vision = VisionEncoder(cfg)
+        self.embed = nn.Embedding(self.tok.vocab_size, cfg.d_model)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
+        self.norm = nn.RMSNorm(cfg.d_model)
+        self.head = nn.Linear(cfg.d_model, self.tok.vocab_size, bias=False)
+        self.apply(self._init)
+        # normalization statistics from the training data (set_stats); they travel in the checkpoint
+        for name, n in (("state_lo", cfg.D_s), ("state_hi", cfg.D_s), ("action_lo", cfg.D_a), ("action_hi", cfg.D_a)):
+            self.register_buffer(name, torch.full((n,), -1.0 if name.endswith("lo") else 1.0))
+        self.register_buffer("mask", block_diffusion_mask(self.P, self.K, self.B), persistent=False)
+        self.register_buffer("pos", layout_positions(self.P, self.K, self.B), persistent=False)
+        self.register_buffer("centres", bin_centres(cfg.N_b), persistent=False)
+
+    @staticmethod
+    def _init(mod):
+        if isinstance(mod, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(mod.weight, std=0.02)
+            if getattr(mod, "bias", None) is not None:
+                nn.init.zeros_(mod.bias)
+
+    def set_stats(self, state_lo, state_hi, action_lo, action_hi):
+        for name, v in zip(("state_lo", "state_hi", "action_lo", "action_hi"), (state_lo, state_hi, action_lo, action_hi)):
+            getattr(self, name).copy_(torch.as_tensor(v, dtype=torch.float32))
+
+    def bin_logits(self, h, extra=0):
+        """Logits over the N_b bin tokens (plus `extra` following specials) from hidden states [..., d]."""
+        tok = self.tok
+        return F.linear(h, self.head.weight[tok.bin0: tok.bin0 + self.cfg.N_b + extra])
+
+    def _check_obs(self, image, state, tasks):
+        c = self.cfg
+        if not isinstance(image, torch.Tensor) or image.dtype != torch.uint8:
+            raise TypeError(f"observation.image must be a uint8 tensor, got {getattr(image, 'dtype', type(image))}")
+        if image.ndim != 4 or tuple(image.shape[1:]) != (c.image_size, c.image_size, 3):
+            raise ValueError(f"observation.image must be [N, {c.image_size}, {c.image_size}, 3], got {list(image.shape)}")
+        if state.ndim != 2 or state.shape != (image.shape[0], c.D_s):
+            raise ValueError(f"observation.state must be [N={image.shape[0]}, D_s={c.D_s}], got {list(state.shape)}")
+        if not torch.isfinite(state).all():
+            raise ValueError("observation.state contains NaN or inf")
+        if len(tasks) != image.shape[0]:
+            raise ValueError(f"got {len(tasks)} tasks for {image.shape[0]} images")
+
+    def embed_prefix(self, image, state, tasks):
+        """Prefix embeddings [N, P, d]: visual tokens, then the embedded prompt."""
+        self._check_obs(image, state, tasks)
+        state_bins = to_bins(normalize(state.float(), self.state_lo, self.state_hi), self.cfg.N_b)
+        ids = self.tok.prompt_ids(state_bins, tasks)
+        return torch.cat([self.vision(image), self.embed(ids)], 1)
+
+    def forward(self, x, pos, mask, cache=None, n_write=0):
+        """Embeddings x [N, T, d] at positions pos [T] under mask [T, C + T] -> hidden states [N, T, d].
+        `cache` is a list with one dict per layer (or None for a cache-free pass)."""
+        rot = rope_angles(pos, self.cfg.d_model // self.cfg.n_head)
+        for i, blk in enumerate(self.blocks):
+            x = blk(x, rot, mask, None if cache is None else cache[i], n_write)
+        return self.norm(x)
+
+    def loss(self, batch, generator=None):
+        """Masked block-diffusion loss over the doubled layout: all K blocks in one pass (paper Sec. 4.2)."""
+        c, tok, P, KB = self.cfg, self.tok, self.P, self.K * self.B
+        action = batch["action"]
+        if action.ndim != 3 or action.shape[1:] != (c.H_p, c.D_a):
+            raise ValueError(f"action must be [N, H_p={c.H_p}, D_a={c.D_a}], got {list(action.shape)}")
+        if not torch.isfinite(action).all():
+            raise ValueError("action contains NaN or inf")
+        prefix = self.embed_prefix(batch["observation.image"], batch["observation.state"], batch["task"])
+        x0 = to_bins(normalize(action, self.action_lo, self.action_hi), c.N_b).view(-1, KB)  # [N, H_p, D_a] -> [N, K*B]
+        clean = shift_blocks(x0 + tok.bin0, self.B, tok.MASK)
+        noisy, masked = mask_tokens(x0 + tok.bin0, self.B, tok.MASK, c.mask_rule, c.p_full, c.p_full_first, generator)
+        x = torch.cat([prefix, self.embed(clean), self.embed(noisy)], 1)  # [N, L, d]
+        h = self.forward(x, self.pos, self.mask)
+        action_loss = masked_cross_entropy(self.bin_logits(h[:, P + KB:]), x0, masked)
+        out = {"action_loss": action_loss}
+        loss = action_loss
+        if self.G and "ground.xy" in batch:
+            g = self.bin_logits(h[:, self.V: self.V + self.G], extra=1)   # bins + ABSENT, [N, G, N_b + 1]
+            xy = to_bins(batch["ground.xy"].clamp(-1, 1), c.N_b).flatten(1)  # [N, C, 2] -> [N, G]
+            present = batch["ground.present"].bool().repeat_interleave(2, 1)  # [N, C] -> [N, G]
+            target = torch.where(present, xy, c.N_b)                       # index N_b = ABSENT
+            out["ground_loss"] = F.cross_entropy(g.flatten(0, 1), target.flatten())
+            loss = loss + c.ground_weight * out["ground_loss"]
+        out["loss"] = loss
+        return out
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs, horizon=None, n_d=None, decoding=None, frozen=None, use_cache=True, trace=None):
+        """Decode the first `horizon` timesteps of a chunk (paper Sec. 4.3).
+
+        Blocks go left to right; only K_exec = ceil(horizon / m) blocks are decoded ("decode as needed").
+        Each block starts fully masked (except frozen tokens) and is refined in n_d steps; each step
+        predicts every masked token and commits the most confident ones. A prefix KV cache holds the
+        prefix, the anchor and every committed block; the first pass of each block also writes the block
+        before it, so all passes are denoising passes. `frozen` [N, F] holds bin ids of the first F tokens
+        (F a multiple of D_a): hard in-painting for real-time chunking; they are set, never re-predicted.
+        With use_cache=False every pass recomputes the whole sequence (the reference the cache must match).
+        Returns dict(actions [N, K_exec*m, D_a], tokens [N, K_exec*B] bin ids, passes, logits per pass).
+        """
+        c, tok, B, P, KB = self.cfg, self.tok, self.B, self.P, self.K * self.B
+        horizon, n_d, decoding = horizon or c.H_a, n_d or c.n_d, decoding or c.decoding
+        if not 1 <= horizon <= c.H_p:
+            raise ValueError(f"horizon={horizon} must lie in [1, H_p={c.H_p}]")
+        image, state, tasks = obs["observation.image"], obs["observation.state"], obs["task"]
+        tasks = [tasks] * image.shape[0] if isinstance(tasks, str) else list(tasks)
+        prefix = self.embed_prefix(image, state, tasks)
+        N, K_exec = image.shape[0], -(-horizon // c.m)
+        bins = torch.full((N, K_exec * B), -1, dtype=torch.long, device=image.device)  # -1 = still masked
+        probs = torch.zeros(N, K_exec * B, c.N_b, device=image.device)
+        if frozen is not None:
+            nf = frozen.shape[1]
+            if frozen.shape[0] != N or nf % c.D_a or nf > K_exec * B or frozen.min() < 0 or frozen.max() >= c.N_b:
+                raise ValueError(f"frozen must be [N={N}, F] bin ids with F a multiple of D_a and <= {K_exec * B}")
+            bins[:, :nf] = frozen
+            probs[:, :nf] = F.one_hot(frozen, c.N_b).float()
+        clean_idx = lambda k: list(range(P + k * B, P + (k + 1) * B))
+        noisy_idx = lambda k: list(range(P + KB + k * B, P + KB + (k + 1) * B))
+        cache = [dict() for _ in self.blocks] if use_cache else None
+        cached, pend_idx, pend_x = [], list(range(P)) + clean_idx(0), torch.cat([prefix, self.embed(
+            torch.full((N, B), tok.MASK, device=image.device))], 1)   # prefix + anchor block, [N, P + B, d]
+        passes, logits_log = 0, []
+        for k in range(K_exec):
+            blk = slice(k * B, (k + 1) * B)
+            for s in range(n_d):
+                masked = bins[:, blk] < 0                                   # [N, B]
+                remaining = int(masked[0].sum())
+                if remaining == 0:                                          # a fully frozen block costs no pass
+                    break
+                query = self.embed(torch.where(masked, tok.MASK, bins[:, blk] + tok.bin0))
+                idx = pend_idx + noisy_idx(k)
+                x = torch.cat([pend_x, query], 1)                           # [N, T, d]
+                if use_cache:
+                    h = self.forward(x, self.pos[idx], self.mask[idx][:, cached + idx], cache, len(pend_idx))
+                    cached, pend_idx, pend_x = cached + pend_idx, [], x[:, :0]
+                else:                                                       # recompute all context each pass
+                    h = self.forward(x, self.pos[idx], self.mask[idx][:, idx])
+                passes += 1
+                lg = self.bin_logits(h[:, -B:]).float()                     # [N, B, N_b]
+                logits_log.append(lg)
+                p = lg.softmax(-1)
+                commit, best = confidence_commit(p, masked, commit_count(remaining, n_d - s) if s < n_d - 1 else remaining)
+                bins[:, blk] = torch.where(commit, best, bins[:, blk])
+                probs[:, blk] = torch.where(commit[..., None], p, probs[:, blk])
+                if trace is not None:
+                    trace.append({"block": k, "step": s, "tokens": bins.clone()})
+            if k + 1 < K_exec:                                              # committed block -> clean slot k+1
+                pend_idx = pend_idx + clean_idx(k + 1)
+                pend_x = torch.cat([pend_x, self.embed(bins[:, blk] + tok.bin0)], 1)
+        decode = expectation_decode if decoding == "expectation" else argmax_decode
+        u = decode(probs, self.centres).view(N, K_exec * c.m, c.D_a)     # [N, K_exec*B] -> [N, K_exec*m, D_a]
+        return {"actions": denormalize(u, self.action_lo, self.action_hi), "tokens": bins,
+                "passes": passes, "logits": logits_log}
+
+
+class TBDPolicy:
+    """LeRobot-style wrapper: select_action(obs) serves actions from a queue of H_a and re-plans when the
+    queue is empty; reset() clears it between episodes.
+
+    Latency L (in environment steps) is simulated as a delayed observation: a re-plan at step t sees the
+    observation of step t - L. rtc picks what happens to the L actions executed meanwhile:
+      'none'  - ignore them and execute the new chunk from index 0
+      'naive' - execute the new chunk from index L, without in-painting
+      'rtc'   - freeze them as the chunk's first L actions (hard in-painting), execute from index L
+    The first chunk of an episode is planned synchronously: nothing has been executed yet.
+    """
+
+    def __init__(self, model, H_a=None, n_d=None, decoding=None, latency=0, rtc="rtc"):
+        c = model.cfg
+        self.model, self.H_a, self.n_d, self.decoding = model, H_a or c.H_a, n_d, decoding
+        self.latency, self.rtc = latency, rtc
+        self.trace = None                         # set to a list to record every denoising step
+        if rtc not in ("none", "naive", "rtc"):
+            raise ValueError(f"rtc={rtc!r} is not 'none', 'naive' or 'rtc'")
+        if not 0 <= latency <= self.H_a or (rtc != "none" and self.H_a + latency > c.H_p):
+            raise ValueError(f"need 0 <= latency <= H_a and H_a + latency <= H_p; got H_a={self.H_a}, "
+                             f"latency={latency}, H_p={c.H_p}")
+        self.reset()
+
+    def reset(self):
+        self.queue, self.history, self.prev = [], [], None
+        self.passes, self.chunks = 0, 0
+
+    def select_action(self, obs):
+        single = obs["observation.image"].ndim == 3
+        if single:
+            obs = {"observation.image": obs["observation.image"][None], "observation.state": obs["observation.state"][None],
+                   "task": [obs["task"]] if isinstance(obs["task"], str) else obs["task"]}
+        self.history = (self.history + [obs])[-(self.latency + 1):]
+        if not self.queue:
+            L, c = self.latency, self.model.cfg
+            first = self.prev is None
+            start = 0 if first or self.rtc == "none" else L
+            frozen = None
+            if not first and self.rtc == "rtc" and L:
+                s0 = (self.prev_start + self.H_a - L) * c.D_a                 # last L executed timesteps
+                frozen = self.prev[:, s0: s0 + L * c.D_a]
+            out = self.model.predict_action_chunk(obs if first else self.history[0], horizon=start + self.H_a,
+                                                  n_d=self.n_d, decoding=self.decoding, frozen=frozen,
+                                                  trace=self.trace)
+            self.prev, self.prev_start = out["tokens"], start
+            self.passes, self.chunks = self.passes + out["passes"], self.chunks + 1
+            self.queue = list(out["actions"][:, start: start + self.H_a].unbind(1))
+        a = self.queue.pop(0)
+        return a[0] if single else a
+
+
+# ----------------------------------------------------------------------------------------------------
+# Checkpoints: plain types only, written atomically, loaded with weights_only=True.
+
+def save_checkpoint(path, model, **extra):
+    """Write {format_version, model_args, model, **extra} to a temp file, fsync, then rename over path."""
+    ckpt = {"format_version": FORMAT_VERSION, "model_args": model.cfg.to_dict(), "model": model.state_dict(), **extra}
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        torch.save(ckpt, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, device="cpu"):
+    """Return (model, checkpoint dict). Refuses pickled objects, corrupt files and mismatched weights."""
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as e:
+        raise ValueError(f"cannot load checkpoint {path}: it is corrupt or holds objects other than plain "
+                         f"types and tensors ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format_version") != FORMAT_VERSION:
+        got = ckpt.get("format_version") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"checkpoint {path} has format_version {got!r}; this code reads version {FORMAT_VERSION}")
+    model = TBDVLA(TBDConfig.from_dict(ckpt["model_args"])).to(device)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise ValueError(f"checkpoint {path} does not match its model_args: {str(e)[:300]}") from None
+    return model, ckpt

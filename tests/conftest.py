@@ -1,0 +1,45 @@
+"""Shared fixtures: a tiny untrained model and observation batches that fit it."""
+import os
+import sys
+
+import pytest
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from tbd_vla import TBDConfig, TBDVLA  # noqa: E402
+
+torch.set_num_threads(1)      # tests are many small passes; one thread avoids oversubscription
+
+
+def tiny_config(**kw):
+    base = dict(d_model=32, n_layer=2, n_head=2, N_b=16, words=("reach", "the", "red", "blue", "target"),
+                ground_colours=("red", "blue"))
+    return TBDConfig(**{**base, **kw})
+
+
+def make_model(seed=0, **kw):
+    torch.manual_seed(seed)
+    model = TBDVLA(tiny_config(**kw)).eval()
+    # untrained weights give near-uniform logits; scaling the head makes the logits (and so the
+    # argmax and confidence order) depend clearly on the input, which the behaviour tests need
+    with torch.no_grad():
+        model.head.weight.mul_(20)
+    return model
+
+
+def make_obs(cfg, n=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"observation.image": torch.randint(0, 256, (n, cfg.image_size, cfg.image_size, 3), generator=g, dtype=torch.uint8),
+            "observation.state": torch.rand(n, cfg.D_s, generator=g) * 2 - 1,
+            "task": ["reach the red target", "reach the blue target", "reach the 红 target"][:n] + ["reach"] * max(0, n - 3)}
+
+
+@pytest.fixture
+def model():
+    return make_model()
+
+
+@pytest.fixture
+def obs(model):
+    return make_obs(model.cfg)

@@ -1,0 +1,58 @@
+"""Bad input gets a clear error that names the problem, never a silent wrong answer."""
+import pytest
+import torch
+
+from conftest import make_obs, tiny_config
+from tbd_vla import TBDConfig
+
+
+def test_wrong_image_size_dtype_or_channels(model, obs):
+    for image, msg in ((obs["observation.image"][:, :16], "observation.image must be"),
+                       (obs["observation.image"].float(), "uint8"),
+                       (obs["observation.image"][..., :1], "observation.image must be")):
+        with pytest.raises((ValueError, TypeError), match=msg):
+            model.predict_action_chunk({**obs, "observation.image": image})
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_nan_or_inf_in_state_or_action(model, obs, bad):
+    state = obs["observation.state"].clone()
+    state[0, 1] = bad
+    with pytest.raises(ValueError, match="NaN or inf"):
+        model.predict_action_chunk({**obs, "observation.state": state})
+    action = torch.zeros(3, model.cfg.H_p, model.cfg.D_a)
+    action[1, 2, 0] = bad
+    with pytest.raises(ValueError, match="NaN or inf"):
+        model.loss({**obs, "action": action})
+
+
+def test_wrong_state_or_action_shape(model, obs):
+    with pytest.raises(ValueError, match="observation.state"):
+        model.predict_action_chunk({**obs, "observation.state": obs["observation.state"][:, :2]})
+    with pytest.raises(ValueError, match="action must be"):
+        model.loss({**obs, "action": torch.zeros(3, 8, 2)})
+
+
+def test_empty_or_too_long_instruction(model, obs):
+    with pytest.raises(ValueError, match="non-empty"):
+        model.predict_action_chunk({**obs, "task": ["", "a", "b"]})
+    with pytest.raises(ValueError, match="longer than max_text"):
+        model.predict_action_chunk({**obs, "task": ["reach the " + "very " * 20 + "red target"] * 3})
+
+
+@pytest.mark.parametrize("kw, msg", [(dict(H_p=15), "not divisible by m"), (dict(H_a=17), "H_a=17"),
+                                     (dict(n_d=9), "n_d=9"), (dict(decoding="mode"), "decoding"),
+                                     (dict(mask_rule="sometimes"), "mask_rule")])
+def test_configs_that_do_not_fit_are_refused(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        tiny_config(**kw)
+
+
+def test_unknown_config_keys_are_named():
+    with pytest.raises(ValueError, match=r"unknown TBDConfig keys \['dmodel'\]"):
+        TBDConfig.from_dict({"dmodel": 3})
+
+
+def test_a_horizon_outside_the_chunk_is_refused(model, obs):
+    with pytest.raises(ValueError, match="horizon"):
+        model.predict_action_chunk(obs, horizon=17)

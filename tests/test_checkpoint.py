@@ -1,0 +1,95 @@
+"""Checkpoints: plain types, atomic writes, weights_only loading, and clear errors for bad files."""
+import pickle
+
+import pytest
+import torch
+
+from conftest import make_model, make_obs
+from tbd_vla import FORMAT_VERSION, TBDConfig, load_checkpoint, save_checkpoint
+
+
+def test_round_trip_gives_the_same_policy(tmp_path, model, obs):
+    model.set_stats([-1, -2, -3, -4], [1, 2, 3, 4], [-0.5, -0.5], [0.5, 0.5])
+    path = str(tmp_path / "ckpt.pt")
+    save_checkpoint(path, model, iter_num=7)
+    loaded, ckpt = load_checkpoint(path)
+    assert ckpt["iter_num"] == 7 and ckpt["format_version"] == FORMAT_VERSION
+    assert loaded.cfg == model.cfg
+    a, b = model.predict_action_chunk(obs), loaded.eval().predict_action_chunk(obs)
+    assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
+
+
+def test_loading_uses_weights_only(tmp_path, monkeypatch, model):
+    path = str(tmp_path / "ckpt.pt")
+    save_checkpoint(path, model)
+    seen = {}
+    real = torch.load
+
+    def spy(*a, **kw):
+        seen.update(kw)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(torch, "load", spy)
+    load_checkpoint(path)
+    assert seen.get("weights_only") is True
+
+
+class Evil:
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+def test_a_checkpoint_carrying_a_pickled_object_is_refused(tmp_path, model):
+    path = str(tmp_path / "evil.pt")
+    torch.save({"format_version": FORMAT_VERSION, "model_args": model.cfg.to_dict(), "model": model.state_dict(),
+                "payload": Evil()}, path)
+    with pytest.raises(ValueError, match="plain"):
+        load_checkpoint(path)
+
+
+def test_a_corrupt_or_truncated_checkpoint_gives_a_clear_error(tmp_path, model):
+    path = tmp_path / "ckpt.pt"
+    save_checkpoint(str(path), model)
+    path.write_bytes(path.read_bytes()[: 1000])
+    with pytest.raises(ValueError, match="corrupt"):
+        load_checkpoint(str(path))
+
+
+def test_a_checkpoint_from_another_config_or_format_is_refused(tmp_path, model):
+    path = str(tmp_path / "ckpt.pt")
+    save_checkpoint(path, model)
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["model_args"]["d_model"] = 64
+    torch.save(ckpt, path)
+    with pytest.raises(ValueError, match="does not match"):
+        load_checkpoint(path)
+    ckpt["format_version"] = 0
+    torch.save(ckpt, path)
+    with pytest.raises(ValueError, match="format_version"):
+        load_checkpoint(path)
+    ckpt["format_version"], ckpt["model_args"]["colour"] = FORMAT_VERSION, 1
+    torch.save(ckpt, path)
+    with pytest.raises(ValueError, match="unknown TBDConfig keys"):
+        load_checkpoint(path)
+
+
+def test_an_interrupted_write_leaves_the_previous_checkpoint_loadable(tmp_path, monkeypatch, model):
+    path = str(tmp_path / "ckpt.pt")
+    save_checkpoint(path, model, iter_num=1)
+
+    def crash(*a, **kw):
+        raise KeyboardInterrupt("killed mid-save")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(path, model, iter_num=2)
+    monkeypatch.undo()
+    assert load_checkpoint(path)[1]["iter_num"] == 1
+
+
+def test_the_checkpoint_holds_plain_types_only(tmp_path, model):
+    path = str(tmp_path / "ckpt.pt")
+    save_checkpoint(path, model)
+    ckpt = torch.load(path, weights_only=True)
+    assert isinstance(ckpt["model_args"], dict) and all(isinstance(v, (int, float, str, list)) for v in ckpt["model_args"].values())
+    assert TBDConfig.from_dict(ckpt["model_args"]) == model.cfg

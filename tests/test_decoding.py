@@ -1,0 +1,65 @@
+"""Confidence-ordered denoising in n_d steps, decoding only the blocks needed (paper Sec. 4.3)."""
+import math
+
+import torch
+from hypothesis import given, settings, strategies as st
+
+from conftest import make_model, make_obs
+from tbd_vla import commit_count, confidence_commit
+
+
+@settings(deadline=None, max_examples=15)
+@given(st.integers(1, 16), st.integers(1, 8))
+def test_forward_passes_are_ceil_Ha_over_m_times_n_d(H_a, n_d):
+    model = make_model()
+    out = model.predict_action_chunk(make_obs(model.cfg, n=1), horizon=H_a, n_d=n_d)
+    assert out["passes"] == math.ceil(H_a / model.cfg.m) * n_d
+    assert out["actions"].shape == (1, math.ceil(H_a / model.cfg.m) * model.cfg.m, model.cfg.D_a)
+
+
+@settings(deadline=None, max_examples=10)
+@given(st.integers(1, 8), st.integers(0, 50))
+def test_every_token_committed_once_and_never_changed(n_d, seed):
+    model = make_model(seed % 2)
+    trace = []
+    out = model.predict_action_chunk(make_obs(model.cfg, n=2, seed=seed), horizon=16, n_d=n_d, trace=trace)
+    assert (out["tokens"] >= 0).all()
+    prev = torch.full_like(out["tokens"], -1)
+    for t in trace:
+        was = prev >= 0
+        assert torch.equal(t["tokens"][was], prev[was])           # committed tokens never change
+        prev = t["tokens"]
+    assert torch.equal(prev, out["tokens"])
+
+
+@torch.no_grad()
+def test_each_step_commits_the_most_confident_tokens(model, obs):
+    trace = []
+    out = model.predict_action_chunk(obs, horizon=16, n_d=3, trace=trace)
+    B = model.B
+    for p, t in enumerate(trace):
+        k, s = t["block"], t["step"]
+        blk = slice(k * B, (k + 1) * B)
+        before = trace[p - 1]["tokens"][:, blk] if s > 0 else torch.full_like(t["tokens"][:, blk], -1)
+        newly = (before < 0) & (t["tokens"][:, blk] >= 0)
+        still = t["tokens"][:, blk] < 0
+        conf, best = out["logits"][p].softmax(-1).max(-1)
+        assert torch.equal(t["tokens"][:, blk][newly], best[newly])   # committed to the argmax bin
+        for i in range(conf.shape[0]):
+            if still[i].any():
+                assert conf[i][newly[i]].min() >= conf[i][still[i]].max()
+        expected = commit_count(int((before[0] < 0).sum()), 3 - s) if s < 2 else int((before[0] < 0).sum())
+        assert int(newly[0].sum()) == expected
+
+
+def test_commit_schedule_is_ceil_remaining_over_steps_left():
+    assert [commit_count(8, s) for s in (2, 1)] == [4, 8]
+    assert commit_count(7, 3) == 3 and commit_count(1, 2) == 1
+
+
+def test_confidence_commit_picks_top_n_among_masked_only():
+    probs = torch.tensor([[[0.9, 0.1], [0.6, 0.4], [0.2, 0.8], [0.5, 0.5]]])
+    masked = torch.tensor([[False, True, True, True]])
+    commit, tokens = confidence_commit(probs, masked, 2)
+    assert commit.tolist() == [[False, True, True, False]]          # 0.9 is already committed
+    assert tokens.tolist() == [[0, 0, 1, 0]]

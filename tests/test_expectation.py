@@ -1,0 +1,35 @@
+"""Expectation decoding a = sum_x p(x) c(x), and the argmax ablation (paper Sec. 4.3)."""
+import torch
+from hypothesis import given, settings, strategies as st
+
+from tbd_vla import argmax_decode, bin_centres, expectation_decode
+
+
+@settings(deadline=None, max_examples=30)
+@given(st.integers(2, 128), st.data())
+def test_one_hot_gives_the_bin_centre(N_b, data):
+    i = data.draw(st.integers(0, N_b - 1))
+    c = bin_centres(N_b)
+    p = torch.nn.functional.one_hot(torch.tensor(i), N_b).float()
+    assert abs(expectation_decode(p, c).item() - c[i].item()) < 1e-6
+    assert argmax_decode(p, c).item() == c[i].item()
+
+
+@settings(deadline=None, max_examples=30)
+@given(st.integers(2, 64), st.integers(0, 10_000))
+def test_result_always_lies_within_the_range(N_b, seed):
+    logits = torch.randn(5, N_b, generator=torch.Generator().manual_seed(seed)) * 10
+    a = expectation_decode(logits.softmax(-1), bin_centres(N_b))
+    assert (a >= -1).all() and (a <= 1).all()
+
+
+def test_uniform_distribution_gives_the_middle():
+    for N_b in (2, 7, 64, 512):
+        assert abs(expectation_decode(torch.full((N_b,), 1.0 / N_b), bin_centres(N_b)).item()) < 1e-5
+
+
+def test_expectation_interpolates_between_bins_where_argmax_cannot():
+    c = bin_centres(4)                                  # [-0.75, -0.25, 0.25, 0.75]
+    p = torch.tensor([0.0, 0.5, 0.5, 0.0])
+    assert abs(expectation_decode(p, c).item()) < 1e-6
+    assert argmax_decode(p, c).item() in (-0.25, 0.25)

@@ -1,0 +1,38 @@
+"""The prefix KV cache is exact: the same tokens and logits as recomputing the whole sequence every pass."""
+import torch
+from hypothesis import given, settings, strategies as st
+
+from conftest import make_model, make_obs
+
+
+@settings(deadline=None, max_examples=12)
+@given(st.integers(1, 16), st.integers(1, 4), st.integers(0, 3), st.integers(0, 100))
+def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, frozen_steps, seed):
+    model = make_model(seed % 3)
+    obs = make_obs(model.cfg, n=2, seed=seed)
+    frozen_steps = min(frozen_steps, horizon)
+    frozen = torch.randint(0, model.cfg.N_b, (2, frozen_steps * model.cfg.D_a)) if frozen_steps else None
+    a = model.predict_action_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen, use_cache=True)
+    b = model.predict_action_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen, use_cache=False)
+    assert torch.equal(a["tokens"], b["tokens"])
+    assert a["passes"] == b["passes"]
+    for la, lb in zip(a["logits"], b["logits"]):
+        torch.testing.assert_close(la, lb, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(a["actions"], b["actions"])
+
+
+@torch.no_grad()
+def test_query_passes_never_write_the_cache(model, obs):
+    """After decoding, the cache holds exactly prefix + anchor + the committed blocks before the last."""
+    lens = []
+    orig = model.forward
+
+    def spy(x, pos, mask, cache=None, n_write=0):
+        out = orig(x, pos, mask, cache, n_write)
+        lens.append(cache[0]["k"].shape[2])
+        return out
+
+    model.forward = spy
+    model.predict_action_chunk(obs, horizon=12, n_d=2)           # 3 blocks, 2 passes each
+    P, B = model.P, model.B
+    assert lens == [P + B, P + B, P + 2 * B, P + 2 * B, P + 3 * B, P + 3 * B]

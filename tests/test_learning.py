@@ -1,0 +1,67 @@
+"""Learning: the loss of a tiny config falls within a few dozen steps; train.py then sample.py run end to end."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import torch
+
+from conftest import tiny_config
+from data import reach2d as R
+from tbd_vla import TBDVLA
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def batch(n, seed):
+    b = R.training_batch(np.random.default_rng(seed), n, 16)
+    return {"observation.image": torch.from_numpy(b["image"]), "observation.state": torch.from_numpy(b["state"]),
+            "task": b["task"], "action": torch.from_numpy(b["action"]),
+            "ground.xy": torch.from_numpy(b["ground_xy"]), "ground.present": torch.from_numpy(b["ground_present"])}
+
+
+def test_loss_falls_clearly_within_a_few_dozen_steps():
+    torch.manual_seed(0)
+    model = TBDVLA(tiny_config(words=R.VOCAB, ground_colours=R.COLOUR_NAMES))
+    model.set_stats([-1, -1, -R.VMAX, -R.VMAX], [1, 1, R.VMAX, R.VMAX], [-R.VMAX] * 2, [R.VMAX] * 2)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    b = batch(16, 0)
+    g = lambda: torch.Generator().manual_seed(0)            # the same masks each step: a fixed objective
+    first = model.loss(b, generator=g())["action_loss"].item()
+    for _ in range(40):
+        loss = model.loss(b, generator=g())["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    last = model.loss(b, generator=g())["action_loss"].item()
+    assert last < 0.6 * first, (first, last)
+
+
+def test_train_then_sample_end_to_end(tmp_path):
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "train.py", f"--out_dir={out}", "--max_iters=6", "--batch_size=4",
+                        "--log_interval=3", "--eval_episodes=4", "--stats_samples=64", "--d_model=32", "--n_layer=1"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "step     6/6" in r.stdout and "success" in r.stdout and "ETA" in r.stdout
+    assert (out / "ckpt.pt").exists() and not (out / "ckpt.pt.tmp").exists()
+    js, gif = tmp_path / "eval.json", tmp_path / "roll.gif"
+    r = subprocess.run([sys.executable, "sample.py", f"--ckpt={out / 'ckpt.pt'}", "--episodes=3", f"--json={js}",
+                        f"--gif={gif}", "--gif_episodes=1", "--latency=2", "--rtc=rtc"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(js.read_text())
+    assert set(res) >= {"success_rate", "episodes", "ci95", "latency_ms_median", "forward_passes_per_chunk"}
+    assert res["episodes"] == 3 and 0 <= res["ci95"][0] <= res["success_rate"] <= res["ci95"][1] <= 1
+    assert gif.stat().st_size > 0
+
+
+def test_unknown_or_mistyped_config_keys_are_refused_with_the_valid_keys():
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    for arg, msg in (("--max_iter=5", "unknown config key 'max_iter'"), ("--batch_size=big", "expects int"),
+                     ("--n_layer=2.5", "expects int"), ("--lr 3", "use --key=value")):
+        r = subprocess.run([sys.executable, "train.py", arg], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+        assert r.returncode != 0 and msg in r.stderr, (arg, r.stderr)
+        assert "max_iters" in r.stderr                      # the message lists the valid keys

@@ -1,0 +1,54 @@
+"""Masked block-diffusion training: the forward process and the loss over masked tokens only (Eq. 1-2)."""
+import torch
+from hypothesis import given, settings, strategies as st
+
+from tbd_vla import mask_tokens, masked_cross_entropy
+
+MASK = 99
+
+
+def test_unmasked_targets_get_no_gradient():
+    logits = torch.randn(2, 6, 5, requires_grad=True)
+    target = torch.randint(0, 5, (2, 6))
+    masked = torch.tensor([[True, False, True, False, False, True], [False] * 6])
+    masked_cross_entropy(logits, target, masked).backward()
+    assert (logits.grad[~masked] == 0).all()
+    assert (logits.grad[masked].abs().sum(-1) > 0).all()
+
+
+def test_loss_is_the_mean_over_masked_tokens():
+    logits, target = torch.randn(1, 4, 3), torch.tensor([[0, 1, 2, 0]])
+    masked = torch.tensor([[True, True, False, False]])
+    ce = torch.nn.functional.cross_entropy(logits[0], target[0], reduction="none")
+    torch.testing.assert_close(masked_cross_entropy(logits, target, masked), ce[:2].mean())
+
+
+def test_loss_is_guarded_when_nothing_is_masked():
+    logits = torch.randn(2, 4, 3, requires_grad=True)
+    loss = masked_cross_entropy(logits, torch.zeros(2, 4, dtype=torch.long), torch.zeros(2, 4, dtype=torch.bool))
+    loss.backward()
+    assert loss.item() == 0.0 and torch.isfinite(logits.grad).all()
+
+
+@settings(deadline=None, max_examples=20)
+@given(st.sampled_from(["token", "block"]), st.integers(1, 4), st.integers(1, 6), st.integers(0, 1000))
+def test_masking_only_replaces_tokens_by_mask(rule, K, B, seed):
+    x0 = torch.randint(0, 50, (3, K * B))
+    xt, masked = mask_tokens(x0, B, MASK, rule, generator=torch.Generator().manual_seed(seed))
+    assert torch.equal(xt[masked], torch.full_like(xt[masked], MASK))
+    assert torch.equal(xt[~masked], x0[~masked])
+
+
+def test_token_rule_masks_half_of_the_tokens_and_rarely_a_whole_block():
+    x0 = torch.zeros(4000, 16, dtype=torch.long)
+    _, masked = mask_tokens(x0, 8, MASK, "token", generator=torch.Generator().manual_seed(0))
+    assert abs(masked.float().mean().item() - 0.5) < 0.02
+    assert masked.view(-1, 2, 8).all(-1).float().mean().item() < 0.02
+
+
+def test_block_rule_masks_whole_blocks_often_block_zero_most():
+    x0 = torch.zeros(4000, 32, dtype=torch.long)
+    _, masked = mask_tokens(x0, 8, MASK, "block", p_full=0.25, p_full_first=0.5, generator=torch.Generator().manual_seed(0))
+    full = masked.view(-1, 4, 8).all(-1).float().mean(0)
+    assert 0.25 <= full[1].item() <= 0.4                 # p_full plus the t ~ 1 tail
+    assert full[0].item() > 0.6                          # 1 - (1 - 0.25)(1 - 0.5) = 0.625

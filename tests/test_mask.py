@@ -1,0 +1,80 @@
+"""The block-diffusion attention mask over [prefix | clean stream | noisy stream] (NOTES, 'Training sequence')."""
+import torch
+from hypothesis import given, settings, strategies as st
+
+from tbd_vla import block_diffusion_mask, layout_positions, mask_grid
+
+
+def oracle(P, K, B):
+    """Brute-force, pair by pair, straight from the rules in words."""
+    L = P + 2 * K * B
+
+    def where(i):
+        if i < P:
+            return ("prefix", None)
+        j = i - P
+        return ("clean", j // B) if j < K * B else ("noisy", (j - K * B) // B)
+
+    M = torch.zeros(L, L, dtype=torch.bool)
+    for q in range(L):
+        for k in range(L):
+            (qk, qs), (kk, ks) = where(q), where(k)
+            if qk == "prefix":
+                M[q, k] = kk == "prefix" and k <= q
+            elif qk == "clean":
+                M[q, k] = kk == "prefix" or (kk == "clean" and ks <= qs)
+            else:
+                M[q, k] = kk == "prefix" or (kk == "clean" and ks <= qs) or (kk == "noisy" and ks == qs)
+    return M
+
+
+dims = st.tuples(st.integers(0, 6), st.integers(1, 4), st.integers(1, 4))
+
+
+@settings(deadline=None, max_examples=40)
+@given(dims)
+def test_mask_equals_brute_force_rule(d):
+    M = block_diffusion_mask(*d)
+    assert M.dtype == torch.bool
+    assert torch.equal(M, oracle(*d))
+
+
+@settings(deadline=None, max_examples=40)
+@given(dims)
+def test_prefix_never_sees_an_action_slot(d):
+    P, K, B = d
+    assert not block_diffusion_mask(P, K, B)[:P, P:].any()
+
+
+@settings(deadline=None, max_examples=40)
+@given(dims)
+def test_no_slot_sees_another_noisy_slot(d):
+    P, K, B = d
+    M = block_diffusion_mask(P, K, B)
+    n0 = P + K * B
+    assert not M[:n0, n0:].any()                       # prefix and clean stream never see the noisy stream
+    for k in range(K):
+        rows = M[n0 + k * B: n0 + (k + 1) * B, n0:]
+        allowed = torch.zeros(K * B, dtype=torch.bool)
+        allowed[k * B: (k + 1) * B] = True
+        assert torch.equal(rows, allowed.expand_as(rows))
+
+
+def test_every_row_attends_to_itself():
+    M = block_diffusion_mask(5, 4, 3)
+    assert M.diagonal().all()                          # SDPA would return NaN for an all-False row
+
+
+def test_noisy_and_clean_slot_k_share_positions_the_temporal_shift():
+    P, K, B = 5, 4, 3
+    pos = layout_positions(P, K, B)
+    assert torch.equal(pos[:P], torch.arange(P))
+    assert torch.equal(pos[P: P + K * B], pos[P + K * B:])
+    assert torch.equal(pos[P: P + K * B], P + torch.arange(K * B))
+
+
+def test_mask_grid_draws_one_row_per_query():
+    g = mask_grid(2, 2, 2).splitlines()
+    assert len(g) == 2 + 2 * 2 * 2
+    assert g[0] == "p  #........."
+    assert g[-1] == "n1 ######..##"

@@ -1,0 +1,60 @@
+"""No information leaks across the doubled layout, checked by behaviour on an untrained model."""
+import torch
+
+from tbd_vla import shift_blocks
+
+
+def layout_logits(model, obs, x0, xt):
+    """Bin logits at every noisy slot for clean chunk x0 and noisy stream xt (bin ids / MASK ids)."""
+    tok, P, KB = model.tok, model.P, model.K * model.B
+    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"])
+    clean = shift_blocks(x0 + tok.bin0, model.B, tok.MASK)
+    x = torch.cat([prefix, model.embed(clean), model.embed(xt)], 1)
+    h = model.forward(x, model.pos, model.mask)
+    return model.bin_logits(h[:, P + KB:]).view(x0.shape[0], model.K, model.B, -1), model.bin_logits(h[:, :P])
+
+
+def setup(model, obs, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    N, KB = obs["observation.image"].shape[0], model.K * model.B
+    x0 = torch.randint(0, model.cfg.N_b, (N, KB), generator=g)
+    xt = torch.where(torch.rand(N, KB, generator=g) < 0.5, model.tok.MASK, x0 + model.tok.bin0)
+    return x0, xt
+
+
+@torch.no_grad()
+def test_changing_clean_block_j_changes_only_noisy_blocks_after_j(model, obs):
+    x0, xt = setup(model, obs)
+    base, base_prefix = layout_logits(model, obs, x0, xt)
+    for j in range(model.K):
+        x0b = x0.clone()
+        x0b[:, j * model.B: (j + 1) * model.B] = (x0b[:, j * model.B: (j + 1) * model.B] + 7) % model.cfg.N_b
+        out, out_prefix = layout_logits(model, obs, x0b, xt)
+        assert torch.equal(out_prefix, base_prefix)
+        for k in range(model.K):
+            changed = not torch.allclose(out[:, k], base[:, k], atol=1e-6)
+            assert changed == (k > j), f"clean block {j} -> noisy block {k}: changed={changed}"
+
+
+@torch.no_grad()
+def test_changing_noisy_block_k_changes_only_block_k(model, obs):
+    x0, xt = setup(model, obs)
+    base, base_prefix = layout_logits(model, obs, x0, xt)
+    for k in range(model.K):
+        xtb = xt.clone()
+        xtb[:, k * model.B: (k + 1) * model.B] = model.tok.bin0 + 3
+        out, out_prefix = layout_logits(model, obs, x0, xtb)
+        assert torch.equal(out_prefix, base_prefix)
+        for j in range(model.K):
+            changed = not torch.allclose(out[:, j], base[:, j], atol=1e-6)
+            assert changed == (j == k), f"noisy block {k} -> block {j}: changed={changed}"
+
+
+@torch.no_grad()
+def test_the_last_clean_block_is_never_input(model, obs):
+    """x0[K-1] is only ever a target: the shift drops it from the clean stream."""
+    x0, xt = setup(model, obs)
+    base, _ = layout_logits(model, obs, x0, xt)
+    x0b = x0.clone()
+    x0b[:, -model.B:] = (x0b[:, -model.B:] + 5) % model.cfg.N_b
+    assert torch.equal(layout_logits(model, obs, x0b, xt)[0], base)

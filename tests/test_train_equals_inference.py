@@ -1,0 +1,57 @@
+"""The central test: one pass over the doubled layout gives what K separate inference passes give."""
+import torch
+
+from tbd_vla import masked_cross_entropy, mask_tokens, to_bins, normalize
+from test_no_leakage import layout_logits
+
+
+@torch.no_grad()
+def test_layout_logits_equal_the_cached_block_by_block_decoder(model, obs):
+    """For every pass of predict_action_chunk (n_d = 1 and 2), the doubled layout fed the same context
+    (committed blocks in the clean stream, the pass's query in noisy slot k) gives the same logits."""
+    for n_d in (1, 2):
+        trace = []
+        out = model.predict_action_chunk(obs, horizon=model.cfg.H_p, n_d=n_d, trace=trace)
+        x0 = out["tokens"]                                         # all K blocks decoded
+        for p, lg in enumerate(out["logits"]):
+            k, s = trace[p]["block"], trace[p]["step"]
+            before = trace[p - 1]["tokens"] if s > 0 else torch.full_like(x0, -1)
+            blk = slice(k * model.B, (k + 1) * model.B)
+            xt = torch.full_like(x0, model.tok.MASK)
+            xt[:, blk] = torch.where(before[:, blk] < 0, model.tok.MASK, before[:, blk] + model.tok.bin0)
+            train_logits, _ = layout_logits(model, obs, x0, xt)
+            torch.testing.assert_close(train_logits[:, k], lg, atol=1e-4, rtol=1e-4)
+
+
+def cached_block_losses(model, obs, x0, xt, masked):
+    """The loss computed the inference way: prefill, then for each block a query pass on the KV cache
+    followed by writing the clean block. K separate passes instead of one."""
+    tok, P, B, KB = model.tok, model.P, model.B, model.K * model.B
+    cache = [dict() for _ in model.blocks]
+    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"])
+    anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
+    idx = list(range(P + B))
+    model.forward(torch.cat([prefix, anchor], 1), model.pos[idx], model.mask[idx][:, idx], cache, len(idx))
+    cached, logits = idx, []
+    for k in range(model.K):
+        q = list(range(P + KB + k * B, P + KB + (k + 1) * B))
+        h = model.forward(model.embed(xt[:, k * B: (k + 1) * B]), model.pos[q], model.mask[q][:, cached + q], cache, 0)
+        logits.append(model.bin_logits(h))
+        if k + 1 < model.K:                                        # block k enters the cache at slot k+1
+            c = list(range(P + (k + 1) * B, P + (k + 2) * B))
+            model.forward(model.embed(x0[:, k * B: (k + 1) * B] + tok.bin0), model.pos[c], model.mask[c][:, cached + c], cache, B)
+            cached = cached + c
+    return masked_cross_entropy(torch.cat(logits, 1), x0, masked)
+
+
+@torch.no_grad()
+def test_doubled_layout_loss_equals_k_separate_cached_passes(model, obs):
+    g = torch.Generator().manual_seed(1)
+    N = obs["observation.image"].shape[0]
+    action = torch.rand(N, model.cfg.H_p, model.cfg.D_a, generator=g) * 2 - 1
+    batch = {**obs, "action": action}
+    x0 = to_bins(normalize(action, model.action_lo, model.action_hi), model.cfg.N_b).view(N, -1)
+    for rule in ("token", "block"):
+        xt, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, rule, generator=torch.Generator().manual_seed(2))
+        one_pass = model.loss(batch, generator=torch.Generator().manual_seed(2))["action_loss"]
+        torch.testing.assert_close(one_pass, cached_block_losses(model, obs, x0, xt, masked), atol=1e-5, rtol=1e-5)

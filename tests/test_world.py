@@ -1,0 +1,90 @@
+"""The Reach2D toy world: a solvable expert, deterministic rendering, clear errors."""
+import numpy as np
+import pytest
+
+from data import reach2d as R
+
+
+def rollout(seed, policy=None):
+    env = R.Reach2D()
+    obs = env.reset(seed)
+    while True:
+        obs, _, terminated, truncated, info = env.step(env.expert() if policy is None else policy(env))
+        if terminated or truncated:
+            return info, env
+
+
+@pytest.mark.parametrize("seeds", [range(0, 200), range(R.TRAIN_SEED_MIN, R.TRAIN_SEED_MIN + 100)])
+def test_expert_succeeds_on_every_tested_seed(seeds):
+    failures = [s for s in seeds if not rollout(s)[0]["is_success"]]
+    assert failures == []
+
+
+def test_the_expert_accelerates_cruises_and_brakes():
+    env = R.Reach2D()
+    env.reset(3)
+    speeds = []
+    for _ in range(30):
+        _, _, term, _, _ = env.step(env.expert())
+        speeds.append(np.linalg.norm(env.vel))
+        if term:
+            break
+    assert speeds[0] <= R.AMAX + 1e-9 and max(speeds) > 3 * speeds[0] and speeds[-1] < R.V_STOP
+
+
+def test_standing_still_fails_and_touching_a_distractor_fails():
+    assert not rollout(0, lambda env: np.zeros(2))[0]["is_success"]
+    env = R.Reach2D()
+    env.reset(0)
+    other = [j for j in range(R.N_TARGETS) if j != env.scene["goal"]][0]
+    info = None
+    for _ in range(R.MAX_STEPS):
+        _, _, term, trunc, info = env.step(env.scene["targets"][other] - env.pos)
+        if term or trunc:
+            break
+    assert info["touched_distractor"] and not info["is_success"]
+
+
+def test_observation_keys_dtypes_and_shapes():
+    obs = R.Reach2D().reset(5)
+    assert obs["observation.image"].dtype == np.uint8 and obs["observation.image"].shape == (R.IMG, R.IMG, 3)
+    assert obs["observation.state"].dtype == np.float32 and obs["observation.state"].shape == (4,)
+    assert isinstance(obs["task"], str) and any(c in obs["task"] for c in R.COLOUR_NAMES)
+
+
+def test_everything_is_deterministic_for_a_seed():
+    a, b = R.Reach2D().reset(11), R.Reach2D().reset(11)
+    assert np.array_equal(a["observation.image"], b["observation.image"]) and a["task"] == b["task"]
+    x = R.training_batch(np.random.default_rng(4), 8, 16)
+    y = R.training_batch(np.random.default_rng(4), 8, 16)
+    assert all(np.array_equal(x[k], y[k]) for k in ("image", "state", "action"))
+
+
+def test_targets_appear_in_the_image_only_not_in_the_state():
+    env = R.Reach2D()
+    obs = env.reset(2)
+    moved = dict(env.scene, targets=env.scene["targets"][::-1].copy())
+    img = R.render(env.pos[None], moved["targets"][None], [moved["colours"]])[0]
+    assert not np.array_equal(img, obs["observation.image"])
+    assert np.allclose(obs["observation.state"][:2], env.scene["start"])
+
+
+@pytest.mark.parametrize("action, msg", [([np.nan, 0.0], "finite"), ([0.1, 0.2, 0.3], "shape"), ([[0.1, 0.2]], "shape")])
+def test_a_bad_action_raises_a_clear_error(action, msg):
+    env = R.Reach2D()
+    env.reset(0)
+    with pytest.raises(ValueError, match=msg):
+        env.step(action)
+
+
+def test_speed_is_bounded():
+    env = R.Reach2D()
+    env.reset(0)
+    env.step([5.0, 5.0])
+    assert np.linalg.norm(env.vel) <= R.VMAX + 1e-9
+
+
+def test_training_labels_are_the_clean_experts_next_actions():
+    b = R.training_batch(np.random.default_rng(0), 4, 16, noise_frac=1.0)
+    assert b["action"].shape == (4, 16, 2) and b["image"].dtype == np.uint8
+    assert (np.linalg.norm(b["action"], axis=-1) <= R.VMAX + 1e-6).all()

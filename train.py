@@ -1,0 +1,173 @@
+"""Train a TBD-VLA policy on the Reach2D toy world, then evaluate it in closed loop.
+
+    python train.py                          # the default config, on the CPU in a few minutes
+    python train.py --max_iters=200 --eval_episodes=20
+    python train.py --init_from=resume       # continue from out_dir/ckpt.pt
+
+Config: the plain globals below; override any of them with --key=value (values are Python literals).
+Each batch is fresh scenes drawn from the training seeds (>= reach2d.TRAIN_SEED_MIN), rendered on the fly,
+so the training set never repeats and never meets the evaluation seeds (0..episodes-1).
+"""
+import ast
+import math
+import os
+import sys
+import time
+from contextlib import nullcontext
+
+import numpy as np
+import torch
+
+from data import reach2d
+from sample import format_result, pick_device, run_eval
+from tbd_vla import TBDConfig, TBDVLA, load_checkpoint, save_checkpoint
+
+# ---- config ------------------------------------------------------------------------------------------
+out_dir = "out"
+init_from = "scratch"        # 'scratch' or 'resume' (from out_dir/ckpt.pt)
+seed = 0
+device = "auto"              # 'auto' picks cuda, then mps, then cpu
+compile = False              # torch.compile the model for training (the uncompiled model is saved)
+# optimisation (paper: AdamW, weight decay 0.01, warmup, cosine decay; lr sized for training from scratch)
+batch_size = 32
+max_iters = 3600
+learning_rate = 2e-3
+min_lr = 1e-4
+warmup_iters = 200
+weight_decay = 0.01
+grad_clip = 1.0
+# data
+noise_frac = 0.6             # share of rollouts driven by a noisy expert (labels stay clean)
+noise_std = 0.02             # action noise, arena units per step
+stats_samples = 2048         # samples used for the MinMax normalization statistics
+# logging, checkpoints, evaluation
+log_interval = 100
+ckpt_interval = 1000
+eval_episodes = 200
+# model: every TBDConfig field can be overridden too (--d_model=96, --mask_rule=token, ...)
+model_overrides = {}
+# ------------------------------------------------------------------------------------------------------
+MODEL_KEYS = [f for f in TBDConfig.__dataclass_fields__ if f not in ("words", "ground_colours")]
+
+
+def configure(config, argv, extra_keys=()):
+    """Apply --key=value overrides to the dict `config`; unknown keys and wrong types are errors."""
+    valid = sorted(list(config) + list(extra_keys))
+    for arg in argv:
+        if not arg.startswith("--") or "=" not in arg:
+            raise SystemExit(f"bad argument {arg!r}: use --key=value. Valid keys: {', '.join(valid)}")
+        key, val = arg[2:].split("=", 1)
+        if key not in valid:
+            raise SystemExit(f"unknown config key {key!r}. Valid keys: {', '.join(valid)}")
+        try:
+            val = ast.literal_eval(val)
+        except (ValueError, SyntaxError):
+            pass                                              # a bare word is a string
+        default = config[key] if key in config else TBDConfig.__dataclass_fields__[key].default
+        if isinstance(default, bool) != isinstance(val, bool) or not isinstance(val, type(default)) and not (
+                isinstance(default, float) and isinstance(val, int) and not isinstance(val, bool)):
+            raise SystemExit(f"--{key} expects {type(default).__name__} (default {default!r}), got {val!r}")
+        if key in config:
+            config[key] = float(val) if isinstance(default, float) else val
+        else:
+            config["model_overrides"] = {**config["model_overrides"], key: float(val) if isinstance(default, float) else val}
+
+
+def to_torch(b, device):
+    """numpy training batch -> the LeRobot-style batch the model reads."""
+    t = lambda x: torch.from_numpy(x).to(device)
+    return {"observation.image": t(b["image"]), "observation.state": t(b["state"]), "task": b["task"],
+            "action": t(b["action"]), "ground.xy": t(b["ground_xy"]), "ground.present": t(b["ground_present"])}
+
+
+def lr_at(it):
+    """Linear warmup, then cosine decay from learning_rate to min_lr at max_iters."""
+    if it < warmup_iters:
+        return learning_rate * (it + 1) / warmup_iters
+    frac = min(1.0, (it - warmup_iters) / max(1, max_iters - warmup_iters))
+    return min_lr + 0.5 * (1 + math.cos(math.pi * frac)) * (learning_rate - min_lr)
+
+
+def main():
+    dev = pick_device(device)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    ckpt_path = os.path.join(out_dir, "ckpt.pt")
+    if init_from == "resume":
+        model, ckpt = load_checkpoint(ckpt_path, dev)
+        iter_num = ckpt["iter_num"]
+        rng.bit_generator.state = ckpt["numpy_rng"]
+        torch.set_rng_state(ckpt["torch_rng"])
+        print(f"resumed from {ckpt_path} at iter {iter_num}")
+    elif init_from == "scratch":
+        cfg = TBDConfig.from_dict({"words": reach2d.VOCAB, "ground_colours": reach2d.COLOUR_NAMES, **model_overrides})
+        model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
+        # MinMax statistics from the training data (a sample of training scenes, not the eval seeds)
+        s = reach2d.training_batch(np.random.default_rng(seed + 1), stats_samples, cfg.H_p, noise_frac, noise_std)
+        act = s["action"].reshape(-1, cfg.D_a)
+        model.set_stats(s["state"].min(0), s["state"].max(0), act.min(0), act.max(0))
+    else:
+        raise SystemExit(f"init_from must be 'scratch' or 'resume', got {init_from!r}")
+    cfg = model.cfg
+    decay = [p for p in model.parameters() if p.dim() >= 2]
+    no_decay = [p for p in model.parameters() if p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+                            lr=learning_rate, betas=(0.9, 0.95))
+    if ckpt is not None:
+        opt.load_state_dict(ckpt["optimizer"])
+    n_params = sum(p.numel() for p in model.parameters())
+    print(f"TBD-VLA: {n_params / 1e3:.0f}k parameters, prefix P={model.P}, sequence L={model.mask.shape[0]}, "
+          f"K={model.K} blocks of m={cfg.m} timesteps (B={model.B} tokens), N_b={cfg.N_b}, device={dev}, "
+          f"threads={torch.get_num_threads()}")
+    loss_fn = torch.compile(model.loss) if compile else model.loss   # the uncompiled model is what is saved
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if dev == "cuda" else nullcontext()
+
+    def save(it):
+        save_checkpoint(ckpt_path, model, optimizer=opt.state_dict(), iter_num=it, numpy_rng=rng.bit_generator.state,
+                        torch_rng=torch.get_rng_state(), train_config=config_snapshot())
+
+    t0, t_last = time.time(), time.time()
+    model.train()
+    while iter_num < max_iters:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(iter_num)
+        batch = to_torch(reach2d.training_batch(rng, batch_size, cfg.H_p, noise_frac, noise_std), dev)
+        with autocast:
+            out = loss_fn(batch)
+        opt.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        opt.step()
+        iter_num += 1
+        if iter_num % log_interval == 0 or iter_num == max_iters:
+            el = time.time() - t0
+            eta = el / max(1, iter_num - (ckpt["iter_num"] if ckpt else 0)) * (max_iters - iter_num)
+            g = f" ground {out['ground_loss'].item():.3f}" if "ground_loss" in out else ""
+            print(f"step {iter_num:5d}/{max_iters} | loss {out['loss'].item():.3f} (action {out['action_loss'].item():.3f}{g})"
+                  f" | lr {lr_at(iter_num - 1):.2e} | {1000 * (time.time() - t_last) / log_interval:.0f} ms/step"
+                  f" | elapsed {el:.0f}s | ETA {eta:.0f}s", flush=True)
+            t_last = time.time()
+        if iter_num % ckpt_interval == 0 or iter_num == max_iters:
+            save(iter_num)
+    print(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {ckpt_path}")
+    if eval_episodes > 0:
+        model.eval()
+        t1 = time.time()
+        r = run_eval(model, eval_episodes, device=dev)
+        print(f"eval ({time.time() - t1:.0f}s): {format_result(r)}")
+        return r
+
+
+def config_snapshot():
+    g = globals()
+    return {k: g[k] for k in CONFIG_KEYS}
+
+
+CONFIG_KEYS = [k for k, v in list(globals().items()) if not k.startswith("_") and isinstance(v, (int, float, bool, str, dict))
+               and k not in ("MODEL_KEYS",)]
+
+if __name__ == "__main__":
+    cfg_dict = {k: globals()[k] for k in CONFIG_KEYS}
+    configure(cfg_dict, sys.argv[1:], extra_keys=MODEL_KEYS)
+    globals().update(cfg_dict)
+    main()
