@@ -47,6 +47,7 @@ class TBDConfig:
     max_text: int = 10         # instruction tokens (padded with PAD)
     words: tuple = ()          # word vocabulary; any other word is spelled in UTF-8 bytes
     ground_colours: tuple = () # grounding questions "where is the <colour> target?" (stand-in for VLM pre-training)
+    goal_query: bool = True    # grounding question "where is the target the instruction names?"
     # transformer
     d_model: int = 64
     n_layer: int = 3
@@ -125,7 +126,8 @@ class Tokenizer:
         self.bin0 = 256 + len(self.words)                       # first bin token
         self.ABSENT, self.MASK, self.PAD, self.PH = (self.bin0 + cfg.N_b + i for i in range(4))
         self.where0 = self.bin0 + cfg.N_b + 4                   # 2 queries (x, y) per grounding colour
-        self.vocab_size = self.where0 + 2 * len(cfg.ground_colours)
+        self.goal0 = self.where0 + 2 * len(cfg.ground_colours)  # 2 queries (x, y) for the named target
+        self.vocab_size = self.goal0 + 2 * cfg.goal_query
 
     def encode_text(self, text):
         """Known words map to one token; any other word is spelled as UTF-8 byte tokens (0..255)."""
@@ -151,7 +153,8 @@ class Tokenizer:
     def prompt_ids(self, state_bins, tasks):
         """`State: {state tokens} , Task: {instruction} , Actions: {placeholders}`, as [N, P - V] ids.
 
-        The grounding queries come first (they only look at the image). The K placeholders, one per
+        The colour grounding queries come first (they only look at the image); the goal queries follow
+        the instruction, so they can read it. The K placeholders, one per
         action block, tell how many action tokens follow (K * B); one per token would cost 25% more
         compute per training step and carry the same information. The instruction is padded with PAD to max_text tokens.
         """
@@ -163,9 +166,9 @@ class Tokenizer:
             text = self.encode_text(task)
             if len(text) > c.max_text:
                 raise ValueError(f"instruction {task!r} is {len(text)} tokens, longer than max_text={c.max_text}")
-            rows.append(list(range(self.where0, self.vocab_size)) + [w["State:"]] + [self.bin0 + b for b in sb]
+            rows.append(list(range(self.where0, self.goal0)) + [w["State:"]] + [self.bin0 + b for b in sb]
                         + [w[","], w["Task:"]] + text + [self.PAD] * (c.max_text - len(text))
-                        + [w[","], w["Actions:"]] + [self.PH] * (c.H_p // c.m))
+                        + list(range(self.goal0, self.vocab_size)) + [w[","], w["Actions:"]] + [self.PH] * (c.H_p // c.m))
         return torch.tensor(rows, dtype=torch.long, device=state_bins.device)
 
 
@@ -354,7 +357,8 @@ class TBDVLA(nn.Module):
         self.B, self.K = cfg.m * cfg.D_a, cfg.H_p // cfg.m
         self.V = (cfg.image_size // 2 ** cfg.vision_layers) ** 2
         self.G = 2 * len(cfg.ground_colours)
-        self.P = self.V + self.G + 1 + cfg.D_s + 2 + cfg.max_text + 2 + self.K
+        self.goal_at = self.V + self.G + 1 + cfg.D_s + 2 + cfg.max_text   # index of the goal queries
+        self.P = self.goal_at + 2 * cfg.goal_query + 2 + self.K
         self.vision = VisionEncoder(cfg)
         self.embed = nn.Embedding(self.tok.vocab_size, cfg.d_model)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
@@ -435,6 +439,11 @@ class TBDVLA(nn.Module):
             present = batch["ground.present"].bool().repeat_interleave(2, 1)  # [N, C] -> [N, G]
             target = torch.where(present, xy, c.N_b)                       # index N_b = ABSENT
             out["ground_loss"] = F.cross_entropy(g.flatten(0, 1), target.flatten())
+        if c.goal_query and "ground.goal" in batch:
+            g = self.bin_logits(h[:, self.goal_at: self.goal_at + 2])     # [N, 2, N_b]
+            goal_loss = F.cross_entropy(g.flatten(0, 1), to_bins(batch["ground.goal"].clamp(-1, 1), c.N_b).flatten())
+            out["ground_loss"] = out.get("ground_loss", 0.0) + goal_loss
+        if "ground_loss" in out:
             loss = loss + c.ground_weight * out["ground_loss"]
         out["loss"] = loss
         return out

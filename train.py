@@ -77,7 +77,8 @@ def to_torch(b, device):
     """numpy training batch -> the LeRobot-style batch the model reads."""
     t = lambda x: torch.from_numpy(x).to(device)
     return {"observation.image": t(b["image"]), "observation.state": t(b["state"]), "task": b["task"],
-            "action": t(b["action"]), "ground.xy": t(b["ground_xy"]), "ground.present": t(b["ground_present"])}
+            "action": t(b["action"]), "ground.xy": t(b["ground_xy"]), "ground.present": t(b["ground_present"]),
+            "ground.goal": t(b["ground_goal"])}
 
 
 def lr_at(it):

@@ -170,16 +170,18 @@ def grounding_labels(targets, colours):
     return xy, present
 
 
-def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, rest_steps=4):
+def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_frac=0.3, rest_steps=4):
     """`n` fresh training samples from training seeds: one random frame of one rollout per scene.
 
     The frame's time is uniform over the scene's approach time plus `rest_steps`, so frames of an agent
     already parked on the target stay rare (a fixed window of 40 steps made half the frames "at rest",
     and the policy learned to stand still). A fraction `noise_frac` of the rollouts are driven by the expert plus Gaussian action noise, so the
-    policy sees states off the expert's path; the labels are always the clean expert's next `horizon`
+    policy sees states off the expert's path; in a fraction `random_vel_frac` of the frames the velocity
+    is replaced by a random one, so that the velocity alone never tells the next action (without it the
+    policy learned to continue its own velocity: the copycat shortcut of behaviour cloning). The labels are always the clean expert's next `horizon`
     actions from the frame's state.
     Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2],
-    ground_xy [n, C, 2], ground_present [n, C], and the list of task strings.
+    ground_xy [n, C, 2], ground_present [n, C], ground_goal [n, 2], and the list of task strings.
     """
     seeds = rng.integers(TRAIN_SEED_MIN, 2**31 - 1, size=n)
     scenes = [sample_scene(int(s)) for s in seeds]
@@ -195,6 +197,9 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, rest_steps=4
         a = clip_speed(a)
         pos = np.where(live, np.clip(pos + a, -1, 1), pos)
         vel = np.where(live, a, vel)
+    swap = rng.random(n) < random_vel_frac
+    angle, speed = rng.uniform(0, 2 * np.pi, n), VMAX * np.sqrt(rng.random(n))
+    vel = np.where(swap[:, None], np.stack([np.cos(angle), np.sin(angle)], -1) * speed[:, None], vel)
     state = np.concatenate([pos, vel], axis=-1)
     targets = np.stack([s["targets"] for s in scenes])
     colours = [s["colours"] for s in scenes]
@@ -206,4 +211,4 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, rest_steps=4
         p, v = np.clip(p + a, -1, 1), a
     xy, present = grounding_labels(targets, colours)
     return dict(image=image, state=state.astype(np.float32), action=np.stack(actions, 1).astype(np.float32),
-                ground_xy=xy, ground_present=present, task=[s["task"] for s in scenes])
+                ground_xy=xy, ground_present=present, ground_goal=goal.astype(np.float32), task=[s["task"] for s in scenes])

@@ -18,7 +18,8 @@ def batch(n, seed):
     b = R.training_batch(np.random.default_rng(seed), n, 16)
     return {"observation.image": torch.from_numpy(b["image"]), "observation.state": torch.from_numpy(b["state"]),
             "task": b["task"], "action": torch.from_numpy(b["action"]),
-            "ground.xy": torch.from_numpy(b["ground_xy"]), "ground.present": torch.from_numpy(b["ground_present"])}
+            "ground.xy": torch.from_numpy(b["ground_xy"]), "ground.present": torch.from_numpy(b["ground_present"]),
+            "ground.goal": torch.from_numpy(b["ground_goal"])}
 
 
 def test_loss_falls_clearly_within_a_few_dozen_steps():
@@ -60,8 +61,9 @@ def test_train_then_sample_end_to_end(tmp_path):
 
 def test_unknown_or_mistyped_config_keys_are_refused_with_the_valid_keys():
     env = {**os.environ, "PYTHONPATH": ROOT}
-    for arg, msg in (("--max_iter=5", "unknown config key 'max_iter'"), ("--batch_size=big", "expects int"),
-                     ("--n_layer=2.5", "expects int"), ("--lr 3", "use --key=value")):
+    for arg, msg, lists_keys in (("--max_iter=5", "unknown config key 'max_iter'", True), ("--lr 3", "use --key=value", True),
+                                 ("--batch_size=big", "--batch_size expects int", False),
+                                 ("--n_layer=2.5", "--n_layer expects int", False)):
         r = subprocess.run([sys.executable, "train.py", arg], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
         assert r.returncode != 0 and msg in r.stderr, (arg, r.stderr)
-        assert "max_iters" in r.stderr                      # the message lists the valid keys
+        assert ("max_iters" in r.stderr) == lists_keys, r.stderr   # an unknown key lists the valid ones

@@ -56,8 +56,8 @@ def test_known_words_are_one_token_and_unknown_words_are_bytes():
 
 def test_special_tokens_are_distinct_and_outside_the_bins():
     tok = Tokenizer(tiny_config())
-    specials = {tok.ABSENT, tok.MASK, tok.PAD, tok.PH}
-    assert len(specials) == 4 and tok.PAD != tok.MASK
+    specials = {tok.ABSENT, tok.MASK, tok.PAD, tok.PH, tok.where0, tok.goal0}
+    assert len(specials) == 6 and tok.PAD != tok.MASK
     assert all(s >= tok.bin0 + tok.cfg.N_b for s in specials)
 
 
@@ -70,5 +70,6 @@ def test_prompt_follows_the_paper_template():
     assert body[0] == tok.word_id["State:"] and body[1:5] == [tok.bin0 + b for b in (1, 2, 3, 4)]
     assert body[5:7] == [tok.word_id[","], tok.word_id["Task:"]]
     assert tok.decode_text(body[7: 7 + cfg.max_text]) == "reach the red target"
-    assert body[7 + cfg.max_text: 9 + cfg.max_text] == [tok.word_id[","], tok.word_id["Actions:"]]
-    assert body[9 + cfg.max_text:] == [tok.PH] * (cfg.H_p // cfg.m)
+    assert body[7 + cfg.max_text: 9 + cfg.max_text] == [tok.goal0, tok.goal0 + 1]   # "where is the named target?"
+    assert body[9 + cfg.max_text: 11 + cfg.max_text] == [tok.word_id[","], tok.word_id["Actions:"]]
+    assert body[11 + cfg.max_text:] == [tok.PH] * (cfg.H_p // cfg.m)

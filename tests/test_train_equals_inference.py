@@ -52,6 +52,7 @@ def test_doubled_layout_loss_equals_k_separate_cached_passes(model, obs):
     batch = {**obs, "action": action}
     x0 = to_bins(normalize(action, model.action_lo, model.action_hi), model.cfg.N_b).view(N, -1)
     for rule in ("token", "block"):
+        model.cfg.mask_rule = rule
         xt, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, rule, generator=torch.Generator().manual_seed(2))
         one_pass = model.loss(batch, generator=torch.Generator().manual_seed(2))["action_loss"]
         torch.testing.assert_close(one_pass, cached_block_losses(model, obs, x0, xt, masked), atol=1e-5, rtol=1e-5)
