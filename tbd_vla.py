@@ -47,7 +47,7 @@ class TBDConfig:
     max_text: int = 10         # instruction tokens (padded with PAD)
     words: tuple = ()          # word vocabulary; any other word is spelled in UTF-8 bytes
     ground_colours: tuple = () # grounding questions "where is the <colour> target?" (stand-in for VLM pre-training)
-    goal_query: bool = True    # grounding question "where is the target the instruction names?"
+    goal_query: bool = True    # grounding question "where is the named target from the agent?"
     # transformer
     d_model: int = 64
     n_layer: int = 3

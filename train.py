@@ -30,7 +30,7 @@ device = "auto"              # 'auto' picks cuda, then mps, then cpu
 compile = False              # torch.compile the model for training (the uncompiled model is saved)
 # optimisation (paper: AdamW, weight decay 0.01, warmup, cosine decay; lr sized for training from scratch)
 batch_size = 32
-max_iters = 3600
+max_iters = 4200
 learning_rate = 2e-3
 min_lr = 1e-4
 warmup_iters = 200

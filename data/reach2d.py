@@ -181,7 +181,8 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     policy learned to continue its own velocity: the copycat shortcut of behaviour cloning). The labels are always the clean expert's next `horizon`
     actions from the frame's state.
     Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2],
-    ground_xy [n, C, 2], ground_present [n, C], ground_goal [n, 2], and the list of task strings.
+    ground_xy [n, C, 2], ground_present [n, C], ground_goal [n, 2] (the named target's offset from
+    the agent, halved to fit [-1, 1]), and the list of task strings.
     """
     seeds = rng.integers(TRAIN_SEED_MIN, 2**31 - 1, size=n)
     scenes = [sample_scene(int(s)) for s in seeds]
@@ -211,4 +212,4 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
         p, v = np.clip(p + a, -1, 1), a
     xy, present = grounding_labels(targets, colours)
     return dict(image=image, state=state.astype(np.float32), action=np.stack(actions, 1).astype(np.float32),
-                ground_xy=xy, ground_present=present, ground_goal=goal.astype(np.float32), task=[s["task"] for s in scenes])
+                ground_xy=xy, ground_present=present, ground_goal=((goal - pos) / 2).astype(np.float32), task=[s["task"] for s in scenes])
