@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from data import reach2d
-from tbd_vla import TBDPolicy, load_checkpoint
+from tbd_vla import TBDPolicy, denormalize, load_checkpoint
 
 
 def pick_device(device):
@@ -115,7 +115,7 @@ def write_gif(model, path, seeds, n_d=None, decoding=None, scale=6):
                 tokens = step["tokens"][0]
                 committed = (tokens.view(-1, model.cfg.D_a) >= 0).all(-1)   # [K_exec*B] -> [K_exec*m, D_a]
                 u = model.centres[tokens.clamp_min(0)].view(-1, model.cfg.D_a)
-                acts = ((u + 1) / 2 * (model.action_hi - model.action_lo) + model.action_lo).numpy()
+                acts = denormalize(u, model.action_lo, model.action_hi).numpy()
                 img = Image.fromarray(obs["observation.image"]).resize((size, size), Image.NEAREST)
                 draw, p = ImageDraw.Draw(img), env.pos.copy()
                 for t, a in enumerate(acts):

@@ -502,7 +502,7 @@ class TBDVLA(nn.Module):
                 lg = self.bin_logits(h[:, -B:]).float()                     # [N, B, N_b]
                 logits_log.append(lg)
                 p = lg.softmax(-1)
-                commit, best = confidence_commit(p, masked, commit_count(remaining, n_d - s) if s < n_d - 1 else remaining)
+                commit, best = confidence_commit(p, masked, commit_count(remaining, n_d - s))  # last step: all
                 bins[:, blk] = torch.where(commit, best, bins[:, blk])
                 probs[:, blk] = torch.where(commit[..., None], p, probs[:, blk])
                 if trace is not None:

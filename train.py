@@ -64,14 +64,20 @@ def configure(config, argv, extra_keys=()):
         except (ValueError, SyntaxError):
             pass                                              # a bare word is a string
         default = config[key] if key in config else TBDConfig.__dataclass_fields__[key].default
-        if isinstance(default, bool) != isinstance(val, bool) or not isinstance(val, type(default)) and not (
-                isinstance(default, float) and isinstance(val, int) and not isinstance(val, bool)):
-            raise SystemExit(f"--{key} expects {type(default).__name__} (default {default!r}), got {val!r}")
+        val = _coerce(key, default, val)
         if key in config:
-            config[key] = float(val) if isinstance(default, float) else val
+            config[key] = val
         else:
-            config["model_overrides"] = {**config["model_overrides"], key: float(val) if isinstance(default, float) else val}
+            config["model_overrides"] = {**config["model_overrides"], key: val}
 
+
+def _coerce(key, default, val):
+    """Check val against the type of the default; an int is accepted where a float is expected."""
+    if isinstance(default, float) and type(val) is int:
+        return float(val)
+    if type(val) is not type(default):
+        raise SystemExit(f"--{key} expects {type(default).__name__} (default {default!r}), got {val!r}")
+    return val
 
 def to_torch(b, device):
     """numpy training batch -> the LeRobot-style batch the model reads."""
