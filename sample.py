@@ -5,7 +5,7 @@
     python sample.py --episodes 200 --json out/eval.json --gif out/rollouts.gif
 
 Prints the success rate with its 95% Wilson interval, the median latency per chunk (batch 1) and the
-forward passes per chunk (counted); --json writes the same numbers, --gif an animation of rollouts that
+denoising passes per chunk (counted; plus the one grounding pass); --json writes the same numbers, --gif an animation of rollouts that
 shows each chunk being decoded block by block.
 """
 import argparse
@@ -87,7 +87,8 @@ def run_eval(model, episodes=200, n_d=None, decoding=None, H_a=None, latency=0, 
     horizon = policy.H_a + (latency if rtc != "none" else 0)
     return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
             "latency_ms_median": chunk_latency_ms(model, seeds, n_d, decoding, horizon, device=device),
-            "forward_passes_per_chunk": policy.passes / max(policy.chunks, 1),
+            "forward_passes_per_chunk": policy.passes / max(policy.chunks, 1),       # denoising passes
+            "grounding_passes_per_chunk": policy.grounding_passes / max(policy.chunks, 1),
             "n_d": n_d or model.cfg.n_d, "decoding": decoding or model.cfg.decoding, "H_a": policy.H_a,
             "latency": latency, "rtc": rtc, "threads": torch.get_num_threads(), "device": device}
 
@@ -95,7 +96,7 @@ def run_eval(model, episodes=200, n_d=None, decoding=None, H_a=None, latency=0, 
 def format_result(r):
     return (f"success {r['success_rate']:.1%} over {r['episodes']} episodes (95% CI {r['ci95'][0]:.1%}-{r['ci95'][1]:.1%}) | "
             f"latency/chunk {r['latency_ms_median']:.1f} ms (median, batch 1, {r['threads']} threads, {r['device']}) | "
-            f"forward passes/chunk {r['forward_passes_per_chunk']:.2f}")
+            f"denoising passes/chunk {r['forward_passes_per_chunk']:.2f} (+{r['grounding_passes_per_chunk']:.0f} grounding)")
 
 
 def write_gif(model, path, seeds, n_d=None, decoding=None, scale=6):

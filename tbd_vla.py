@@ -47,7 +47,8 @@ class TBDConfig:
     max_text: int = 10         # instruction tokens (padded with PAD)
     words: tuple = ()          # word vocabulary; any other word is spelled in UTF-8 bytes
     ground_colours: tuple = () # grounding questions "where is the <colour> target?" (stand-in for VLM pre-training)
-    goal_query: bool = True    # grounding question "where is the named target from the agent?"
+    goal_query: bool = True    # "where is the named target?", answered in the prompt before the actions
+    goal_offset: bool = True   # then the prompt also states the offset answer - state[:2]: the way from the agent
     # transformer
     d_model: int = 64
     n_layer: int = 3
@@ -62,6 +63,14 @@ class TBDConfig:
     def __post_init__(self):
         self.words, self.ground_colours = tuple(self.words), tuple(self.ground_colours)
         problems = []
+        for f in fields(self):                  # a config from a file or the command line: check types
+            v, want = getattr(self, f.name), type(f.default)
+            if want is float and type(v) is int:
+                setattr(self, f.name, float(v))
+            elif type(v) is not want:
+                problems.append(f"{f.name} must be {want.__name__}, got {v!r}")
+        if problems:
+            raise ValueError("invalid TBDConfig: " + "; ".join(problems))
         if self.H_p % self.m:
             problems.append(f"H_p={self.H_p} is not divisible by m={self.m}")
         if not 1 <= self.H_a <= self.H_p:
@@ -150,17 +159,21 @@ class Tokenizer:
                 out.append(self.words[i - 256])
         return " ".join(out)
 
-    def prompt_ids(self, state_bins, tasks):
-        """`State: {state tokens} , Task: {instruction} , Actions: {placeholders}`, as [N, P - V] ids.
+    def prompt_ids(self, state_bins, tasks, answer_bins=None):
+        """`State: {state} , Task: {instruction} GX GY gx gy dx dy , Actions: {placeholders}`, [N, P - V] ids.
 
-        The colour grounding queries come first (they only look at the image); the goal queries follow
-        the instruction, so they can read it. The K placeholders, one per
+        The colour grounding queries come first (they only look at the image). The goal queries GX GY
+        follow the instruction, so they can read it; their answer gx gy and the offset dx dy from the
+        agent to it (answer_bins [N, 2 or 4], or MASK while not yet known) follow, so the actions can
+        read them. The K placeholders, one per
         action block, tell how many action tokens follow (K * B); one per token would cost 25% more
-        compute per training step and carry the same information. The instruction is padded with PAD to max_text tokens.
+        compute per training step and carry the same information. The instruction is padded with PAD.
         """
         c, w = self.cfg, self.word_id
         rows = []
-        for sb, task in zip(state_bins.tolist(), tasks):
+        n_ans = 2 * c.goal_query * (1 + c.goal_offset)
+        answers = [[self.MASK] * n_ans] * len(tasks) if answer_bins is None else (answer_bins + self.bin0).tolist()
+        for sb, task, ans in zip(state_bins.tolist(), tasks, answers):
             if not isinstance(task, str) or not task.strip():
                 raise ValueError(f"task must be a non-empty string, got {task!r}")
             text = self.encode_text(task)
@@ -168,7 +181,8 @@ class Tokenizer:
                 raise ValueError(f"instruction {task!r} is {len(text)} tokens, longer than max_text={c.max_text}")
             rows.append(list(range(self.where0, self.goal0)) + [w["State:"]] + [self.bin0 + b for b in sb]
                         + [w[","], w["Task:"]] + text + [self.PAD] * (c.max_text - len(text))
-                        + list(range(self.goal0, self.vocab_size)) + [w[","], w["Actions:"]] + [self.PH] * (c.H_p // c.m))
+                        + list(range(self.goal0, self.vocab_size)) + ans
+                        + [w[","], w["Actions:"]] + [self.PH] * (c.H_p // c.m))
         return torch.tensor(rows, dtype=torch.long, device=state_bins.device)
 
 
@@ -273,6 +287,16 @@ def argmax_decode(probs, centres):
     return centres[probs.argmax(-1)]
 
 
+def bin_embedding_init(N_b, d, std=0.02):
+    """Initial embeddings [N_b, d] of the bin tokens: Fourier features of the bin centre, so that
+    neighbouring bins start out similar. Bins are an ordered quantity; with independent random rows the
+    cross-entropy teaches every bin separately, with these a hidden state that points at bin x also
+    raises the logits of x's neighbours from the first step."""
+    freq = torch.logspace(0, math.log10(N_b / 4), d // 2) * math.pi / 2          # from a period of 4 down to ~8 bins
+    ang = bin_centres(N_b)[:, None] * freq[None]                               # [N_b, d/2]
+    return torch.cat([ang.cos(), ang.sin()], 1) * std * math.sqrt(2)           # each row has norm std * sqrt(d)
+
+
 # ----------------------------------------------------------------------------------------------------
 # The network: a conv stem for vision, a pre-norm transformer with RoPE and an explicit boolean mask.
 
@@ -357,14 +381,19 @@ class TBDVLA(nn.Module):
         self.B, self.K = cfg.m * cfg.D_a, cfg.H_p // cfg.m
         self.V = (cfg.image_size // 2 ** cfg.vision_layers) ** 2
         self.G = 2 * len(cfg.ground_colours)
-        self.goal_at = self.V + self.G + 1 + cfg.D_s + 2 + cfg.max_text   # index of the goal queries
-        self.P = self.goal_at + 2 * cfg.goal_query + 2 + self.K
+        self.goal_at = self.V + self.G + 1 + cfg.D_s + 2 + cfg.max_text   # index of the goal queries GX GY
+        self.answer_at = self.goal_at + 2 * cfg.goal_query                 # index of their answer gx gy (dx dy)
+        self.n_ans = 2 * cfg.goal_query * (1 + cfg.goal_offset)
+        self.P = self.answer_at + self.n_ans + 2 + self.K
         self.vision = VisionEncoder(cfg)
         self.embed = nn.Embedding(self.tok.vocab_size, cfg.d_model)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.norm = nn.RMSNorm(cfg.d_model)
         self.head = nn.Linear(cfg.d_model, self.tok.vocab_size, bias=False)
         self.apply(self._init)
+        self.head.weight = self.embed.weight          # tied, as in GPT-2: reading a bin and writing it agree
+        with torch.no_grad():
+            self.embed.weight[self.tok.bin0: self.tok.bin0 + cfg.N_b] = bin_embedding_init(cfg.N_b, cfg.d_model)
         # normalization statistics from the training data (set_stats); they travel in the checkpoint
         for name, n in (("state_lo", cfg.D_s), ("state_hi", cfg.D_s), ("action_lo", cfg.D_a), ("action_hi", cfg.D_a)):
             self.register_buffer(name, torch.full((n,), -1.0 if name.endswith("lo") else 1.0))
@@ -401,11 +430,20 @@ class TBDVLA(nn.Module):
         if len(tasks) != image.shape[0]:
             raise ValueError(f"got {len(tasks)} tasks for {image.shape[0]} images")
 
-    def embed_prefix(self, image, state, tasks):
-        """Prefix embeddings [N, P, d]: visual tokens, then the embedded prompt."""
+    def answer_bins(self, goal, state):
+        """Bins [N, n_ans] of the grounding answer gx gy, then of the offset (goal - state[:2]) / 2 from the
+        agent to it: arithmetic on the answer, written into the prompt like a calculator's result."""
+        goal = goal.to(state.device).float()
+        parts = [goal] + ([(goal - state[:, :2].float()) / 2] if self.cfg.goal_offset else [])
+        return to_bins(torch.cat(parts, 1).clamp(-1, 1), self.cfg.N_b)
+
+    def embed_prefix(self, image, state, tasks, goal=None):
+        """Prefix embeddings [N, P, d]: visual tokens, then the embedded prompt. goal [N, 2] in [-1, 1]
+        fills the grounding answers (teacher forcing); None leaves MASK there, for predict_action_chunk."""
         self._check_obs(image, state, tasks)
         state_bins = to_bins(normalize(state.float(), self.state_lo, self.state_hi), self.cfg.N_b)
-        ids = self.tok.prompt_ids(state_bins, tasks)
+        answers = None if goal is None or not self.cfg.goal_query else self.answer_bins(goal, state)
+        ids = self.tok.prompt_ids(state_bins, tasks, answers)
         return torch.cat([self.vision(image), self.embed(ids)], 1)
 
     def forward(self, x, pos, mask, cache=None, n_write=0):
@@ -424,7 +462,11 @@ class TBDVLA(nn.Module):
             raise ValueError(f"action must be [N, H_p={c.H_p}, D_a={c.D_a}], got {list(action.shape)}")
         if not torch.isfinite(action).all():
             raise ValueError("action contains NaN or inf")
-        prefix = self.embed_prefix(batch["observation.image"], batch["observation.state"], batch["task"])
+        if c.goal_query and "ground.goal" not in batch:
+            raise ValueError("goal_query=True needs the grounding label batch['ground.goal'] (the named target's "
+                             "position); without grounding labels train with goal_query=False")
+        goal = batch["ground.goal"] if c.goal_query else None
+        prefix = self.embed_prefix(batch["observation.image"], batch["observation.state"], batch["task"], goal)
         x0 = to_bins(normalize(action, self.action_lo, self.action_hi), c.N_b).view(-1, KB)  # [N, H_p, D_a] -> [N, K*B]
         clean = shift_blocks(x0 + tok.bin0, self.B, tok.MASK)
         noisy, masked = mask_tokens(x0 + tok.bin0, self.B, tok.MASK, c.mask_rule, c.p_full, c.p_full_first, generator)
@@ -439,9 +481,9 @@ class TBDVLA(nn.Module):
             present = batch["ground.present"].bool().repeat_interleave(2, 1)  # [N, C] -> [N, G]
             target = torch.where(present, xy, c.N_b)                       # index N_b = ABSENT
             out["ground_loss"] = F.cross_entropy(g.flatten(0, 1), target.flatten())
-        if c.goal_query and "ground.goal" in batch:
+        if c.goal_query:
             g = self.bin_logits(h[:, self.goal_at: self.goal_at + 2])     # [N, 2, N_b]
-            goal_loss = F.cross_entropy(g.flatten(0, 1), to_bins(batch["ground.goal"].clamp(-1, 1), c.N_b).flatten())
+            goal_loss = F.cross_entropy(g.flatten(0, 1), to_bins(goal.clamp(-1, 1), c.N_b).flatten())
             out["ground_loss"] = out.get("ground_loss", 0.0) + goal_loss
         if "ground_loss" in out:
             loss = loss + c.ground_weight * out["ground_loss"]
@@ -449,7 +491,8 @@ class TBDVLA(nn.Module):
         return out
 
     @torch.no_grad()
-    def predict_action_chunk(self, obs, horizon=None, n_d=None, decoding=None, frozen=None, use_cache=True, trace=None):
+    def predict_action_chunk(self, obs, horizon=None, n_d=None, decoding=None, frozen=None, use_cache=True, trace=None,
+                             goal=None):
         """Decode the first `horizon` timesteps of a chunk (paper Sec. 4.3).
 
         Blocks go left to right; only K_exec = ceil(horizon / m) blocks are decoded ("decode as needed").
@@ -459,7 +502,10 @@ class TBDVLA(nn.Module):
         before it, so all passes are denoising passes. `frozen` [N, F] holds bin ids of the first F tokens
         (F a multiple of D_a): hard in-painting for real-time chunking; they are set, never re-predicted.
         With use_cache=False every pass recomputes the whole sequence (the reference the cache must match).
-        Returns dict(actions [N, K_exec*m, D_a], tokens [N, K_exec*B] bin ids, passes, logits per pass).
+        With goal_query, one grounding pass first answers "where is the named target?" (argmax bins), and
+        the answer joins the prompt; `goal` [N, 2] gives the answer instead (the oracle-grounding ablation).
+        Returns dict(actions [N, K_exec*m, D_a], tokens [N, K_exec*B] bin ids, passes (denoising passes),
+        grounding_passes, goal [N, 2] (the answer used), logits per denoising pass).
         """
         c, tok, B, P, KB = self.cfg, self.tok, self.B, self.P, self.K * self.B
         horizon, n_d, decoding = horizon or c.H_a, n_d or c.n_d, decoding or c.decoding
@@ -480,8 +526,19 @@ class TBDVLA(nn.Module):
         clean_idx = lambda k: list(range(P + k * B, P + (k + 1) * B))
         noisy_idx = lambda k: list(range(P + KB + k * B, P + KB + (k + 1) * B))
         cache = [dict() for _ in self.blocks] if use_cache else None
-        cached, pend_idx, pend_x = [], list(range(P)) + clean_idx(0), torch.cat([prefix, self.embed(
-            torch.full((N, B), tok.MASK, device=image.device))], 1)   # prefix + anchor block, [N, P + B, d]
+        cached, grounding_passes, A = [], 0, self.answer_at
+        if c.goal_query:                        # ground first, then act on the answer (it sits in the prompt)
+            if goal is None:
+                h = self.forward(prefix[:, :A], self.pos[:A], self.mask[:A, :A], cache, A)
+                goal_bins, grounding_passes = self.bin_logits(h[:, self.goal_at: A]).argmax(-1), 1   # [N, 2]
+                cached = list(range(A)) if use_cache else []
+            else:
+                goal_bins = to_bins(goal.to(prefix.device).float().clamp(-1, 1), c.N_b)
+            answers = self.answer_bins(self.centres[goal_bins], state)           # [N, n_ans]
+            prefix = torch.cat([prefix[:, :A], self.embed(answers + tok.bin0), prefix[:, A + self.n_ans:]], 1)
+        start = len(cached)                     # the rest of the prefix and the anchor block wait for pass 1
+        pend_idx = list(range(start, P)) + clean_idx(0)
+        pend_x = torch.cat([prefix[:, start:], self.embed(torch.full((N, B), tok.MASK, device=image.device))], 1)
         passes, logits_log = 0, []
         for k in range(K_exec):
             blk = slice(k * B, (k + 1) * B)
@@ -512,8 +569,9 @@ class TBDVLA(nn.Module):
                 pend_x = torch.cat([pend_x, self.embed(bins[:, blk] + tok.bin0)], 1)
         decode = expectation_decode if decoding == "expectation" else argmax_decode
         u = decode(probs, self.centres).view(N, K_exec * c.m, c.D_a)     # [N, K_exec*B] -> [N, K_exec*m, D_a]
-        return {"actions": denormalize(u, self.action_lo, self.action_hi), "tokens": bins,
-                "passes": passes, "logits": logits_log}
+        return {"actions": denormalize(u, self.action_lo, self.action_hi), "tokens": bins, "passes": passes,
+                "grounding_passes": grounding_passes, "logits": logits_log,
+                "goal": self.centres[goal_bins] if c.goal_query else None}
 
 
 class TBDPolicy:
@@ -542,7 +600,7 @@ class TBDPolicy:
 
     def reset(self):
         self.queue, self.history, self.prev = [], [], None
-        self.passes, self.chunks = 0, 0
+        self.passes, self.chunks, self.grounding_passes = 0, 0, 0
 
     def select_action(self, obs):
         single = obs["observation.image"].ndim == 3
@@ -563,6 +621,7 @@ class TBDPolicy:
                                                   trace=self.trace)
             self.prev, self.prev_start = out["tokens"], start
             self.passes, self.chunks = self.passes + out["passes"], self.chunks + 1
+            self.grounding_passes += out["grounding_passes"]
             self.queue = list(out["actions"][:, start: start + self.H_a].unbind(1))
         a = self.queue.pop(0)
         return a[0] if single else a

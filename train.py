@@ -3,12 +3,18 @@
     python train.py                          # the default config, on the CPU in a few minutes
     python train.py --max_iters=200 --eval_episodes=20
     python train.py --init_from=resume       # continue from out_dir/ckpt.pt
+    torchrun --standalone --nproc_per_node=2 train.py   # data-parallel (DDP): gloo on CPU, nccl on CUDA
 
 Config: the plain globals below; override any of them with --key=value (values are Python literals).
 Each batch is fresh scenes drawn from the training seeds (>= reach2d.TRAIN_SEED_MIN), rendered on the fly,
 so the training set never repeats and never meets the evaluation seeds (0..episodes-1).
+
+Under torchrun, `batch_size` is the global batch: each of the W processes draws batch_size / W scenes
+from its own seed stream, and DDP averages the gradients, so one optimizer step sees the same number of
+samples as in one process and learning_rate needs no change. Only rank 0 logs, saves and evaluates.
 """
 import ast
+import json
 import math
 import os
 import sys
@@ -17,6 +23,8 @@ from contextlib import nullcontext
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import reach2d
 from sample import format_result, pick_device, run_eval
@@ -30,7 +38,7 @@ device = "auto"              # 'auto' picks cuda, then mps, then cpu
 compile = False              # torch.compile the model for training (the uncompiled model is saved)
 # optimisation (paper: AdamW, weight decay 0.01, warmup, cosine decay; lr sized for training from scratch)
 batch_size = 32
-max_iters = 4200
+max_iters = 5000
 learning_rate = 2e-3
 min_lr = 1e-4
 warmup_iters = 200
@@ -44,6 +52,7 @@ stats_samples = 2048         # samples used for the MinMax normalization statist
 log_interval = 100
 ckpt_interval = 1000
 eval_episodes = 200
+eval_interval = 0            # also evaluate every this many steps (0: only at the end); bench.py's training curve
 # model: every TBDConfig field can be overridden too (--d_model=96, --mask_rule=token, ...)
 model_overrides = {}
 # ------------------------------------------------------------------------------------------------------
@@ -95,17 +104,65 @@ def lr_at(it):
     return min_lr + 0.5 * (1 + math.cos(math.pi * frac)) * (learning_rate - min_lr)
 
 
-def main():
+class LossModule(torch.nn.Module):
+    """Wraps model.loss as forward(), the one method DDP hooks its gradient averaging into."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch):
+        return self.model.loss(batch)
+
+
+def setup_distributed():
+    """(rank, world_size, device): from torchrun's environment, or (0, 1, pick_device(device)) alone."""
+    if "RANK" not in os.environ:
+        return 0, 1, pick_device(device)
+    rank, world, local = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ["LOCAL_RANK"])
     dev = pick_device(device)
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
+    if dev == "cuda":
+        dev = f"cuda:{local}"
+        torch.cuda.set_device(dev)
+    dist.init_process_group(backend="nccl" if dev.startswith("cuda") else "gloo")
+    if batch_size % world:
+        raise SystemExit(f"batch_size={batch_size} (the global batch) must be divisible by the {world} processes")
+    return rank, world, dev
+
+
+def rank_rng(seed, rank, world):
+    """An independent stream of training scenes for each of the `world` processes."""
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(world)[rank])
+
+
+def gather(obj, world):
+    """Every rank's obj, as a list on every rank (RNG states, so a resumed DDP run continues each stream)."""
+    if world == 1:
+        return [obj]
+    out = [None] * world
+    dist.all_gather_object(out, obj)
+    return out
+
+
+def main():
+    rank, world, dev = setup_distributed()
+    master = rank == 0
+    log = print if master else (lambda *a, **k: None)
+    torch.manual_seed(seed)                                   # the same initial weights on every rank
+    rng = rank_rng(seed, rank, world)
     ckpt_path = os.path.join(out_dir, "ckpt.pt")
     if init_from == "resume":
+        if not os.path.exists(ckpt_path):
+            raise SystemExit(f"--init_from=resume: no checkpoint at {ckpt_path} (set --out_dir to the run's folder)")
         model, ckpt = load_checkpoint(ckpt_path, dev)
         iter_num = ckpt["iter_num"]
-        rng.bit_generator.state = ckpt["numpy_rng"]
-        torch.set_rng_state(ckpt["torch_rng"])
-        print(f"resumed from {ckpt_path} at iter {iter_num}")
+        if not isinstance(ckpt.get("numpy_rng"), list) or "optimizer" not in ckpt:
+            raise SystemExit(f"{ckpt_path} holds no training state to resume from (was it written by train.py?)")
+        if len(ckpt["numpy_rng"]) != world:
+            raise SystemExit(f"{ckpt_path} was written by {len(ckpt['numpy_rng'])} processes; resume it with as many, "
+                             f"not {world}")
+        rng.bit_generator.state = ckpt["numpy_rng"][rank]
+        log(f"resumed from {ckpt_path} at iter {iter_num}")
     elif init_from == "scratch":
         cfg = TBDConfig.from_dict({"words": reach2d.VOCAB, "ground_colours": reach2d.COLOUR_NAMES, **model_overrides})
         model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
@@ -115,6 +172,9 @@ def main():
         model.set_stats(s["state"].min(0), s["state"].max(0), act.min(0), act.max(0))
     else:
         raise SystemExit(f"init_from must be 'scratch' or 'resume', got {init_from!r}")
+    torch.manual_seed(seed + rank)                            # different masks per rank from here on
+    if ckpt is not None:
+        torch.set_rng_state(ckpt["torch_rng"][rank])
     cfg = model.cfg
     decay = [p for p in model.parameters() if p.dim() >= 2]
     no_decay = [p for p in model.parameters() if p.dim() < 2]
@@ -123,22 +183,27 @@ def main():
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
     n_params = sum(p.numel() for p in model.parameters())
-    print(f"TBD-VLA: {n_params / 1e3:.0f}k parameters, prefix P={model.P}, sequence L={model.mask.shape[0]}, "
-          f"K={model.K} blocks of m={cfg.m} timesteps (B={model.B} tokens), N_b={cfg.N_b}, device={dev}, "
-          f"threads={torch.get_num_threads()}")
-    loss_fn = torch.compile(model.loss) if compile else model.loss   # the uncompiled model is what is saved
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if dev == "cuda" else nullcontext()
+    log(f"TBD-VLA: {n_params / 1e3:.0f}k parameters, prefix P={model.P}, sequence L={model.mask.shape[0]}, "
+        f"K={model.K} blocks of m={cfg.m} timesteps (B={model.B} tokens), N_b={cfg.N_b}, device={dev}, "
+        f"threads={torch.get_num_threads()}" + (f", {world} processes" if world > 1 else ""))
+    loss_module = LossModule(model)
+    if world > 1:
+        loss_module = DDP(loss_module, device_ids=[dev] if dev.startswith("cuda") else None)
+    loss_fn = torch.compile(loss_module) if compile else loss_module   # the uncompiled model is what is saved
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if dev.startswith("cuda") else nullcontext()
 
     def save(it):
-        save_checkpoint(ckpt_path, model, optimizer=opt.state_dict(), iter_num=it, numpy_rng=rng.bit_generator.state,
-                        torch_rng=torch.get_rng_state(), train_config=config_snapshot())
+        rngs = gather(rng.bit_generator.state, world), gather(torch.get_rng_state(), world)
+        if master:
+            save_checkpoint(ckpt_path, model, optimizer=opt.state_dict(), iter_num=it, numpy_rng=rngs[0],
+                            torch_rng=rngs[1], world_size=world, train_config=config_snapshot())
 
-    t0, t_last = time.time(), time.time()
+    t0, t_last, start_iter, eval_time = time.time(), time.time(), iter_num, 0.0
     model.train()
     while iter_num < max_iters:
         for g in opt.param_groups:
             g["lr"] = lr_at(iter_num)
-        batch = to_torch(reach2d.training_batch(rng, batch_size, cfg.H_p, noise_frac, noise_std), dev)
+        batch = to_torch(reach2d.training_batch(rng, batch_size // world, cfg.H_p, noise_frac, noise_std), dev)
         with autocast:
             out = loss_fn(batch)
         opt.zero_grad(set_to_none=True)
@@ -148,21 +213,34 @@ def main():
         iter_num += 1
         if iter_num % log_interval == 0 or iter_num == max_iters:
             el = time.time() - t0
-            eta = el / max(1, iter_num - (ckpt["iter_num"] if ckpt else 0)) * (max_iters - iter_num)
+            eta = el / max(1, iter_num - start_iter) * (max_iters - iter_num)
             g = f" ground {out['ground_loss'].item():.3f}" if "ground_loss" in out else ""
-            print(f"step {iter_num:5d}/{max_iters} | loss {out['loss'].item():.3f} (action {out['action_loss'].item():.3f}{g})"
-                  f" | lr {lr_at(iter_num - 1):.2e} | {1000 * (time.time() - t_last) / log_interval:.0f} ms/step"
-                  f" | elapsed {el:.0f}s | ETA {eta:.0f}s", flush=True)
+            log(f"step {iter_num:5d}/{max_iters} | loss {out['loss'].item():.3f} (action {out['action_loss'].item():.3f}{g})"
+                f" | lr {lr_at(iter_num - 1):.2e} | {1000 * (time.time() - t_last) / log_interval:.0f} ms/step"
+                f" | elapsed {el:.0f}s | ETA {eta:.0f}s", flush=True)
             t_last = time.time()
         if iter_num % ckpt_interval == 0 or iter_num == max_iters:
             save(iter_num)
-    print(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {ckpt_path}")
-    if eval_episodes > 0:
+        if master and eval_interval and iter_num % eval_interval == 0 and eval_episodes > 0:
+            t1 = time.time()
+            trained_for = t1 - t0 - eval_time                 # training wall time, evaluations excluded
+            model.eval()
+            r = run_eval(model, eval_episodes, device=dev)
+            model.train()
+            eval_time += time.time() - t1
+            log("EVAL " + json.dumps({"iter": iter_num, "train_seconds": trained_for,
+                                      "success_rate": r["success_rate"], "episodes": r["episodes"]}), flush=True)
+    log(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {ckpt_path}")
+    result = None
+    if master and eval_episodes > 0:
         model.eval()
         t1 = time.time()
-        r = run_eval(model, eval_episodes, device=dev)
-        print(f"eval ({time.time() - t1:.0f}s): {format_result(r)}")
-        return r
+        result = run_eval(model, eval_episodes, device=dev)
+        log(f"eval ({time.time() - t1:.0f}s): {format_result(result)}")
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return model, result
 
 
 def config_snapshot():

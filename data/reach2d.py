@@ -68,11 +68,14 @@ def sample_scene(seed):
 
 
 def expert_action(pos, vel, goal):
-    """Expert displacement for arrays of shape [..., 2]: brake-to-stop speed profile, bounded accel."""
+    """Expert displacement for arrays of shape [..., 2]: accelerate, cruise, brake to a stop, with bounded
+    acceleration AMAX. The speed cap is the discrete-time braking curve: from speed v, braking by AMAX per
+    step covers about v * (v / AMAX + 1) / 2, so v is the largest speed that still stops within the
+    remaining distance (the continuous sqrt(2 * AMAX * dist) brakes too late and overshoots)."""
     delta = goal - pos
     dist = np.linalg.norm(delta, axis=-1, keepdims=True)
-    # speed from which the remaining distance is enough to brake at AMAX, never past the goal
-    speed = np.minimum(np.minimum(VMAX, np.sqrt(2 * AMAX * dist)), dist)
+    brake = AMAX * (np.sqrt(0.25 + 2 * dist / AMAX) - 0.5)
+    speed = np.minimum(np.minimum(VMAX, brake), dist)                 # never past the goal in one step
     desired = delta / np.maximum(dist, 1e-9) * speed
     dv = desired - vel
     dv_norm = np.linalg.norm(dv, axis=-1, keepdims=True)
@@ -181,8 +184,8 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     policy learned to continue its own velocity: the copycat shortcut of behaviour cloning). The labels are always the clean expert's next `horizon`
     actions from the frame's state.
     Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2],
-    ground_xy [n, C, 2], ground_present [n, C], ground_goal [n, 2] (the named target's offset from
-    the agent, halved to fit [-1, 1]), and the list of task strings.
+    ground_xy [n, C, 2], ground_present [n, C], ground_goal [n, 2] (the named target's position),
+    and the list of task strings.
     """
     seeds = rng.integers(TRAIN_SEED_MIN, 2**31 - 1, size=n)
     scenes = [sample_scene(int(s)) for s in seeds]
@@ -212,4 +215,4 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
         p, v = np.clip(p + a, -1, 1), a
     xy, present = grounding_labels(targets, colours)
     return dict(image=image, state=state.astype(np.float32), action=np.stack(actions, 1).astype(np.float32),
-                ground_xy=xy, ground_present=present, ground_goal=((goal - pos) / 2).astype(np.float32), task=[s["task"] for s in scenes])
+                ground_xy=xy, ground_present=present, ground_goal=goal.astype(np.float32), task=[s["task"] for s in scenes])

@@ -9,6 +9,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from tbd_vla import TBDConfig, TBDVLA  # noqa: E402
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# subprocesses (train.py, sample.py, torchrun) import the repo and use one thread, so runs are reproducible
+ROOT_ENV = {**os.environ, "PYTHONPATH": ROOT, "OMP_NUM_THREADS": "1"}
+
 torch.set_num_threads(1)      # tests are many small passes; one thread avoids oversubscription
 
 
@@ -21,10 +25,11 @@ def tiny_config(**kw):
 def make_model(seed=0, **kw):
     torch.manual_seed(seed)
     model = TBDVLA(tiny_config(**kw)).eval()
-    # untrained weights give near-uniform logits; scaling the head makes the logits (and so the
-    # argmax and confidence order) depend clearly on the input, which the behaviour tests need
+    # An untrained model with a tied head gives every masked slot nearly the same logits (they are
+    # dominated by the [MASK] embedding itself), so confidence ties would decide the commit order. The
+    # behaviour tests need logits that depend clearly on the input: a separate random head, scaled up.
     with torch.no_grad():
-        model.head.weight.mul_(20)
+        model.head.weight = torch.nn.Parameter(torch.randn_like(model.head.weight) * 0.4)
     return model
 
 

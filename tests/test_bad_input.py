@@ -48,6 +48,18 @@ def test_configs_that_do_not_fit_are_refused(kw, msg):
         tiny_config(**kw)
 
 
+def test_a_config_value_of_the_wrong_type_is_named():
+    with pytest.raises(ValueError, match="d_model must be int, got '64'"):
+        TBDConfig.from_dict({"d_model": "64"})
+    assert TBDConfig(p_full=1).p_full == 1.0 and isinstance(TBDConfig(p_full=1).p_full, float)
+
+
+def test_latency_that_does_not_fit_the_chunk_is_refused(model):
+    from tbd_vla import TBDPolicy
+    with pytest.raises(ValueError, match=r"H_a \+ latency <= H_p"):
+        TBDPolicy(model, H_a=14, latency=4)
+
+
 def test_unknown_config_keys_are_named():
     with pytest.raises(ValueError, match=r"unknown TBDConfig keys \['dmodel'\]"):
         TBDConfig.from_dict({"dmodel": 3})

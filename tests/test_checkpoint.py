@@ -5,10 +5,12 @@ import pytest
 import torch
 
 from conftest import make_model, make_obs
-from tbd_vla import FORMAT_VERSION, TBDConfig, load_checkpoint, save_checkpoint
+from tbd_vla import FORMAT_VERSION, TBDConfig, TBDVLA, load_checkpoint, save_checkpoint
 
 
-def test_round_trip_gives_the_same_policy(tmp_path, model, obs):
+def test_round_trip_gives_the_same_policy(tmp_path, obs):
+    torch.manual_seed(0)
+    model = TBDVLA(make_model().cfg).eval()                 # tied head, as train.py builds it
     model.set_stats([-1, -2, -3, -4], [1, 2, 3, 4], [-0.5, -0.5], [0.5, 0.5])
     path = str(tmp_path / "ckpt.pt")
     save_checkpoint(path, model, iter_num=7)

@@ -23,7 +23,8 @@ def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, fro
 
 @torch.no_grad()
 def test_query_passes_never_write_the_cache(model, obs):
-    """After decoding, the cache holds exactly prefix + anchor + the committed blocks before the last."""
+    """After decoding, the cache holds exactly prefix + anchor + the committed blocks before the last.
+    The grounding pass first writes the prefix up to the goal answers, which it has not computed yet."""
     lens = []
     orig = model.forward
 
@@ -35,4 +36,4 @@ def test_query_passes_never_write_the_cache(model, obs):
     model.forward = spy
     model.predict_action_chunk(obs, horizon=12, n_d=2)           # 3 blocks, 2 passes each
     P, B = model.P, model.B
-    assert lens == [P + B, P + B, P + 2 * B, P + 2 * B, P + 3 * B, P + 3 * B]
+    assert lens == [model.answer_at, P + B, P + B, P + 2 * B, P + 2 * B, P + 3 * B, P + 3 * B]

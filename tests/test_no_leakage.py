@@ -4,10 +4,12 @@ import torch
 from tbd_vla import shift_blocks
 
 
-def layout_logits(model, obs, x0, xt):
-    """Bin logits at every noisy slot for clean chunk x0 and noisy stream xt (bin ids / MASK ids)."""
+def layout_logits(model, obs, x0, xt, goal=None):
+    """Bin logits at every noisy slot for clean chunk x0 and noisy stream xt (bin ids / MASK ids), with the
+    goal answers teacher-forced to `goal` (default: the centre of the arena)."""
     tok, P, KB = model.tok, model.P, model.K * model.B
-    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"])
+    goal = torch.zeros(x0.shape[0], 2) if goal is None else goal
+    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], goal)
     clean = shift_blocks(x0 + tok.bin0, model.B, tok.MASK)
     x = torch.cat([prefix, model.embed(clean), model.embed(xt)], 1)
     h = model.forward(x, model.pos, model.mask)

@@ -71,5 +71,8 @@ def test_prompt_follows_the_paper_template():
     assert body[5:7] == [tok.word_id[","], tok.word_id["Task:"]]
     assert tok.decode_text(body[7: 7 + cfg.max_text]) == "reach the red target"
     assert body[7 + cfg.max_text: 9 + cfg.max_text] == [tok.goal0, tok.goal0 + 1]   # "where is the named target?"
-    assert body[9 + cfg.max_text: 11 + cfg.max_text] == [tok.word_id[","], tok.word_id["Actions:"]]
-    assert body[11 + cfg.max_text:] == [tok.PH] * (cfg.H_p // cfg.m)
+    assert body[9 + cfg.max_text: 13 + cfg.max_text] == [tok.MASK] * 4               # its answer and offset, not yet known
+    assert body[13 + cfg.max_text: 15 + cfg.max_text] == [tok.word_id[","], tok.word_id["Actions:"]]
+    assert body[15 + cfg.max_text:] == [tok.PH] * (cfg.H_p // cfg.m)
+    answered = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["reach the red target"], torch.tensor([[5, 6, 7, 8]]))[0]
+    assert answered[G + 9 + cfg.max_text: G + 13 + cfg.max_text].tolist() == [tok.bin0 + b for b in (5, 6, 7, 8)]

@@ -19,7 +19,7 @@ def test_layout_logits_equal_the_cached_block_by_block_decoder(model, obs):
             blk = slice(k * model.B, (k + 1) * model.B)
             xt = torch.full_like(x0, model.tok.MASK)
             xt[:, blk] = torch.where(before[:, blk] < 0, model.tok.MASK, before[:, blk] + model.tok.bin0)
-            train_logits, _ = layout_logits(model, obs, x0, xt)
+            train_logits, _ = layout_logits(model, obs, x0, xt, goal=out["goal"])   # the answer it grounded
             torch.testing.assert_close(train_logits[:, k], lg, atol=1e-4, rtol=1e-4)
 
 
@@ -28,7 +28,7 @@ def cached_block_losses(model, obs, x0, xt, masked):
     followed by writing the clean block. K separate passes instead of one."""
     tok, P, B, KB = model.tok, model.P, model.B, model.K * model.B
     cache = [dict() for _ in model.blocks]
-    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"])
+    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], obs["ground.goal"])
     anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
     idx = list(range(P + B))
     model.forward(torch.cat([prefix, anchor], 1), model.pos[idx], model.mask[idx][:, idx], cache, len(idx))
@@ -49,6 +49,7 @@ def test_doubled_layout_loss_equals_k_separate_cached_passes(model, obs):
     g = torch.Generator().manual_seed(1)
     N = obs["observation.image"].shape[0]
     action = torch.rand(N, model.cfg.H_p, model.cfg.D_a, generator=g) * 2 - 1
+    obs = {**obs, "ground.goal": torch.rand(N, 2, generator=g) * 2 - 1}     # teacher-forced goal answers
     batch = {**obs, "action": action}
     x0 = to_bins(normalize(action, model.action_lo, model.action_hi), model.cfg.N_b).view(N, -1)
     for rule in ("token", "block"):

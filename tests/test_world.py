@@ -32,6 +32,20 @@ def test_the_expert_accelerates_cruises_and_brakes():
     assert speeds[0] <= R.AMAX + 1e-9 and max(speeds) > 3 * speeds[0] and speeds[-1] < R.V_STOP
 
 
+@pytest.mark.parametrize("seed", range(0, 60))
+def test_from_rest_the_expert_never_overshoots(seed):
+    """The distance to the goal never grows (beyond a hair) on the way in: the discrete braking curve."""
+    env = R.Reach2D()
+    env.reset(seed)
+    dist = [np.linalg.norm(env.pos - env.goal)]
+    for _ in range(R.MAX_STEPS):
+        _, _, term, trunc, _ = env.step(env.expert())
+        dist.append(np.linalg.norm(env.pos - env.goal))
+        if term or trunc:
+            break
+    assert max(np.diff(dist)) < 0.005 and dist[-1] < 0.01, np.round(dist, 3)
+
+
 def test_standing_still_fails_and_touching_a_distractor_fails():
     assert not rollout(0, lambda env: np.zeros(2))[0]["is_success"]
     env = R.Reach2D()

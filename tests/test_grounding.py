@@ -1,0 +1,57 @@
+"""Grounding, the stand-in for VLM pre-training: the goal queries answer "where is the named target?" in
+the prompt, and the actions read the answer (a short chain of thought before acting)."""
+import pytest
+import torch
+
+from conftest import make_model, make_obs
+from tbd_vla import TBDVLA, bin_embedding_init
+from test_no_leakage import layout_logits, setup
+
+
+@torch.no_grad()
+def test_the_goal_queries_never_see_their_answers_but_the_actions_do(model, obs):
+    x0, xt = setup(model, obs)
+    goal_a, goal_b = torch.zeros(3, 2), torch.full((3, 2), 0.7)
+    acts_a, pre_a = layout_logits(model, obs, x0, xt, goal=goal_a)
+    acts_b, pre_b = layout_logits(model, obs, x0, xt, goal=goal_b)
+    A = model.answer_at
+    assert torch.equal(pre_a[:, :A], pre_b[:, :A])               # queries (and all before) are blind to it
+    assert not torch.allclose(acts_a, acts_b, atol=1e-6)          # every action block reads it
+
+
+@torch.no_grad()
+def test_the_decoder_acts_on_the_argmax_answer_of_one_grounding_pass(model, obs):
+    out = model.predict_action_chunk(obs, horizon=8)
+    assert out["grounding_passes"] == 1
+    x0, xt = setup(model, obs)
+    _, pre = layout_logits(model, obs, x0, xt)
+    answer = pre[:, model.goal_at: model.answer_at].argmax(-1)    # [N, 2] bins of the goal queries
+    assert torch.equal(out["goal"], model.centres[answer])
+    oracle = model.predict_action_chunk(obs, horizon=8, goal=out["goal"])
+    assert oracle["grounding_passes"] == 0 and torch.equal(oracle["tokens"], out["tokens"])
+
+
+@torch.no_grad()
+def test_a_different_answer_changes_the_actions(model, obs):
+    a = model.predict_action_chunk(obs, horizon=8, goal=torch.full((3, 2), -0.8))
+    b = model.predict_action_chunk(obs, horizon=8, goal=torch.full((3, 2), 0.8))
+    assert not torch.allclose(a["logits"][0], b["logits"][0], atol=1e-5)
+
+
+def test_training_with_goal_queries_needs_the_grounding_label(model, obs):
+    batch = {**obs, "action": torch.zeros(3, model.cfg.H_p, model.cfg.D_a)}
+    with pytest.raises(ValueError, match="ground.goal"):
+        model.loss(batch)
+    assert model.loss({**batch, "ground.goal": torch.zeros(3, 2)})["ground_loss"] > 0
+    plain = make_model(goal_query=False, ground_colours=())
+    out = plain.loss({**make_obs(plain.cfg), "action": batch["action"]})   # no grounding: actions only
+    assert "ground_loss" not in out and plain.predict_action_chunk(make_obs(plain.cfg))["grounding_passes"] == 0
+
+
+def test_bin_embeddings_are_tied_to_the_output_head_and_start_ordered():
+    model = TBDVLA(make_model().cfg)
+    assert model.head.weight is model.embed.weight
+    e = bin_embedding_init(64, 64)
+    sim = torch.nn.functional.normalize(e, dim=1) @ torch.nn.functional.normalize(e, dim=1).T
+    for i in (5, 32, 58):                       # similarity falls with the distance between bins
+        assert sim[i, i] > sim[i, i + 1] > sim[i, i + 3] > sim[i, (i + 16) % 64]

@@ -1,0 +1,63 @@
+"""Resuming: a run killed with SIGKILL resumes from its last checkpoint and ends with the same weights as a
+run that was never interrupted (CPU, fixed seed, one thread)."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from conftest import ROOT, ROOT_ENV
+
+ARGS = ["--d_model=32", "--n_layer=1", "--batch_size=4", "--stats_samples=64", "--eval_episodes=0",
+        "--log_interval=10", "--ckpt_interval=1", "--max_iters=120"]
+
+
+def train(out, *extra, timeout=300):
+    r = subprocess.run([sys.executable, "train.py", f"--out_dir={out}", *ARGS, *extra], cwd=ROOT, env=ROOT_ENV,
+                       capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r.stdout
+
+
+def weights(out):
+    return torch.load(os.path.join(out, "ckpt.pt"), weights_only=True)
+
+
+def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_run(tmp_path):
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    train(ref)
+    p = subprocess.Popen([sys.executable, "train.py", f"--out_dir={cut}", *ARGS], cwd=ROOT, env=ROOT_ENV,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (cut / "ckpt.pt").exists() and time.time() < deadline and p.poll() is None:
+        time.sleep(0.01)
+    time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    killed_at = weights(cut)["iter_num"]                      # the last checkpoint is whole, even after a kill
+    assert 1 <= killed_at < 120, killed_at
+    out = train(cut, "--init_from=resume")
+    assert f"resumed from {cut / 'ckpt.pt'} at iter {killed_at}" in out
+    a, b = weights(ref), weights(cut)
+    assert a["iter_num"] == b["iter_num"] == 120
+    for name in a["model"]:
+        assert torch.allclose(a["model"][name], b["model"][name], atol=1e-6), name
+    assert a["optimizer"]["state"].keys() == b["optimizer"]["state"].keys()
+
+
+def test_resume_restores_step_schedule_and_rng(tmp_path):
+    train(tmp_path, "--max_iters=5")
+    ck = weights(tmp_path)
+    assert ck["iter_num"] == 5 and ck["world_size"] == 1 and len(ck["numpy_rng"]) == len(ck["torch_rng"]) == 1
+    assert ck["optimizer"]["param_groups"][0]["lr"] > 0
+    out = train(tmp_path, "--init_from=resume", "--max_iters=8", "--log_interval=1")
+    assert "step     5/8" not in out and "step     6/8" in out   # continues at step 6, not from 1
+
+
+def test_resume_without_a_checkpoint_says_so(tmp_path):
+    r = subprocess.run([sys.executable, "train.py", f"--out_dir={tmp_path}", "--init_from=resume"], cwd=ROOT,
+                       env=ROOT_ENV, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "ckpt.pt" in r.stderr
