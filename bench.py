@@ -120,7 +120,7 @@ def plot_latency(results, path, size=(420, 300)):
     for i, (name, rgb) in enumerate((("no RTC", (200, 40, 40)), ("naive", (230, 150, 0)), ("RTC", (30, 120, 220)))):
         pts = [(px(L), py(results[L][i])) for L in Ls]
         d.line(pts, fill=rgb, width=2)
-        d.text((x0 + 8, y0 + 6 + 14 * i), name, fill=rgb)
+        d.text((x0 + 8, y1 - 48 + 14 * i), name, fill=rgb)               # legend, bottom left
     img.save(path)
 
 

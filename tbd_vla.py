@@ -3,7 +3,8 @@
 A policy reads an image, a proprioceptive state and an instruction, and writes a chunk of H_p future
 actions as discrete tokens. The chunk is cut into K temporal blocks of m timesteps. Blocks are generated
 left to right (temporal autoregression); the tokens inside a block are generated in parallel by masked
-discrete diffusion, in n_d confidence-ordered steps (paper Sec. 3-4).
+discrete diffusion, in n_d confidence-ordered steps (paper Sec. 3-4). Before acting, the model answers
+"where is the named target?" in its own prompt (grounding, the stand-in for VLM pre-training).
 
 Dimension legend (used in every shape comment):
     N    batch

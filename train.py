@@ -237,6 +237,9 @@ def main():
         t1 = time.time()
         result = run_eval(model, eval_episodes, device=dev)
         log(f"eval ({time.time() - t1:.0f}s): {format_result(result)}")
+        if eval_interval and iter_num % eval_interval:            # the curve's last point
+            log("EVAL " + json.dumps({"iter": iter_num, "train_seconds": t1 - t0 - eval_time,
+                                      "success_rate": result["success_rate"], "episodes": result["episodes"]}))
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
