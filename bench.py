@@ -1,7 +1,7 @@
 """Reproduce the paper's analyses on the toy world; prints markdown tables.
 
     python bench.py                         # every part (tens of minutes on 2 cores)
-    python bench.py --part=speed,growth     # only some parts: design, latency, speed, growth, training
+    python bench.py --part=speed,growth     # only some parts: design, latency, speed, growth, training, robustness
     python bench.py --quick                 # tiny budgets, a few minutes; the test suite runs it smaller still
 
 Every success rate is over the same held-out episode seeds (0..episodes-1), with its 95% Wilson interval.
@@ -223,8 +223,22 @@ def part_training(args):
                                                if hit else "not reached within the budget"))
 
 
+# ---- 6. robustness (LIBERO-Plus style) -------------------------------------------------------------
+def part_robustness(args):
+    from data.perturb import TYPES, Perturbation
+    model, _ = train_run("default", args, {}, args.budget)
+    print("\n### Robustness: success under evaluation-time perturbations (trained on the clean world)\n")
+    print("| perturbation | " + " | ".join(f"level {lv}" for lv in args.levels) + " |")
+    print("|---|" + "---|" * len(args.levels))
+    clean = run_eval(model, args.episodes, device=args.device)
+    for kind in TYPES:
+        cells = [cell(clean) if lv == 0 else cell(run_eval(model, args.episodes, device=args.device,
+                                                               perturb=Perturbation(kind, lv))) for lv in args.levels]
+        print(f"| {kind} | " + " | ".join(cells) + " |", flush=True)
+
+
 PARTS = {"design": part_design, "latency": part_latency, "speed": part_speed, "growth": part_growth,
-         "training": part_training}
+         "training": part_training, "robustness": part_robustness}
 
 
 def main(argv=None):
@@ -247,10 +261,12 @@ def main(argv=None):
         args.episodes = args.episodes or 50
         args.budget = ["--max_iters=300", "--batch_size=16", "--d_model=32", "--n_layer=2"]
         args.repeats, args.image_sizes, args.latencies, args.eval_interval = 20, [32, 64], [0, 4], 150
+        args.levels = [0, 1, 5]
     else:
         args.episodes = args.episodes or 200
         args.budget = []
         args.repeats, args.image_sizes, args.latencies, args.eval_interval = 100, [32, 64, 96, 128], [0, 1, 2, 4], 600
+        args.levels = [0, 1, 2, 3, 4, 5]
     args.budget = args.budget + args.train_args.split()
     print(f"bench: {torch.get_num_threads()} threads, device {args.device}, {args.episodes} episodes per cell")
     for p in args.part.split(","):

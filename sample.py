@@ -3,6 +3,7 @@
     python sample.py                                   # 200 episodes, paper defaults (n_d=2, expectation)
     python sample.py --latency=4 --rtc=rtc             # simulated inference latency with real-time chunking
     python sample.py --episodes 200 --json out/eval.json --gif out/rollouts.gif
+    python sample.py --perturb=camera --level=3        # robustness: a perturbation at evaluation time only
 
 Prints the success rate with its 95% Wilson interval, the median latency per chunk (batch 1) and the
 denoising passes per chunk (counted; plus the one grounding pass); --json writes the same numbers, --gif an animation of rollouts that
@@ -17,6 +18,7 @@ import numpy as np
 import torch
 
 from data import reach2d
+from data.perturb import TYPES, Perturbation
 from tbd_vla import TBDPolicy, denormalize, load_checkpoint
 
 
@@ -47,9 +49,9 @@ def to_batch(obs_list, device):
             "task": [o["task"] for o in obs_list]}
 
 
-def evaluate(policy, seeds, device="cpu"):
+def evaluate(policy, seeds, device="cpu", perturb=None):
     """Run one episode per seed, all in one batch, and return (successes, per-episode success list)."""
-    envs = [reach2d.Reach2D() for _ in seeds]
+    envs = [reach2d.Reach2D(perturb=perturb) for _ in seeds]
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
     done, success = [False] * len(envs), [False] * len(envs)
     policy.reset()
@@ -77,12 +79,13 @@ def chunk_latency_ms(model, seeds, n_d=None, decoding=None, horizon=None, warmup
     return 1000 * float(np.median(times[warmup:]))
 
 
-def run_eval(model, episodes=200, n_d=None, decoding=None, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0):
+def run_eval(model, episodes=200, n_d=None, decoding=None, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0,
+             perturb=None):
     seeds = list(range(seed_offset, seed_offset + episodes))           # held-out: below TRAIN_SEED_MIN
     if max(seeds) >= reach2d.TRAIN_SEED_MIN:
         raise ValueError(f"evaluation seeds must stay below {reach2d.TRAIN_SEED_MIN} (training seeds)")
     policy = TBDPolicy(model, H_a=H_a, n_d=n_d, decoding=decoding, latency=latency, rtc=rtc)
-    wins, _ = evaluate(policy, seeds, device)
+    wins, _ = evaluate(policy, seeds, device, perturb)
     lo, hi = wilson_interval(wins, len(seeds))
     horizon = policy.H_a + (latency if rtc != "none" else 0)
     return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
@@ -90,7 +93,8 @@ def run_eval(model, episodes=200, n_d=None, decoding=None, H_a=None, latency=0, 
             "forward_passes_per_chunk": policy.passes / max(policy.chunks, 1),       # denoising passes
             "grounding_passes_per_chunk": policy.grounding_passes / max(policy.chunks, 1),
             "n_d": n_d or model.cfg.n_d, "decoding": decoding or model.cfg.decoding, "H_a": policy.H_a,
-            "latency": latency, "rtc": rtc, "threads": torch.get_num_threads(), "device": device}
+            "latency": latency, "rtc": rtc, "threads": torch.get_num_threads(), "device": device,
+            "perturb": None if perturb is None else [perturb.kind, perturb.level]}
 
 
 def format_result(r):
@@ -149,11 +153,14 @@ def main(argv=None):
     ap.add_argument("--gif", default=None, help="write an animated GIF of a few rollouts to this path")
     ap.add_argument("--gif_episodes", type=int, default=3)
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--perturb", choices=TYPES, default=None, help="an evaluation-time perturbation (robustness)")
+    ap.add_argument("--level", type=int, default=1, choices=range(0, 6), help="its severity, 0 (none) to 5")
     args = ap.parse_args(argv)
     device = pick_device(args.device)
     model, _ = load_checkpoint(args.ckpt, device)
     model.eval()
-    r = run_eval(model, args.episodes, args.n_d, args.decoding, args.H_a, args.latency, args.rtc, device)
+    perturb = Perturbation(args.perturb, args.level) if args.perturb else None
+    r = run_eval(model, args.episodes, args.n_d, args.decoding, args.H_a, args.latency, args.rtc, device, perturb=perturb)
     print(format_result(r))
     if args.json:
         with open(args.json, "w") as f:

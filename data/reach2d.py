@@ -41,7 +41,7 @@ def _seg_dist(p, a, b):
     return float(np.linalg.norm(p - (a + t * ab)))
 
 
-def sample_scene(seed):
+def sample_scene(seed, n_targets=N_TARGETS, min_sep=0.45):
     """A scene from its seed: start, target positions and colours, the goal index and the instruction.
 
     Rejection sampling keeps targets apart and keeps the straight path to the goal clear of distractors,
@@ -49,19 +49,19 @@ def sample_scene(seed):
     """
     rng = np.random.default_rng(seed)
     for _ in range(1000):
-        targets = rng.uniform(-0.8, 0.8, size=(N_TARGETS, 2))
-        d = np.linalg.norm(targets[:, None] - targets[None], axis=-1) + np.eye(N_TARGETS) * 9
-        if d.min() < 0.45:
+        targets = rng.uniform(-0.8, 0.8, size=(n_targets, 2))
+        d = np.linalg.norm(targets[:, None] - targets[None], axis=-1) + np.eye(n_targets) * 9
+        if d.min() < min_sep:
             continue
         start = rng.uniform(-0.9, 0.9, size=2)
         if np.linalg.norm(targets - start, axis=-1).min() < 0.4:
             continue
-        goal = int(rng.integers(N_TARGETS))
+        goal = int(rng.integers(n_targets))
         clear = all(_seg_dist(targets[j], start, targets[goal]) > R_TARGET + 0.13
-                    for j in range(N_TARGETS) if j != goal)
+                    for j in range(n_targets) if j != goal)
         if not clear:
             continue
-        colours = [COLOUR_NAMES[i] for i in rng.permutation(len(COLOUR_NAMES))[:N_TARGETS]]
+        colours = [COLOUR_NAMES[i] for i in rng.permutation(len(COLOUR_NAMES))[:n_targets]]
         task = PHRASES[int(rng.integers(len(PHRASES)))].format(colours[goal])
         return dict(start=start, targets=targets, colours=colours, goal=goal, task=task)
     raise RuntimeError(f"could not place a scene for seed {seed}")
@@ -87,7 +87,7 @@ def clip_speed(action):
     return action * np.minimum(1.0, VMAX / np.maximum(n, 1e-12))
 
 
-def render(pos, targets, colours, background=BACKGROUND):
+def render(pos, targets, colours, background=BACKGROUND, view=None):
     """Images [N, IMG, IMG, 3] uint8 for agent positions [N, 2], targets [N, T, 2], colours [N][T].
 
     Discs have a one-pixel soft edge, so positions are visible to sub-pixel precision.
@@ -98,6 +98,12 @@ def render(pos, targets, colours, background=BACKGROUND):
     gx, gy = np.meshgrid(px, -px)                                  # image row 0 is the top (y = +1)
     img = np.empty((n, IMG, IMG, 3), np.float32); img[:] = np.asarray(background, np.float32)
     scale = IMG / 2                                                # pixels per arena unit
+    zoom = 1.0
+    if view is not None:                       # a camera change: rotate by angle, zoom, then shift the scene
+        angle, shift, zoom = view
+        rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]], np.float32)
+        move = lambda p: (p @ rot.T) * zoom + np.asarray(shift, np.float32)
+        pos, targets = move(pos), move(targets)
 
     def disc(centre, radius, rgb):                                 # centre [N, 2], rgb [N, 3]
         d = np.sqrt((gx[None] - centre[:, 0, None, None]) ** 2 + (gy[None] - centre[:, 1, None, None]) ** 2)
@@ -105,20 +111,25 @@ def render(pos, targets, colours, background=BACKGROUND):
         img[:] = img * (1 - alpha) + alpha * rgb[:, None, None, :]
 
     for j in range(targets.shape[1]):
-        disc(targets[:, j], R_TARGET, np.array([COLOURS[c[j]] for c in colours], np.float32))
-    disc(pos, R_AGENT, np.tile(np.array(AGENT_RGB, np.float32), (n, 1)))
+        disc(targets[:, j], R_TARGET * zoom, np.array([COLOURS[c[j]] for c in colours], np.float32))
+    disc(pos, R_AGENT * zoom, np.tile(np.array(AGENT_RGB, np.float32), (n, 1)))
     return np.round(img).astype(np.uint8)
 
 
 class Reach2D:
-    """The world as a gymnasium-style environment with LeRobot observation keys."""
+    """The world as a gymnasium-style environment with LeRobot observation keys.
 
-    def __init__(self, max_steps=MAX_STEPS):
-        self.max_steps = max_steps
+    `perturb` (a data.perturb.Perturbation) changes the world at evaluation time only: the scene, the
+    start, the instruction, the camera and background of the renderer, or the policy's image."""
+
+    def __init__(self, max_steps=MAX_STEPS, perturb=None):
+        self.max_steps, self.perturb = max_steps, perturb
         self.scene = None
 
     def reset(self, seed):
-        self.scene = sample_scene(seed)
+        p = self.perturb
+        self.scene = sample_scene(seed) if p is None else p.scene(seed)
+        self.seed = seed
         self.pos = self.scene["start"].copy()
         self.vel = np.zeros(2)
         self.t, self.rest = 0, 0
@@ -127,7 +138,12 @@ class Reach2D:
 
     def _obs(self):
         s = self.scene
-        image = render(self.pos[None], s["targets"][None], [s["colours"]])[0]
+        p = self.perturb
+        if p is None:
+            image = render(self.pos[None], s["targets"][None], [s["colours"]])[0]
+        else:
+            image = render(self.pos[None], s["targets"][None], [s["colours"]], p.background(), p.view())[0]
+            image = p.image(image, self.seed * 1000 + self.t)
         state = np.concatenate([self.pos, self.vel]).astype(np.float32)
         return {"observation.image": image, "observation.state": state, "task": s["task"]}
 
@@ -151,7 +167,7 @@ class Reach2D:
         self.vel = a
         self.t += 1
         d = np.linalg.norm(self.scene["targets"] - self.pos, axis=-1)
-        touched = any(d[j] < R_TARGET for j in range(N_TARGETS) if j != self.scene["goal"])
+        touched = any(d[j] < R_TARGET for j in range(len(d)) if j != self.scene["goal"])
         at_rest = d[self.scene["goal"]] < R_TARGET and np.linalg.norm(self.vel) < V_STOP
         self.rest = self.rest + 1 if at_rest else 0
         success = self.rest >= HOLD and not touched

@@ -8,12 +8,12 @@ from conftest import ROOT, ROOT_ENV
 def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
                         "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", f"--plot={tmp_path / 'lat.png'}",
-                        "--part=design,latency,speed,growth,training"],
+                        "--part=design,latency,speed,growth,training,robustness"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = r.stdout
     for title in ("Design choices", "Latency and real-time chunking", "Inference speed breakdown", "Cost growth",
-                  "Training: success against steps"):
+                  "Training: success against steps", "Robustness"):
         assert title in out, title
     design = [l for l in out.split("### Design choices")[1].split("###")[0].splitlines() if l.startswith("| m=")]
     assert len(design) == 8
