@@ -26,7 +26,7 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
-from data import reach2d
+from data import episodes, reach2d
 from sample import format_result, pick_device, run_eval
 from tbd_vla import TBDConfig, TBDVLA, load_checkpoint, save_checkpoint
 
@@ -52,6 +52,7 @@ stats_samples = 2048         # samples used for the MinMax normalization statist
 log_interval = 100
 ckpt_interval = 1000
 eval_episodes = 200
+dataset = ""                 # a .npz episode file (data/episodes.py); "" = fresh Reach2D scenes every batch
 eval_interval = 0            # also evaluate every this many steps (0: only at the end); bench.py's training curve
 # model: every TBDConfig field can be overridden too (--d_model=96, --mask_rule=token, ...)
 model_overrides = {}
@@ -91,9 +92,12 @@ def _coerce(key, default, val):
 def to_torch(b, device):
     """numpy training batch -> the LeRobot-style batch the model reads."""
     t = lambda x: torch.from_numpy(x).to(device)
-    return {"observation.image": t(b["image"]), "observation.state": t(b["state"]), "task": b["task"],
-            "action": t(b["action"]), "ground.xy": t(b["ground_xy"]), "ground.present": t(b["ground_present"]),
-            "ground.goal": t(b["ground_goal"])}
+    out = {"observation.image": t(b["image"]), "observation.state": t(b["state"]), "task": b["task"],
+           "action": t(b["action"])}
+    for src, dst in (("ground_xy", "ground.xy"), ("ground_present", "ground.present"), ("ground_goal", "ground.goal")):
+        if src in b:                                  # grounding labels are optional in a dataset file
+            out[dst] = t(b[src])
+    return out
 
 
 def lr_at(it):
@@ -163,6 +167,19 @@ def main():
                              f"not {world}")
         rng.bit_generator.state = ckpt["numpy_rng"][rank]
         log(f"resumed from {ckpt_path} at iter {iter_num}")
+    elif init_from == "scratch" and dataset:
+        # a dataset file: dimensions, vocabulary and statistics come from the data given
+        a = episodes.load_episodes(dataset)
+        words = sorted({w for t in a["task"] for w in str(t).split()})
+        has_goal = "ground.goal" in a
+        cfg = TBDConfig.from_dict({"words": words, "ground_colours": (), "goal_query": has_goal, "goal_offset": has_goal,
+                                   "D_a": int(a["action"].shape[1]), "D_s": int(a["observation.state"].shape[1]),
+                                   "image_size": int(a["observation.image"].shape[1]), **model_overrides})
+        model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
+        st, act = a["observation.state"], a["action"]
+        model.set_stats(st.min(0), st.max(0), act.min(0), act.max(0))
+        log(f"dataset {dataset}: {len(act)} frames, {len(np.unique(a['episode_index']))} episodes, D_a={cfg.D_a}, "
+            f"D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: {'yes' if has_goal else 'no'}")
     elif init_from == "scratch":
         cfg = TBDConfig.from_dict({"words": reach2d.VOCAB, "ground_colours": reach2d.COLOUR_NAMES, **model_overrides})
         model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
@@ -176,6 +193,9 @@ def main():
     if ckpt is not None:
         torch.set_rng_state(ckpt["torch_rng"][rank])
     cfg = model.cfg
+    data = episodes.EpisodeDataset(episodes.load_episodes(dataset), cfg.H_p) if dataset else None
+    if data is not None and data.dims != {"D_a": cfg.D_a, "D_s": cfg.D_s, "image_size": cfg.image_size}:
+        raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")
     decay = [p for p in model.parameters() if p.dim() >= 2]
     no_decay = [p for p in model.parameters() if p.dim() < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
@@ -203,7 +223,8 @@ def main():
     while iter_num < max_iters:
         for g in opt.param_groups:
             g["lr"] = lr_at(iter_num)
-        batch = to_torch(reach2d.training_batch(rng, batch_size // world, cfg.H_p, noise_frac, noise_std), dev)
+        n = batch_size // world
+        batch = to_torch(data.batch(rng, n) if data else reach2d.training_batch(rng, n, cfg.H_p, noise_frac, noise_std), dev)
         with autocast:
             out = loss_fn(batch)
         opt.zero_grad(set_to_none=True)
@@ -221,7 +242,7 @@ def main():
             t_last = time.time()
         if iter_num % ckpt_interval == 0 or iter_num == max_iters:
             save(iter_num)
-        if master and eval_interval and iter_num % eval_interval == 0 and eval_episodes > 0:
+        if master and eval_interval and iter_num % eval_interval == 0 and eval_episodes > 0 and not dataset:
             t1 = time.time()
             trained_for = t1 - t0 - eval_time                 # training wall time, evaluations excluded
             model.eval()
@@ -232,7 +253,8 @@ def main():
                                       "success_rate": r["success_rate"], "episodes": r["episodes"]}), flush=True)
     log(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {ckpt_path}")
     result = None
-    if master and eval_episodes > 0:
+    closed_loop = not dataset or str(data.a.get("world", "")) == "reach2d"   # only the toy world can be evaluated
+    if master and eval_episodes > 0 and closed_loop:
         model.eval()
         t1 = time.time()
         result = run_eval(model, eval_episodes, device=dev)

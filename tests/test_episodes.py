@@ -1,0 +1,75 @@
+"""Your own demonstrations: the .npz episode format, its checks, and training on a second tiny world."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import ROOT, ROOT_ENV
+from data.episodes import EpisodeDataset, build_reach2d, load_episodes, write_episodes
+from tbd_vla import load_checkpoint
+
+
+def gripper_world(n_episodes=4, T=10, seed=0):
+    """A second world: 16x16 images, D_s=3, D_a=3 (dx, dy, and a gripper that closes half way), no grounding."""
+    rng = np.random.default_rng(seed)
+    F = n_episodes * T
+    grip = np.where(np.arange(T) < T // 2, 1.0, -1.0)
+    return {"observation.image": rng.integers(0, 256, (F, 16, 16, 3), dtype=np.uint8),
+            "observation.state": rng.normal(size=(F, 3)).astype(np.float32),
+            "action": np.concatenate([np.c_[rng.normal(0, 0.1, (T, 2)), grip] for _ in range(n_episodes)]).astype(np.float32),
+            "task": [f"pick the {'cube' if e % 2 else 'ball'}" for e in range(n_episodes) for _ in range(T)],
+            "episode_index": np.repeat(np.arange(n_episodes), T).astype(np.int64),
+            "frame_index": np.tile(np.arange(T), n_episodes).astype(np.int64)}
+
+
+def test_training_on_a_file_with_three_action_dims_works_end_to_end(tmp_path):
+    path, out = tmp_path / "grip.npz", tmp_path / "run"
+    write_episodes(path, gripper_world())
+    r = subprocess.run([sys.executable, "train.py", f"--dataset={path}", f"--out_dir={out}", "--max_iters=3",
+                        "--batch_size=4", "--d_model=32", "--n_layer=1", "--H_p=8", "--H_a=4", "--log_interval=1"],
+                       cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "D_a=3, D_s=3, image 16px, grounding labels: no" in r.stdout and "success" not in r.stdout
+    model, _ = load_checkpoint(str(out / "ckpt.pt"))
+    assert (model.cfg.D_a, model.cfg.D_s, model.cfg.image_size, model.cfg.goal_query) == (3, 3, 16, False)
+    a = load_episodes(path)
+    chunk = model.eval().predict_action_chunk({"observation.image": torch.from_numpy(a["observation.image"][:1]),
+                                               "observation.state": torch.from_numpy(a["observation.state"][:1]),
+                                               "task": "pick the cube"})
+    assert chunk["actions"].shape == (1, 4, 3) and chunk["grounding_passes"] == 0
+    lo, hi = model.action_lo.numpy(), model.action_hi.numpy()
+    assert np.allclose(lo, a["action"].min(0)) and np.allclose(hi, a["action"].max(0))  # stats from the file
+
+
+def test_the_toy_worlds_demos_use_the_same_format(tmp_path):
+    path = build_reach2d(tmp_path / "reach.npz", episodes=3)
+    a = load_episodes(path)
+    assert str(a["world"]) == "reach2d" and a["observation.image"].shape[1:] == (32, 32, 3) and "ground.goal" in a
+    ds = EpisodeDataset(a, horizon=16)
+    b = ds.batch(np.random.default_rng(0), 8)
+    assert b["action"].shape == (8, 16, 2) and b["ground_goal"].shape == (8, 2)
+    last = np.flatnonzero(a["episode_index"] == 0)[-1]           # the chunk never runs into the next episode
+    steps = np.minimum(last - 2 + np.arange(16), last)
+    assert np.array_equal(a["action"][steps][-1], a["action"][last])
+
+
+@pytest.mark.parametrize("break_it, msg", [
+    (lambda f: f.pop("action"), "missing key 'action'"),
+    (lambda f: f.update(action=f["action"][:-1]), "'action' has"),
+    (lambda f: f.update({"observation.state": f["observation.state"].astype(np.float64)}), "'observation.state' must be float32"),
+    (lambda f: f.update(frame_index=f["frame_index"][::-1].copy()), "episode 0: 'frame_index'"),
+    (lambda f: f["action"].__setitem__((12, 1), np.nan), "episode 1: 'action' contains NaN"),
+    (lambda f: f.update({"observation.image": f["observation.image"][:, :12]}), "'observation.image' must be"),
+])
+def test_a_malformed_file_is_refused_naming_the_key_and_episode(tmp_path, break_it, msg):
+    frames = gripper_world()
+    break_it(frames)
+    with pytest.raises(ValueError, match=msg):
+        write_episodes(tmp_path / "bad.npz", frames)
+
+
+def test_a_missing_file_is_named(tmp_path):
+    with pytest.raises(ValueError, match="no episode file"):
+        load_episodes(tmp_path / "nope.npz")
