@@ -161,8 +161,7 @@ def part_growth(args):
     print("|---|---|---|---|---|")
     for size in args.image_sizes:
         torch.manual_seed(0)
-        layers = 3
-        cfg = TBDConfig(image_size=size, vision_layers=layers, words=reach2d.VOCAB, ground_colours=reach2d.COLOUR_NAMES)
+        cfg = TBDConfig(image_size=size, words=reach2d.VOCAB, ground_colours=reach2d.COLOUR_NAMES)
         model = TBDVLA(cfg).eval()
         obs = {"observation.image": torch.randint(0, 256, (1, size, size, 3), dtype=torch.uint8),
                "observation.state": torch.zeros(1, 4), "task": ["reach the red target"]}

@@ -138,6 +138,7 @@ class Tokenizer:
         self.where0 = self.bin0 + cfg.N_b + 4                   # 2 queries (x, y) per grounding colour
         self.goal0 = self.where0 + 2 * len(cfg.ground_colours)  # 2 queries (x, y) for the named target
         self.vocab_size = self.goal0 + 2 * cfg.goal_query
+        self.n_ans = 2 * cfg.goal_query * (1 + cfg.goal_offset)  # answer gx gy, then the offset dx dy
 
     def encode_text(self, text):
         """Known words map to one token; any other word is spelled as UTF-8 byte tokens (0..255)."""
@@ -172,8 +173,7 @@ class Tokenizer:
         """
         c, w = self.cfg, self.word_id
         rows = []
-        n_ans = 2 * c.goal_query * (1 + c.goal_offset)
-        answers = [[self.MASK] * n_ans] * len(tasks) if answer_bins is None else (answer_bins + self.bin0).tolist()
+        answers = [[self.MASK] * self.n_ans] * len(tasks) if answer_bins is None else (answer_bins + self.bin0).tolist()
         for sb, task, ans in zip(state_bins.tolist(), tasks, answers):
             if not isinstance(task, str) or not task.strip():
                 raise ValueError(f"task must be a non-empty string, got {task!r}")
@@ -384,7 +384,7 @@ class TBDVLA(nn.Module):
         self.G = 2 * len(cfg.ground_colours)
         self.goal_at = self.V + self.G + 1 + cfg.D_s + 2 + cfg.max_text   # index of the goal queries GX GY
         self.answer_at = self.goal_at + 2 * cfg.goal_query                 # index of their answer gx gy (dx dy)
-        self.n_ans = 2 * cfg.goal_query * (1 + cfg.goal_offset)
+        self.n_ans = self.tok.n_ans
         self.P = self.answer_at + self.n_ans + 2 + self.K
         self.vision = VisionEncoder(cfg)
         self.embed = nn.Embedding(self.tok.vocab_size, cfg.d_model)

@@ -121,10 +121,10 @@ class LossModule(torch.nn.Module):
 
 def setup_distributed():
     """(rank, world_size, device): from torchrun's environment, or (0, 1, pick_device(device)) alone."""
-    if "RANK" not in os.environ:
-        return 0, 1, pick_device(device)
-    rank, world, local = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ["LOCAL_RANK"])
     dev = pick_device(device)
+    if "RANK" not in os.environ:
+        return 0, 1, dev
+    rank, world, local = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ["LOCAL_RANK"])
     if dev == "cuda":
         dev = f"cuda:{local}"
         torch.cuda.set_device(dev)
@@ -155,6 +155,7 @@ def main():
     torch.manual_seed(seed)                                   # the same initial weights on every rank
     rng = rank_rng(seed, rank, world)
     ckpt_path = os.path.join(out_dir, "ckpt.pt")
+    a = episodes.load_episodes(dataset) if dataset else None        # a dataset file, read once
     if init_from == "resume":
         if not os.path.exists(ckpt_path):
             raise SystemExit(f"--init_from=resume: no checkpoint at {ckpt_path} (set --out_dir to the run's folder)")
@@ -169,7 +170,6 @@ def main():
         log(f"resumed from {ckpt_path} at iter {iter_num}")
     elif init_from == "scratch" and dataset:
         # a dataset file: dimensions, vocabulary and statistics come from the data given
-        a = episodes.load_episodes(dataset)
         words = sorted({w for t in a["task"] for w in str(t).split()})
         has_goal = "ground.goal" in a
         cfg = TBDConfig.from_dict({"words": words, "ground_colours": (), "goal_query": has_goal, "goal_offset": has_goal,
@@ -193,7 +193,7 @@ def main():
     if ckpt is not None:
         torch.set_rng_state(ckpt["torch_rng"][rank])
     cfg = model.cfg
-    data = episodes.EpisodeDataset(episodes.load_episodes(dataset), cfg.H_p) if dataset else None
+    data = episodes.EpisodeDataset(a, cfg.H_p) if dataset else None
     if data is not None and data.dims != {"D_a": cfg.D_a, "D_s": cfg.D_s, "image_size": cfg.image_size}:
         raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")
     decay = [p for p in model.parameters() if p.dim() >= 2]
@@ -218,7 +218,21 @@ def main():
             save_checkpoint(ckpt_path, model, optimizer=opt.state_dict(), iter_num=it, numpy_rng=rngs[0],
                             torch_rng=rngs[1], world_size=world, train_config=config_snapshot())
 
+    closed_loop = master and eval_episodes > 0 and (not dataset or str(a.get("world", "")) == "reach2d")
     t0, t_last, start_iter, eval_time = time.time(), time.time(), iter_num, 0.0
+
+    def evaluate_now(it):
+        """Closed-loop success on the held-out episodes; logs an EVAL line for bench.py's training curve."""
+        nonlocal eval_time
+        t1 = time.time()
+        model.eval()
+        r = run_eval(model, eval_episodes, device=dev)
+        model.train()
+        log("EVAL " + json.dumps({"iter": it, "train_seconds": t1 - t0 - eval_time,   # evaluations excluded
+                                  "success_rate": r["success_rate"], "episodes": r["episodes"]}), flush=True)
+        eval_time += time.time() - t1
+        return r, time.time() - t1
+
     model.train()
     while iter_num < max_iters:
         for g in opt.param_groups:
@@ -242,26 +256,13 @@ def main():
             t_last = time.time()
         if iter_num % ckpt_interval == 0 or iter_num == max_iters:
             save(iter_num)
-        if master and eval_interval and iter_num % eval_interval == 0 and eval_episodes > 0 and not dataset:
-            t1 = time.time()
-            trained_for = t1 - t0 - eval_time                 # training wall time, evaluations excluded
-            model.eval()
-            r = run_eval(model, eval_episodes, device=dev)
-            model.train()
-            eval_time += time.time() - t1
-            log("EVAL " + json.dumps({"iter": iter_num, "train_seconds": trained_for,
-                                      "success_rate": r["success_rate"], "episodes": r["episodes"]}), flush=True)
+        if closed_loop and eval_interval and iter_num % eval_interval == 0 and iter_num < max_iters:
+            evaluate_now(iter_num)
     log(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {ckpt_path}")
     result = None
-    closed_loop = not dataset or str(data.a.get("world", "")) == "reach2d"   # only the toy world can be evaluated
-    if master and eval_episodes > 0 and closed_loop:
-        model.eval()
-        t1 = time.time()
-        result = run_eval(model, eval_episodes, device=dev)
-        log(f"eval ({time.time() - t1:.0f}s): {format_result(result)}")
-        if eval_interval and iter_num % eval_interval:            # the curve's last point
-            log("EVAL " + json.dumps({"iter": iter_num, "train_seconds": t1 - t0 - eval_time,
-                                      "success_rate": result["success_rate"], "episodes": result["episodes"]}))
+    if closed_loop:                                           # only the toy world can be evaluated
+        result, took = evaluate_now(iter_num)
+        log(f"eval ({took:.0f}s): {format_result(result)}")
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()

@@ -84,9 +84,9 @@ class EpisodeDataset:
 
     def __init__(self, arrays, horizon):
         self.a, self.horizon = arrays, horizon
-        ep = arrays["episode_index"]
-        starts = {e: np.flatnonzero(ep == e)[0] for e in np.unique(ep)}
-        self.last = np.array([starts[e] + (ep == e).sum() - 1 for e in ep])   # last frame of each frame's episode
+        _, first, inverse, counts = np.unique(arrays["episode_index"], return_index=True, return_inverse=True,
+                                              return_counts=True)
+        self.last = (first + counts - 1)[inverse]      # each frame's episode's last frame (episodes are contiguous)
 
     @property
     def dims(self):

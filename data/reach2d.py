@@ -139,10 +139,9 @@ class Reach2D:
     def _obs(self):
         s = self.scene
         p = self.perturb
-        if p is None:
-            image = render(self.pos[None], s["targets"][None], [s["colours"]])[0]
-        else:
-            image = render(self.pos[None], s["targets"][None], [s["colours"]], p.background(), p.view())[0]
+        background, view = (BACKGROUND, None) if p is None else (p.background(), p.view())
+        image = render(self.pos[None], s["targets"][None], [s["colours"]], background, view)[0]
+        if p is not None:
             image = p.image(image, self.seed * 1000 + self.t)
         state = np.concatenate([self.pos, self.vel]).astype(np.float32)
         return {"observation.image": image, "observation.state": state, "task": s["task"]}
