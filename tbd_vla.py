@@ -60,6 +60,7 @@ class TBDConfig:
     p_full: float = 0.25       # 'block' rule: probability that a block is fully masked
     p_full_first: float = 0.5  # 'block' rule: further probability that block 0 is fully masked
     ground_weight: float = 1.0 # weight of the grounding loss
+    target_sigma: float = 1.0  # width (in bins) of the Gaussian soft target over ordered bins; 0 = one-hot (paper)
 
     def __post_init__(self):
         self.words, self.ground_colours = tuple(self.words), tuple(self.ground_colours)
@@ -82,6 +83,10 @@ class TBDConfig:
             problems.append(f"decoding={self.decoding!r} is not 'expectation' or 'argmax'")
         if self.mask_rule not in ("token", "block"):
             problems.append(f"mask_rule={self.mask_rule!r} is not 'token' or 'block'")
+        if not 0 <= self.target_sigma < float("inf"):
+            problems.append(f"target_sigma={self.target_sigma} must be a finite number >= 0 (0 = one-hot)")
+        if self.d_model % 8:
+            problems.append(f"d_model={self.d_model} must be divisible by 8 (the vision stem's GroupNorm(8, d_model))")
         if self.d_model % (2 * self.n_head):
             problems.append(f"d_model={self.d_model} must be divisible by 2*n_head={2 * self.n_head}")
         if self.image_size % (2 ** self.vision_layers):
@@ -254,9 +259,36 @@ def mask_tokens(x0, block_len, mask_id, rule="block", p_full=0.25, p_full_first=
     return torch.where(masked, torch.full_like(x0, mask_id), x0), masked
 
 
+def soft_bin_targets(u, N_b, sigma):
+    """Ordinal soft target [..., N_b] for values u [...] in [-1, 1]: the mass that a Gaussian of width sigma
+    (in bins) around u puts on each bin, renormalized over the N_b bins (the histogram loss, HL-Gauss).
+    The bins are an ordered quantity: one-hot cross-entropy treats a near miss like a far one, this
+    target does not. sigma = 0 is exactly the one-hot of to_bins(u), the paper's target."""
+    if sigma == 0:
+        return F.one_hot(to_bins(u, N_b), N_b).float()
+    x = (u.float().clamp(-1, 1) + 1) / 2 * N_b                     # u in bin units: bin i covers [i, i+1)
+    edges = torch.arange(N_b + 1, device=u.device, dtype=torch.float32)
+    cdf = torch.special.ndtr((edges - x[..., None]) / sigma)       # [..., N_b + 1]
+    mass = cdf[..., 1:] - cdf[..., :-1]
+    return mass / mass.sum(-1, keepdim=True).clamp_min(1e-12)
+
+
+def in_paint_prefix(masked, n_given, block_len):
+    """Training-time real-time chunking: sample i's first n_given[i] tokens are given (never masked, so no
+    loss), and the rest of the block they end in is fully masked, as at inference, where the executed
+    actions are frozen and the remainder of their block starts from [MASK]. n_given = 0 leaves a row as it
+    was. masked [N, K*B] bool, n_given [N] -> [N, K*B] bool."""
+    j = torch.arange(masked.shape[1], device=masked.device)[None]   # [1, K*B]
+    n = n_given.to(masked.device)[:, None]                          # [N, 1]
+    given = j < n
+    rest_of_block = (j // block_len == n // block_len) & (n > 0)
+    return (masked | rest_of_block) & ~given
+
+
 def masked_cross_entropy(logits, target, masked):
-    """Paper's loss: cross-entropy averaged over masked tokens only; 0 (with a gradient) if none is masked."""
-    ce = F.cross_entropy(logits.flatten(0, 1), target.flatten(), reduction="none").view_as(target)
+    """Paper's loss: cross-entropy averaged over masked tokens only; 0 (with a gradient) if none is masked.
+    logits [N, T, C]; target [N, T] class ids, or [N, T, C] probabilities (soft targets); masked [N, T]."""
+    ce = F.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1), reduction="none").view(masked.shape)
     return (ce * masked).sum() / masked.sum().clamp_min(1)
 
 
@@ -433,8 +465,12 @@ class TBDVLA(nn.Module):
 
     def answer_bins(self, goal, state):
         """Bins [N, n_ans] of the grounding answer gx gy, then of the offset (goal - state[:2]) / 2 from the
-        agent to it: arithmetic on the answer, written into the prompt like a calculator's result."""
-        goal = goal.to(state.device).float()
+        agent to it: arithmetic on the answer, written into the prompt like a calculator's result. The goal
+        is first quantized to its bin centre, because at inference the answer is a bin: so training and
+        inference compute the offset from the same number."""
+        if self.cfg.goal_offset and state.shape[1] < 2:
+            raise ValueError(f"goal_offset needs state[:, :2] to be the agent's position, but D_s={state.shape[1]}")
+        goal = self.centres[to_bins(goal.to(state.device).float().clamp(-1, 1), self.cfg.N_b)]  # as decoded at inference
         parts = [goal] + ([(goal - state[:, :2].float()) / 2] if self.cfg.goal_offset else [])
         return to_bins(torch.cat(parts, 1).clamp(-1, 1), self.cfg.N_b)
 
@@ -468,23 +504,34 @@ class TBDVLA(nn.Module):
                              "position); without grounding labels train with goal_query=False")
         goal = batch["ground.goal"] if c.goal_query else None
         prefix = self.embed_prefix(batch["observation.image"], batch["observation.state"], batch["task"], goal)
-        x0 = to_bins(normalize(action, self.action_lo, self.action_hi), c.N_b).view(-1, KB)  # [N, H_p, D_a] -> [N, K*B]
+        u = normalize(action, self.action_lo, self.action_hi).reshape(-1, KB)   # [N, H_p, D_a] -> [N, K*B]
+        x0 = to_bins(u, c.N_b)
         clean = shift_blocks(x0 + tok.bin0, self.B, tok.MASK)
         noisy, masked = mask_tokens(x0 + tok.bin0, self.B, tok.MASK, c.mask_rule, c.p_full, c.p_full_first, generator)
+        if "action.prefix_steps" in batch:                                # training-time RTC: a given prefix
+            masked = in_paint_prefix(masked, batch["action.prefix_steps"] * c.D_a, self.B)
+            noisy = torch.where(masked, tok.MASK, x0 + tok.bin0)
         x = torch.cat([prefix, self.embed(clean), self.embed(noisy)], 1)  # [N, L, d]
         h = self.forward(x, self.pos, self.mask)
-        action_loss = masked_cross_entropy(self.bin_logits(h[:, P + KB:]), x0, masked)
-        out = {"action_loss": action_loss}
+        target = soft_bin_targets(u, c.N_b, c.target_sigma)                # [N, K*B, N_b]
+        logits = self.bin_logits(h[:, P + KB:])                           # [N, K*B, N_b]
+        action_loss = masked_cross_entropy(logits, target, masked)
+        with torch.no_grad():   # per block, for the log: block 0 has no clean context and is executed first
+            per_block = [masked_cross_entropy(logits[:, b], target[:, b], masked[:, b])
+                         for b in (slice(k * self.B, (k + 1) * self.B) for k in range(self.K))]
+        out = {"action_loss": action_loss, "block_loss": torch.stack(per_block)}
         loss = action_loss
         if self.G and "ground.xy" in batch:
             g = self.bin_logits(h[:, self.V: self.V + self.G], extra=1)   # bins + ABSENT, [N, G, N_b + 1]
-            xy = to_bins(batch["ground.xy"].clamp(-1, 1), c.N_b).flatten(1)  # [N, C, 2] -> [N, G]
-            present = batch["ground.present"].bool().repeat_interleave(2, 1)  # [N, C] -> [N, G]
-            target = torch.where(present, xy, c.N_b)                       # index N_b = ABSENT
-            out["ground_loss"] = F.cross_entropy(g.flatten(0, 1), target.flatten())
+            xy = soft_bin_targets(batch["ground.xy"].flatten(1), c.N_b, c.target_sigma)  # [N, C, 2] -> [N, G, N_b]
+            present = batch["ground.present"].bool().repeat_interleave(2, 1)[..., None]  # [N, C] -> [N, G, 1]
+            absent = F.one_hot(torch.tensor(c.N_b, device=g.device), c.N_b + 1).float()  # ABSENT stays one-hot
+            target = torch.where(present, F.pad(xy, (0, 1)), absent)                    # [N, G, N_b + 1]
+            out["ground_loss"] = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
         if c.goal_query:
             g = self.bin_logits(h[:, self.goal_at: self.goal_at + 2])     # [N, 2, N_b]
-            goal_loss = F.cross_entropy(g.flatten(0, 1), to_bins(goal.clamp(-1, 1), c.N_b).flatten())
+            target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)   # [N, 2, N_b]
+            goal_loss = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
             out["ground_loss"] = out.get("ground_loss", 0.0) + goal_loss
         if "ground_loss" in out:
             loss = loss + c.ground_weight * out["ground_loss"]
@@ -509,15 +556,22 @@ class TBDVLA(nn.Module):
         grounding_passes, goal [N, 2] (the answer used), logits per denoising pass).
         """
         c, tok, B, P, KB = self.cfg, self.tok, self.B, self.P, self.K * self.B
-        horizon, n_d, decoding = horizon or c.H_a, n_d or c.n_d, decoding or c.decoding
+        horizon, n_d = c.H_a if horizon is None else horizon, c.n_d if n_d is None else n_d
+        decoding = c.decoding if decoding is None else decoding
         if not 1 <= horizon <= c.H_p:
             raise ValueError(f"horizon={horizon} must lie in [1, H_p={c.H_p}]")
+        if not 1 <= n_d <= B:
+            raise ValueError(f"n_d={n_d} denoising steps per block must lie in [1, B={B}]")
+        if decoding not in ("expectation", "argmax"):
+            raise ValueError(f"decoding={decoding!r} is not 'expectation' or 'argmax'")
         image, state, tasks = obs["observation.image"], obs["observation.state"], obs["task"]
         tasks = [tasks] * image.shape[0] if isinstance(tasks, str) else list(tasks)
         prefix = self.embed_prefix(image, state, tasks)
         N, K_exec = image.shape[0], -(-horizon // c.m)
         bins = torch.full((N, K_exec * B), -1, dtype=torch.long, device=image.device)  # -1 = still masked
         probs = torch.zeros(N, K_exec * B, c.N_b, device=image.device)
+        if frozen is not None and frozen.shape[1] == 0:
+            frozen = None                                                   # nothing executed yet: nothing frozen
         if frozen is not None:
             nf = frozen.shape[1]
             if frozen.shape[0] != N or nf % c.D_a or nf > K_exec * B or frozen.min() < 0 or frozen.max() >= c.N_b:
@@ -584,23 +638,28 @@ class TBDPolicy:
       'none'  - ignore them and execute the new chunk from index 0
       'naive' - execute the new chunk from index L, without in-painting
       'rtc'   - freeze them as the chunk's first L actions (hard in-painting), execute from index L
-    The first chunk of an episode is planned synchronously: nothing has been executed yet.
+    freeze picks which tokens stand for an executed action: 'executed' - the bins of the value that was
+    executed (an expectation, which can lie a whole bin away from the argmax near rest); 'tokens' - the
+    committed token ids of the previous chunk. The first chunk of an episode is planned synchronously:
+    nothing has been executed yet.
     """
 
-    def __init__(self, model, H_a=None, n_d=None, decoding=None, latency=0, rtc="rtc"):
+    def __init__(self, model, H_a=None, n_d=None, decoding=None, latency=0, rtc="rtc", freeze="executed"):
         c = model.cfg
         self.model, self.H_a, self.n_d, self.decoding = model, H_a or c.H_a, n_d, decoding
-        self.latency, self.rtc = latency, rtc
+        self.latency, self.rtc, self.freeze = latency, rtc, freeze
         self.trace = None                         # set to a list to record every denoising step
         if rtc not in ("none", "naive", "rtc"):
             raise ValueError(f"rtc={rtc!r} is not 'none', 'naive' or 'rtc'")
+        if freeze not in ("executed", "tokens"):
+            raise ValueError(f"freeze={freeze!r} is not 'executed' or 'tokens'")
         if not 0 <= latency <= self.H_a or (rtc != "none" and self.H_a + latency > c.H_p):
             raise ValueError(f"need 0 <= latency <= H_a and H_a + latency <= H_p; got H_a={self.H_a}, "
                              f"latency={latency}, H_p={c.H_p}")
         self.reset()
 
     def reset(self):
-        self.queue, self.history, self.prev = [], [], None
+        self.queue, self.history, self.prev_tokens = [], [], None
         self.passes, self.chunks, self.grounding_passes = 0, 0, 0
 
     def select_action(self, obs):
@@ -611,16 +670,20 @@ class TBDPolicy:
         self.history = (self.history + [obs])[-(self.latency + 1):]
         if not self.queue:
             L, c = self.latency, self.model.cfg
-            first = self.prev is None
+            first = self.prev_tokens is None
             start = 0 if first or self.rtc == "none" else L
             frozen = None
             if not first and self.rtc == "rtc" and L:
-                s0 = (self.prev_start + self.H_a - L) * c.D_a                 # last L executed timesteps
-                frozen = self.prev[:, s0: s0 + L * c.D_a]
+                t0 = self.prev_start + self.H_a - L                           # the last L executed timesteps
+                if self.freeze == "tokens":
+                    frozen = self.prev_tokens[:, t0 * c.D_a: (t0 + L) * c.D_a]
+                else:                                                         # [N, L, D_a] -> [N, L*D_a]
+                    executed = normalize(self.prev_actions[:, t0: t0 + L], self.model.action_lo, self.model.action_hi)
+                    frozen = to_bins(executed, c.N_b).flatten(1)
             out = self.model.predict_action_chunk(obs if first else self.history[0], horizon=start + self.H_a,
                                                   n_d=self.n_d, decoding=self.decoding, frozen=frozen,
                                                   trace=self.trace)
-            self.prev, self.prev_start = out["tokens"], start
+            self.prev_tokens, self.prev_actions, self.prev_start = out["tokens"], out["actions"], start
             self.passes, self.chunks = self.passes + out["passes"], self.chunks + 1
             self.grounding_passes += out["grounding_passes"]
             self.queue = list(out["actions"][:, start: start + self.H_a].unbind(1))

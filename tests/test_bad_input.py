@@ -68,3 +68,31 @@ def test_unknown_config_keys_are_named():
 def test_a_horizon_outside_the_chunk_is_refused(model, obs):
     with pytest.raises(ValueError, match="horizon"):
         model.predict_action_chunk(obs, horizon=17)
+
+
+def test_the_computed_offset_needs_a_position_in_the_state():
+    """With D_s = 1, goal - state[:, :2] would broadcast [N, 2] - [N, 1] and give 4 bins without a word."""
+    from conftest import make_model
+    model = make_model(D_s=1)
+    obs = make_obs(model.cfg)
+    with pytest.raises(ValueError, match="goal_offset needs state"):
+        model.loss({**obs, "action": torch.zeros(3, 16, 2), "ground.goal": torch.zeros(3, 2)})
+    plain = make_model(D_s=1, goal_offset=False)                     # without the offset, D_s = 1 is fine
+    assert torch.isfinite(plain.loss({**obs, "action": torch.zeros(3, 16, 2), "ground.goal": torch.zeros(3, 2)})["loss"])
+
+
+@pytest.mark.parametrize("kw, msg", [(dict(horizon=0), "horizon=0"), (dict(n_d=0), "n_d=0"), (dict(n_d=-1), "n_d=-1"),
+                                     (dict(decoding="expectaton"), "expectaton")])
+def test_decoder_settings_that_would_silently_change_meaning_are_refused(model, obs, kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        model.predict_action_chunk(obs, **kw)
+
+
+def test_an_empty_frozen_prefix_means_nothing_is_frozen(model, obs):
+    a = model.predict_action_chunk(obs, frozen=torch.zeros(3, 0, dtype=torch.long))
+    assert torch.equal(a["tokens"], model.predict_action_chunk(obs)["tokens"])
+
+
+def test_a_width_the_vision_stem_cannot_normalize_is_refused_in_the_config():
+    with pytest.raises(ValueError, match="d_model=36 must be divisible by 8"):
+        tiny_config(d_model=36, n_head=2)

@@ -5,11 +5,12 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import torch
 
 from conftest import tiny_config
 from data import reach2d as R
-from tbd_vla import TBDVLA
+from tbd_vla import TBDVLA, mask_tokens, normalize, soft_bin_targets, to_bins
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -22,20 +23,28 @@ def batch(n, seed):
             "ground.goal": torch.from_numpy(b["ground_goal"])}
 
 
-def test_loss_falls_clearly_within_a_few_dozen_steps():
+@pytest.mark.parametrize("sigma", [0.0, 1.0])
+def test_loss_falls_clearly_within_a_few_dozen_steps(sigma):
+    """With soft targets the cross-entropy cannot fall below the targets' entropy, so what must fall is
+    the excess over that floor (the KL divergence to the target); for one-hot targets the floor is 0."""
     torch.manual_seed(0)
-    model = TBDVLA(tiny_config(words=R.VOCAB, ground_colours=R.COLOUR_NAMES))
+    model = TBDVLA(tiny_config(words=R.VOCAB, ground_colours=R.COLOUR_NAMES, target_sigma=sigma))
     model.set_stats([-1, -1, -R.VMAX, -R.VMAX], [1, 1, R.VMAX, R.VMAX], [-R.VMAX] * 2, [R.VMAX] * 2)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     b = batch(16, 0)
     g = lambda: torch.Generator().manual_seed(0)            # the same masks each step: a fixed objective
-    first = model.loss(b, generator=g())["action_loss"].item()
+    c = model.cfg
+    u = normalize(b["action"], model.action_lo, model.action_hi).reshape(16, -1)
+    _, masked = mask_tokens(to_bins(u, c.N_b), model.B, -1, c.mask_rule, c.p_full, c.p_full_first, g())
+    p = soft_bin_targets(u, c.N_b, sigma)
+    floor = (-(p * p.clamp_min(1e-12).log()).sum(-1) * masked).sum() / masked.sum()
+    first = model.loss(b, generator=g())["action_loss"].item() - floor
     for _ in range(40):
         loss = model.loss(b, generator=g())["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()
-    last = model.loss(b, generator=g())["action_loss"].item()
+    last = model.loss(b, generator=g())["action_loss"].item() - floor
     assert last < 0.6 * first, (first, last)
 
 

@@ -1,31 +1,42 @@
 """The central test: one pass over the doubled layout gives what K separate inference passes give."""
 import torch
 
-from tbd_vla import masked_cross_entropy, mask_tokens, to_bins, normalize
+from tbd_vla import masked_cross_entropy, mask_tokens, normalize, soft_bin_targets, to_bins
 from test_no_leakage import layout_logits
 
 
 @torch.no_grad()
 def test_layout_logits_equal_the_cached_block_by_block_decoder(model, obs):
     """For every pass of predict_action_chunk (n_d = 1 and 2), the doubled layout fed the same context
-    (committed blocks in the clean stream, the pass's query in noisy slot k) gives the same logits."""
-    for n_d in (1, 2):
-        trace = []
-        out = model.predict_action_chunk(obs, horizon=model.cfg.H_p, n_d=n_d, trace=trace)
-        x0 = out["tokens"]                                         # all K blocks decoded
-        for p, lg in enumerate(out["logits"]):
-            k, s = trace[p]["block"], trace[p]["step"]
-            before = trace[p - 1]["tokens"] if s > 0 else torch.full_like(x0, -1)
-            blk = slice(k * model.B, (k + 1) * model.B)
-            xt = torch.full_like(x0, model.tok.MASK)
-            xt[:, blk] = torch.where(before[:, blk] < 0, model.tok.MASK, before[:, blk] + model.tok.bin0)
-            train_logits, _ = layout_logits(model, obs, x0, xt, goal=out["goal"])   # the answer it grounded
-            torch.testing.assert_close(train_logits[:, k], lg, atol=1e-4, rtol=1e-4)
+    (committed blocks in the clean stream, the pass's query in noisy slot k) gives the same logits: with
+    the answer the decoder grounded itself, and with a raw teacher-forced goal that is no bin centre (the
+    training path must quantize it as inference does before it computes the offset)."""
+    state, offset_bins = obs["observation.state"][:, :2], lambda goal: to_bins((goal - state) / 2, model.cfg.N_b)
+    for seed in range(100):                  # a raw goal whose unquantized offset would land in other bins
+        raw = torch.rand(3, 2, generator=torch.Generator().manual_seed(seed)) * 1.6 - 0.8
+        if not torch.equal(offset_bins(raw), offset_bins(model.centres[to_bins(raw, model.cfg.N_b)])):
+            break
+    else:
+        raise AssertionError("no raw goal found whose offset bins depend on the quantization")
+    for goal in (None, raw):
+        for n_d in (1, 2):
+            trace = []
+            out = model.predict_action_chunk(obs, horizon=model.cfg.H_p, n_d=n_d, trace=trace, goal=goal)
+            x0 = out["tokens"]                                         # all K blocks decoded
+            for p, lg in enumerate(out["logits"]):
+                k, s = trace[p]["block"], trace[p]["step"]
+                before = trace[p - 1]["tokens"] if s > 0 else torch.full_like(x0, -1)
+                blk = slice(k * model.B, (k + 1) * model.B)
+                xt = torch.full_like(x0, model.tok.MASK)
+                xt[:, blk] = torch.where(before[:, blk] < 0, model.tok.MASK, before[:, blk] + model.tok.bin0)
+                train_logits, _ = layout_logits(model, obs, x0, xt, goal=out["goal"] if goal is None else raw)
+                torch.testing.assert_close(train_logits[:, k], lg, atol=1e-4, rtol=1e-4)
 
 
-def cached_block_losses(model, obs, x0, xt, masked):
+def cached_block_losses(model, obs, x0, xt, masked, target=None):
     """The loss computed the inference way: prefill, then for each block a query pass on the KV cache
-    followed by writing the clean block. K separate passes instead of one."""
+    followed by writing the clean block. K separate passes instead of one. target: the soft targets
+    [N, K*B, N_b] (default: one-hot on x0)."""
     tok, P, B, KB = model.tok, model.P, model.B, model.K * model.B
     cache = [dict() for _ in model.blocks]
     prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], obs["ground.goal"])
@@ -41,7 +52,7 @@ def cached_block_losses(model, obs, x0, xt, masked):
             c = list(range(P + (k + 1) * B, P + (k + 2) * B))
             model.forward(model.embed(x0[:, k * B: (k + 1) * B] + tok.bin0), model.pos[c], model.mask[c][:, cached + c], cache, B)
             cached = cached + c
-    return masked_cross_entropy(torch.cat(logits, 1), x0, masked)
+    return masked_cross_entropy(torch.cat(logits, 1), x0 if target is None else target, masked)
 
 
 @torch.no_grad()
@@ -51,9 +62,10 @@ def test_doubled_layout_loss_equals_k_separate_cached_passes(model, obs):
     action = torch.rand(N, model.cfg.H_p, model.cfg.D_a, generator=g) * 2 - 1
     obs = {**obs, "ground.goal": torch.rand(N, 2, generator=g) * 2 - 1}     # teacher-forced goal answers
     batch = {**obs, "action": action}
-    x0 = to_bins(normalize(action, model.action_lo, model.action_hi), model.cfg.N_b).view(N, -1)
+    u = normalize(action, model.action_lo, model.action_hi).view(N, -1)
+    x0, target = to_bins(u, model.cfg.N_b), soft_bin_targets(u, model.cfg.N_b, model.cfg.target_sigma)
     for rule in ("token", "block"):
         model.cfg.mask_rule = rule
         xt, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, rule, generator=torch.Generator().manual_seed(2))
         one_pass = model.loss(batch, generator=torch.Generator().manual_seed(2))["action_loss"]
-        torch.testing.assert_close(one_pass, cached_block_losses(model, obs, x0, xt, masked), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(one_pass, cached_block_losses(model, obs, x0, xt, masked, target), atol=1e-5, rtol=1e-5)
