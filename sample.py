@@ -49,8 +49,10 @@ def to_batch(obs_list, device):
             "task": [o["task"] for o in obs_list]}
 
 
-def evaluate(policy, seeds, device="cpu", perturb=None):
-    """Run one episode per seed, all in one batch, and return (successes, per-episode success list)."""
+def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None):
+    """Run one episode per seed, all in one batch, and return (successes, per-episode success list).
+    `outcomes` (a dict) receives how each failure ended: 'touched' (a distractor) or 'timeout', and the
+    final distance to the named target."""
     envs = [reach2d.Reach2D(perturb=perturb) for _ in seeds]
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
     done, success = [False] * len(envs), [False] * len(envs)
@@ -62,17 +64,22 @@ def evaluate(policy, seeds, device="cpu", perturb=None):
                 continue
             obs[i], _, terminated, truncated, info = env.step(actions[i])
             done[i], success[i] = terminated or truncated, info["is_success"]
+            if done[i] and outcomes is not None:
+                end = "success" if success[i] else "touched" if info["touched_distractor"] else "timeout"
+                outcomes.setdefault(end, []).append(float(np.linalg.norm(env.pos - env.goal)))
     return sum(success), success
 
 
-def chunk_latency_ms(model, seeds, n_d=None, decoding=None, horizon=None, warmup=5, repeats=50, device="cpu"):
-    """Median wall time of one predict_action_chunk call at batch 1, after warm-up."""
+def chunk_latency_ms(model, seeds, n_d=None, decoding=None, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0):
+    """Median wall time of one predict_action_chunk call at batch 1, after warm-up (with RTC, the first
+    frozen_steps timesteps are in-painted, as the policy does, so a fully frozen block costs no pass)."""
+    frozen = torch.zeros(1, frozen_steps * model.cfg.D_a, dtype=torch.long, device=device) if frozen_steps else None
     env = reach2d.Reach2D()
     obs = [to_batch([env.reset(int(s))], device) for s in seeds[: max(1, min(len(seeds), repeats))]]
     times = []
     for i in range(warmup + repeats):
         t0 = time.perf_counter()
-        model.predict_action_chunk(obs[i % len(obs)], horizon=horizon, n_d=n_d, decoding=decoding)
+        model.predict_action_chunk(obs[i % len(obs)], horizon=horizon, n_d=n_d, decoding=decoding, frozen=frozen)
         if device == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
@@ -80,21 +87,26 @@ def chunk_latency_ms(model, seeds, n_d=None, decoding=None, horizon=None, warmup
 
 
 def run_eval(model, episodes=200, n_d=None, decoding=None, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0,
-             perturb=None):
+             perturb=None, freeze="executed"):
     seeds = list(range(seed_offset, seed_offset + episodes))           # held-out: below TRAIN_SEED_MIN
     if max(seeds) >= reach2d.TRAIN_SEED_MIN:
         raise ValueError(f"evaluation seeds must stay below {reach2d.TRAIN_SEED_MIN} (training seeds)")
-    policy = TBDPolicy(model, H_a=H_a, n_d=n_d, decoding=decoding, latency=latency, rtc=rtc)
-    wins, _ = evaluate(policy, seeds, device, perturb)
+    policy = TBDPolicy(model, H_a=H_a, n_d=n_d, decoding=decoding, latency=latency, rtc=rtc, freeze=freeze)
+    outcomes = {}
+    wins, _ = evaluate(policy, seeds, device, perturb, outcomes)
     lo, hi = wilson_interval(wins, len(seeds))
+    timeouts = outcomes.get("timeout", [])
     horizon = policy.H_a + (latency if rtc != "none" else 0)
     return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
-            "latency_ms_median": chunk_latency_ms(model, seeds, n_d, decoding, horizon, device=device),
+            "latency_ms_median": chunk_latency_ms(model, seeds, n_d, decoding, horizon, device=device,
+                                                  frozen_steps=latency if rtc == "rtc" else 0),
             "forward_passes_per_chunk": policy.passes / max(policy.chunks, 1),       # denoising passes
             "grounding_passes_per_chunk": policy.grounding_passes / max(policy.chunks, 1),
             "n_d": n_d or model.cfg.n_d, "decoding": decoding or model.cfg.decoding, "H_a": policy.H_a,
-            "latency": latency, "rtc": rtc, "threads": torch.get_num_threads(), "device": device,
-            "perturb": None if perturb is None else [perturb.kind, perturb.level]}
+            "latency": latency, "rtc": rtc, "freeze": freeze, "threads": torch.get_num_threads(), "device": device,
+            "perturb": None if perturb is None else [perturb.kind, perturb.level],
+            "touched": len(outcomes.get("touched", [])), "timeout": len(timeouts),        # how the failures ended
+            "timeout_near": sum(d < 2 * reach2d.R_TARGET for d in timeouts)}
 
 
 def format_result(r):
@@ -149,6 +161,9 @@ def main(argv=None):
     ap.add_argument("--H_a", type=int, default=None, help="executed actions per chunk")
     ap.add_argument("--latency", type=int, default=0, help="simulated inference latency L in env steps")
     ap.add_argument("--rtc", choices=["none", "naive", "rtc"], default="rtc", help="what to do with latency")
+    ap.add_argument("--freeze", choices=["executed", "tokens"], default="executed",
+                    help="RTC: in-paint the bins of the executed actions, or the previous chunk's argmax tokens")
+    ap.add_argument("--seed_offset", type=int, default=0, help="first held-out episode seed (a second block: 10000)")
     ap.add_argument("--json", default=None, help="write the results as JSON to this path")
     ap.add_argument("--gif", default=None, help="write an animated GIF of a few rollouts to this path")
     ap.add_argument("--gif_episodes", type=int, default=3)
@@ -160,7 +175,8 @@ def main(argv=None):
     model, _ = load_checkpoint(args.ckpt, device)
     model.eval()
     perturb = Perturbation(args.perturb, args.level) if args.perturb else None
-    r = run_eval(model, args.episodes, args.n_d, args.decoding, args.H_a, args.latency, args.rtc, device, perturb=perturb)
+    r = run_eval(model, args.episodes, args.n_d, args.decoding, args.H_a, args.latency, args.rtc, device,
+                 seed_offset=args.seed_offset, perturb=perturb, freeze=args.freeze)
     print(format_result(r))
     if args.json:
         with open(args.json, "w") as f:

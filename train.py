@@ -38,20 +38,25 @@ device = "auto"              # 'auto' picks cuda, then mps, then cpu
 compile = False              # torch.compile the model for training (the uncompiled model is saved)
 # optimisation (paper: AdamW, weight decay 0.01, warmup, cosine decay; lr sized for training from scratch)
 batch_size = 32
-max_iters = 5000
+max_iters = 3600
 learning_rate = 2e-3
 min_lr = 1e-4
 warmup_iters = 200
+decay_iters = 1000           # lr holds at learning_rate, then decays (cosine) over the last decay_iters steps; 0 = all
 weight_decay = 0.01
 grad_clip = 1.0
 # data
 noise_frac = 0.6             # share of rollouts driven by a noisy expert (labels stay clean)
 noise_std = 0.02             # action noise, arena units per step
 stats_samples = 2048         # samples used for the MinMax normalization statistics
+prefix_frac = 0.0            # training-time RTC: share of samples whose first d ~ U{1..prefix_max} actions are given
+prefix_max = 8               # the largest latency trained for (L <= H_p - H_a)
+prefix_noise = 0.0           # 0: the given prefix is the expert's; > 0: a perturbed expert's, labels correct it
 # logging, checkpoints, evaluation
 log_interval = 100
 ckpt_interval = 1000
 eval_episodes = 200
+eval_block2 = 10000          # the final evaluation also runs seeds eval_block2.. (a second held-out block; -1 = skip)
 dataset = ""                 # a .npz episode file (data/episodes.py); "" = fresh Reach2D scenes every batch
 eval_interval = 0            # also evaluate every this many steps (0: only at the end); bench.py's training curve
 # model: every TBDConfig field can be overridden too (--d_model=96, --mask_rule=token, ...)
@@ -94,6 +99,8 @@ def to_torch(b, device):
     t = lambda x: torch.from_numpy(x).to(device)
     out = {"observation.image": t(b["image"]), "observation.state": t(b["state"]), "task": b["task"],
            "action": t(b["action"])}
+    if "prefix_steps" in b and b["prefix_steps"].any():             # training-time RTC, when switched on
+        out["action.prefix_steps"] = t(b["prefix_steps"])
     for src, dst in (("ground_xy", "ground.xy"), ("ground_present", "ground.present"), ("ground_goal", "ground.goal")):
         if src in b:                                  # grounding labels are optional in a dataset file
             out[dst] = t(b[src])
@@ -101,10 +108,12 @@ def to_torch(b, device):
 
 
 def lr_at(it):
-    """Linear warmup, then cosine decay from learning_rate to min_lr at max_iters."""
+    """Linear warmup, a constant phase, then cosine decay to min_lr at max_iters over the last decay_iters
+    steps (warmup-stable-decay); decay_iters = 0 decays over all the steps after the warmup (plain cosine)."""
     if it < warmup_iters:
         return learning_rate * (it + 1) / warmup_iters
-    frac = min(1.0, (it - warmup_iters) / max(1, max_iters - warmup_iters))
+    span = decay_iters or max_iters - warmup_iters
+    frac = min(1.0, max(0.0, it - (max_iters - span)) / max(1, span))
     return min_lr + 0.5 * (1 + math.cos(math.pi * frac)) * (learning_rate - min_lr)
 
 
@@ -229,7 +238,8 @@ def main():
         r = run_eval(model, eval_episodes, device=dev)
         model.train()
         log("EVAL " + json.dumps({"iter": it, "train_seconds": t1 - t0 - eval_time,   # evaluations excluded
-                                  "success_rate": r["success_rate"], "episodes": r["episodes"]}), flush=True)
+                                  "success_rate": r["success_rate"], "episodes": r["episodes"], "touched": r["touched"],
+                                  "timeout": r["timeout"], "timeout_near": r["timeout_near"]}), flush=True)
         eval_time += time.time() - t1
         return r, time.time() - t1
 
@@ -238,7 +248,10 @@ def main():
         for g in opt.param_groups:
             g["lr"] = lr_at(iter_num)
         n = batch_size // world
-        batch = to_torch(data.batch(rng, n) if data else reach2d.training_batch(rng, n, cfg.H_p, noise_frac, noise_std), dev)
+        b = data.batch(rng, n) if data else reach2d.training_batch(rng, n, cfg.H_p, noise_frac, noise_std,
+                                                                    prefix_frac=prefix_frac, prefix_max=prefix_max,
+                                                                    prefix_noise=prefix_noise)
+        batch = to_torch(b, dev)
         with autocast:
             out = loss_fn(batch)
         opt.zero_grad(set_to_none=True)
@@ -250,7 +263,9 @@ def main():
             el = time.time() - t0
             eta = el / max(1, iter_num - start_iter) * (max_iters - iter_num)
             g = f" ground {out['ground_loss'].item():.3f}" if "ground_loss" in out else ""
-            log(f"step {iter_num:5d}/{max_iters} | loss {out['loss'].item():.3f} (action {out['action_loss'].item():.3f}{g})"
+            blocks = " ".join(f"{v:.2f}" for v in out["block_loss"].tolist())
+            log(f"step {iter_num:5d}/{max_iters} | loss {out['loss'].item():.3f} (action {out['action_loss'].item():.3f}{g};"
+                f" per block {blocks})"
                 f" | lr {lr_at(iter_num - 1):.2e} | {1000 * (time.time() - t_last) / log_interval:.0f} ms/step"
                 f" | elapsed {el:.0f}s | ETA {eta:.0f}s", flush=True)
             t_last = time.time()
@@ -263,6 +278,12 @@ def main():
     if closed_loop:                                           # only the toy world can be evaluated
         result, took = evaluate_now(iter_num)
         log(f"eval ({took:.0f}s): {format_result(result)}")
+        if eval_block2 >= 0:                                  # the defaults were tuned on seeds 0..: check others
+            r2 = run_eval(model.eval(), eval_episodes, device=dev, seed_offset=eval_block2)
+            lo, hi = r2["ci95"]
+            log(f"eval, held-out block 2 (seeds {eval_block2}-{eval_block2 + eval_episodes - 1}): success "
+                f"{r2['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%})")
+            result["block2"] = r2
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()

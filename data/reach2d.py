@@ -188,7 +188,8 @@ def grounding_labels(targets, colours):
     return xy, present
 
 
-def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_frac=0.3, rest_steps=4):
+def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_frac=0.3, rest_steps=4,
+                   prefix_frac=0.0, prefix_max=8, prefix_noise=0.0):
     """`n` fresh training samples from training seeds: one random frame of one rollout per scene.
 
     The frame's time is uniform over the scene's approach time plus `rest_steps`, so frames of an agent
@@ -198,6 +199,13 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     is replaced by a random one, so that the velocity alone never tells the next action (without it the
     policy learned to continue its own velocity: the copycat shortcut of behaviour cloning). The labels are always the clean expert's next `horizon`
     actions from the frame's state.
+
+    Training-time real-time chunking: in a fraction `prefix_frac` of the samples the first d ~ U{1..prefix_max}
+    timesteps of the chunk are a given prefix (`prefix_steps` = d; 0 elsewhere), as the frozen, already
+    executed actions are at inference. With prefix_noise = 0 the prefix is the expert's own; with
+    prefix_noise > 0 it comes from a perturbed expert (a constant offset and per-step noise, each with a
+    standard deviation drawn from U(0, prefix_noise)), as an older, imperfect plan would be, and the
+    labels after it are the expert's correction from wherever the prefix left the agent.
     Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2],
     ground_xy [n, C, 2], ground_present [n, C], ground_goal [n, 2] (the named target's position),
     and the list of task strings.
@@ -223,11 +231,20 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     targets = np.stack([s["targets"] for s in scenes])
     colours = [s["colours"] for s in scenes]
     image = render(pos, targets, colours)
+    prefix, offset, jitter = np.zeros(n, np.int64), np.zeros((n, 2)), np.zeros((n, 1))
+    if prefix_frac > 0:                         # no extra draws otherwise: the default stream stays as it was
+        prefix = np.where(rng.random(n) < prefix_frac, rng.integers(1, prefix_max + 1, n), 0)
+        offset = rng.normal(size=(n, 2)) * rng.uniform(0, prefix_noise, (n, 1))
+        jitter = rng.uniform(0, prefix_noise, (n, 1))
     actions, p, v = [], pos.copy(), vel.copy()
-    for _ in range(horizon):                    # the clean expert's next `horizon` actions
-        a = clip_speed(expert_action(p, v, goal))
+    for t in range(horizon):                    # the clean expert's next `horizon` actions (after any prefix)
+        a = expert_action(p, v, goal)
+        if prefix_noise > 0:
+            a = a + (t < prefix)[:, None] * (offset + jitter * rng.normal(size=(n, 2)))
+        a = clip_speed(a)
         actions.append(a)
         p, v = np.clip(p + a, -1, 1), a
     xy, present = grounding_labels(targets, colours)
     return dict(image=image, state=state.astype(np.float32), action=np.stack(actions, 1).astype(np.float32),
-                ground_xy=xy, ground_present=present, ground_goal=goal.astype(np.float32), task=[s["task"] for s in scenes])
+                ground_xy=xy, ground_present=present, ground_goal=goal.astype(np.float32), task=[s["task"] for s in scenes],
+                prefix_steps=prefix)

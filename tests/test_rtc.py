@@ -3,9 +3,10 @@ import math
 
 import pytest
 import torch
+from hypothesis import given, settings, strategies as st
 
 from conftest import make_model, make_obs
-from tbd_vla import TBDPolicy
+from tbd_vla import TBDPolicy, in_paint_prefix, normalize, to_bins
 
 
 @torch.no_grad()
@@ -41,6 +42,9 @@ class Recorder:
     def __init__(self, model):
         self.model, self.cfg, self.calls = model, model.cfg, []
 
+    def __getattr__(self, name):                      # action_lo, action_hi, ...: the wrapped model's
+        return getattr(self.model, name)
+
     def predict_action_chunk(self, obs, **kw):
         out = self.model.predict_action_chunk(obs, **kw)
         self.calls.append({"obs": obs, "out": out, **kw})
@@ -55,20 +59,38 @@ def run_policy(model, steps, **kw):
     return rec, obs_seq, actions
 
 
-def test_first_chunk_is_synchronous_then_rtc_freezes_the_executed_tail():
+@pytest.mark.parametrize("freeze", ["executed", "tokens"])
+def test_first_chunk_is_synchronous_then_rtc_freezes_the_executed_tail(freeze):
     model = make_model()
+    model.set_stats([-2.0] * 4, [2.0] * 4, [-0.5, -0.2], [0.5, 0.3])
     H_a, L = 8, 3
-    rec, obs_seq, actions = run_policy(model, 2 * H_a + 1, H_a=H_a, latency=L, rtc="rtc")
+    rec, obs_seq, actions = run_policy(model, 2 * H_a + 1, H_a=H_a, latency=L, rtc="rtc", freeze=freeze)
     first, second, third = rec.calls
     assert first["frozen"] is None and first["obs"] is obs_seq[0] and first["horizon"] == H_a
     assert second["obs"] is obs_seq[H_a - L]                          # the stale observation
     D_a = model.cfg.D_a
-    torch.testing.assert_close(second["frozen"], first["out"]["tokens"][:, (H_a - L) * D_a: H_a * D_a])
+
+    def frozen_for(call, t0, env_steps):    # what stands for chunk timesteps t0..t0+L-1, run at env_steps
+        if freeze == "tokens":
+            return call["out"]["tokens"][:, t0 * D_a: (t0 + L) * D_a]
+        executed = torch.stack([actions[t] for t in env_steps], 1)                 # [N, L, D_a]
+        return to_bins(normalize(executed, model.action_lo, model.action_hi), model.cfg.N_b).flatten(1)
+
+    torch.testing.assert_close(second["frozen"], frozen_for(first, H_a - L, range(H_a - L, H_a)))
     assert second["horizon"] == L + H_a
     for i in range(H_a):                                              # executed from index L
         torch.testing.assert_close(actions[H_a + i], second["out"]["actions"][:, L + i])
     # later chunks freeze from the previous chunk's executed window [L, L + H_a)
-    torch.testing.assert_close(third["frozen"], second["out"]["tokens"][:, H_a * D_a: (H_a + L) * D_a])
+    torch.testing.assert_close(third["frozen"], frozen_for(second, H_a, range(2 * H_a - L, 2 * H_a)))
+
+
+def test_freezing_the_executed_value_differs_from_freezing_the_argmax_token():
+    """Expectation decoding executes sum_x p(x) c(x), which need not lie in the argmax bin: freeze='executed'
+    in-paints what the robot did, freeze='tokens' what the previous chunk's argmax said."""
+    model = make_model()
+    rec_e, _, _ = run_policy(model, 9, H_a=8, latency=2, rtc="rtc", freeze="executed")
+    rec_t, _, _ = run_policy(model, 9, H_a=8, latency=2, rtc="rtc", freeze="tokens")
+    assert not torch.equal(rec_e.calls[1]["frozen"], rec_t.calls[1]["frozen"])
 
 
 def test_naive_async_executes_from_L_without_in_painting_and_none_from_zero():
@@ -99,7 +121,37 @@ def test_single_observation_gives_a_single_action(model):
     assert TBDPolicy(model).select_action(single).shape == (model.cfg.D_a,)
 
 
-@pytest.mark.parametrize("kw", [dict(H_a=14, latency=4), dict(latency=9), dict(rtc="sometimes")])
+@pytest.mark.parametrize("kw", [dict(H_a=14, latency=4), dict(latency=9), dict(rtc="sometimes"), dict(freeze="argmax")])
 def test_impossible_latency_settings_are_refused(model, kw):
     with pytest.raises(ValueError):
         TBDPolicy(model, **kw)
+
+
+@settings(deadline=None, max_examples=40)
+@given(st.integers(1, 4), st.integers(1, 8), st.data())
+def test_training_time_rtc_gives_the_prefix_and_fully_masks_the_rest_of_its_block(K, B, data):
+    N = 6
+    masked = torch.rand(N, K * B, generator=torch.Generator().manual_seed(data.draw(st.integers(0, 99)))) < 0.5
+    n = torch.tensor(data.draw(st.lists(st.integers(0, K * B), min_size=N, max_size=N)))
+    out = in_paint_prefix(masked, n, B)
+    for i in range(N):
+        j = torch.arange(K * B)
+        if n[i] == 0:
+            assert torch.equal(out[i], masked[i]); continue
+        assert not out[i, : n[i]].any()                                    # given: never masked, no loss
+        boundary = (j >= n[i]) & (j // B == n[i] // B)
+        assert out[i, boundary].all()                                      # the rest of its block starts from [MASK]
+        later = j // B > n[i] // B
+        assert torch.equal(out[i, later], masked[i, later])                # later blocks follow the usual rule
+
+
+def test_the_loss_never_counts_a_given_prefix(model, obs):
+    """Changing the labels of the given prefix moves the loss only through the context, never as a target:
+    with every block after the prefix given too, nothing is left to predict and the loss is 0."""
+    c = model.cfg
+    action = torch.rand(3, c.H_p, c.D_a, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    batch = {**obs, "action": action, "ground.goal": torch.zeros(3, 2),
+             "action.prefix_steps": torch.full((3,), c.H_p)}
+    assert model.loss(batch)["action_loss"].item() == 0.0
+    batch["action.prefix_steps"] = torch.tensor([1, 4, 7])
+    assert model.loss(batch)["action_loss"].item() > 0.0

@@ -102,3 +102,32 @@ def test_training_labels_are_the_clean_experts_next_actions():
     b = R.training_batch(np.random.default_rng(0), 4, 16, noise_frac=1.0)
     assert b["action"].shape == (4, 16, 2) and b["image"].dtype == np.uint8
     assert (np.linalg.norm(b["action"], axis=-1) <= R.VMAX + 1e-6).all()
+
+
+def _replay(b, i, goal):
+    """Yield (t, label, the clipped expert action from the state the labels have reached)."""
+    p, v = b["state"][i, :2].astype(np.float64), b["state"][i, 2:].astype(np.float64)
+    for t, a in enumerate(b["action"][i].astype(np.float64)):
+        yield t, a, R.clip_speed(R.expert_action(p, v, goal))
+        p, v = np.clip(p + a, -1, 1), a
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.03])
+def test_a_training_prefix_is_given_and_the_labels_after_it_are_the_experts_correction(noise):
+    b = R.training_batch(np.random.default_rng(1), 32, 16, prefix_frac=1.0, prefix_max=8, prefix_noise=noise)
+    d = b["prefix_steps"]
+    assert ((d >= 1) & (d <= 8)).all() and len(set(d.tolist())) > 3
+    off_expert = 0
+    for i in range(32):
+        for t, a, expert in _replay(b, i, b["ground_goal"][i].astype(np.float64)):
+            if t >= d[i] or noise == 0:                          # after the prefix: the expert, from where it got to
+                np.testing.assert_allclose(a, expert, atol=1e-5)
+            else:
+                off_expert += not np.allclose(a, expert, atol=1e-5)
+    assert (off_expert > 0) == (noise > 0)                       # a perturbed prefix differs from the expert
+
+
+def test_without_training_prefixes_the_batch_stream_is_unchanged():
+    a = R.training_batch(np.random.default_rng(3), 8, 16)
+    b = R.training_batch(np.random.default_rng(3), 8, 16, prefix_frac=0.0, prefix_noise=0.0)
+    assert all(np.array_equal(a[k], b[k]) for k in ("image", "state", "action")) and not b["prefix_steps"].any()
