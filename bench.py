@@ -25,20 +25,46 @@ from tbd_vla import TBDConfig, TBDVLA, load_checkpoint
 ROOT = os.path.dirname(os.path.abspath(__file__))
 
 
-def train_run(name, args, overrides, budget):
-    """Train (or reuse) runs/<name>/ckpt.pt with train.py; returns (model, wall seconds or None if reused)."""
-    out = os.path.join(args.runs, name)
-    ckpt = os.path.join(out, "ckpt.pt")
-    wall = None
-    if not os.path.exists(ckpt) or args.retrain:
-        cmd = [sys.executable, "train.py", f"--out_dir={out}", "--eval_episodes=0", *budget,
+def run_name(overrides, seed):
+    tag = "_".join(f"{k}{v}" for k, v in overrides.items()) or "default"
+    return f"{tag}_seed{seed}"
+
+
+def train_run(name, args, overrides, budget, seed=0, curve=False):
+    """Train (or reuse) runs/<name>_seed<seed>/ckpt.pt with train.py; returns (model, its training curve).
+
+    With curve=True the run evaluates every --eval_interval steps on the held-out episodes and the log is
+    kept in the run's folder as train.log; the curve is the list of its EVAL lines (empty if none)."""
+    out = os.path.join(args.runs, f"{name}_seed{seed}" if name else run_name(overrides, seed))
+    ckpt, log_path = os.path.join(out, "ckpt.pt"), os.path.join(out, "train.log")
+    if args.reuse_only and not os.path.exists(ckpt):
+        return None, []                                       # reported as "not trained" by the caller
+    if not os.path.exists(ckpt) or args.retrain or (curve and not os.path.exists(log_path)):
+        evals = [f"--eval_interval={args.eval_interval}", f"--eval_episodes={args.episodes}", "--eval_block2=-1"] \
+            if curve else ["--eval_episodes=0"]
+        cmd = [sys.executable, "train.py", f"--out_dir={out}", f"--seed={seed}", *evals, *budget,
                *(f"--{k}={v}" for k, v in overrides.items())]
-        print(f"  training {name}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
-        t0 = time.time()
-        subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
-        wall = time.time() - t0
+        print(f"  training: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
+        log = subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True).stdout
+        with open(log_path, "w") as f:
+            f.write(log)
     model, _ = load_checkpoint(ckpt, args.device)
-    return model.eval(), wall
+    lines = open(log_path).read().splitlines() if os.path.exists(log_path) else []
+    return model.eval(), [json.loads(l.split("EVAL ", 1)[1]) for l in lines if l.startswith("EVAL ")]
+
+
+def pooled(results):
+    """Success pooled over the seeds' episodes, with its Wilson interval, and each seed's own rate."""
+    wins = sum(round(r["success_rate"] * r["episodes"]) for r in results)
+    n = sum(r["episodes"] for r in results)
+    lo, hi = wilson_interval(wins, n)
+    each = " / ".join(f"{100 * r['success_rate']:.1f}" for r in results)
+    return f"{wins / n:.1%} [{lo:.0%}, {hi:.0%}] ({each})"
+
+
+def time_to(curve, target):
+    hit = next((e for e in curve if e["success_rate"] >= target), None)
+    return f"{hit['train_seconds']:.0f} s (step {hit['iter']})" if hit else "not reached"
 
 
 def cell(r):
@@ -72,8 +98,7 @@ def part_design(args):
     print("| configuration | stands for | success [95% CI] | latency/chunk (ms) | passes/chunk (counted) | ceil(H_a/m)*n_d |")
     print("|---|---|---|---|---|---|")
     for name, peer, over, ev in rows:
-        tag = "default" if not over else "_".join(f"{k}{v}" for k, v in over.items())
-        model, _ = train_run(tag, args, over, args.budget)
+        model, _ = train_run("", args, over, args.budget)
         r = run_eval(model, args.episodes, device=args.device, **ev)
         n_d = ev.get("n_d", model.cfg.n_d)
         print(f"| {name} | {peer} | {cell(r)} | {r['latency_ms_median']:.1f} | {r['forward_passes_per_chunk']:.2f} | "
@@ -81,23 +106,46 @@ def part_design(args):
 
 
 # ---- 2. latency and real-time chunking --------------------------------------------------------------
+LATENCY_ROWS = [  # (row, train overrides, policy settings)
+    ("no RTC: stale obs, execute from index 0", {}, dict(rtc="none")),
+    ("naive async: execute from index L", {}, dict(rtc="naive")),
+    ("RTC: in-paint the L executed actions", {}, dict(rtc="rtc")),
+    ("RTC, frozen as the argmax tokens", {}, dict(rtc="rtc", freeze="tokens")),
+    ("RTC + training-time RTC, expert prefixes", {"prefix_frac": 0.3}, dict(rtc="rtc")),
+    ("RTC + training-time RTC, corrected prefixes", {"prefix_frac": 0.3, "prefix_noise": 0.02}, dict(rtc="rtc")),
+    ("naive + training-time RTC, corrected prefixes", {"prefix_frac": 0.3, "prefix_noise": 0.02}, dict(rtc="naive")),
+]
+
+
 def part_latency(args):
-    model, _ = train_run("default", args, {}, args.budget)
-    print("\n### Latency and real-time chunking (delay L in environment steps)\n")
-    print("| L | no RTC (stale obs, from index 0) | naive async (from index L) | RTC (in-paint L, from index L) |")
-    print("|---|---|---|---|")
+    print(f"\n### Latency and real-time chunking (delay L in environment steps; training seeds {args.seeds}, "
+          f"{args.episodes} episodes each; pooled success [95% CI] (each seed))\n")
+    print("| method | " + " | ".join(f"L={L}" for L in args.latencies) + " |")
+    print("|---|" + "---|" * len(args.latencies))
     results = {}
+    for row, over, ev in LATENCY_ROWS:
+        models = [m for m in (train_run("", args, over, args.budget, seed)[0] for seed in args.seeds) if m is not None]
+        if len(models) < len(args.seeds):
+            print(f"| {row} | " + " | ".join(["not trained"] * len(args.latencies)) + " |")
+            for L in args.latencies:
+                results[row, L] = float("nan")
+            continue
+        cells = []
+        for L in args.latencies:
+            rs = [run_eval(m, args.episodes, latency=L, device=args.device, **ev) for m in models]
+            results[row, L] = sum(r["success_rate"] for r in rs) / len(rs)
+            cells.append(pooled(rs))
+        print(f"| {row} | " + " | ".join(cells) + " |", flush=True)
+    none, naive, rtc = (r[0] for r in LATENCY_ROWS[:3])
     for L in args.latencies:
-        row = [run_eval(model, args.episodes, latency=L, rtc=mode, device=args.device) for mode in ("none", "naive", "rtc")]
-        results[L] = [r["success_rate"] for r in row]
-        print(f"| {L} | " + " | ".join(cell(r) for r in row) + " |", flush=True)
-    L = max(args.latencies)
-    base, none, rtc = results[0][0] if 0 in results else float("nan"), results[L][0], results[L][2]
-    cost = base - none
-    print(f"\nAt L={L}: latency costs {cost:.1%} without RTC; RTC recovers "
-          + (f"{(rtc - none) / cost:.0%} of it." if cost > 0 else "nothing measurable (latency cost nothing)."))
-    if args.plot and len(results) > 1:
-        plot_latency(results, args.plot)
+        cost = results[none, 0] - results[none, L] if 0 in args.latencies else float("nan")
+        if cost >= 0.2:
+            best = max((r for r in LATENCY_ROWS[2:] if not math.isnan(results[r[0], L])), key=lambda r: results[r[0], L])[0]
+            print(f"\nL={L}: stale chunks cost {cost:.1%}; RTC recovers {(results[rtc, L] - results[none, L]) / cost:.0%} "
+                  f"of it, naive {(results[naive, L] - results[none, L]) / cost:.0%}; best: {best} "
+                  f"({(results[best, L] - results[none, L]) / cost:.0%}).")
+    if args.plot and len(args.latencies) > 1:
+        plot_latency({L: [results[none, L], results[naive, L], results[rtc, L]] for L in args.latencies}, args.plot)
         print(f"\n(plot written to {args.plot})")
 
 
@@ -126,7 +174,7 @@ def plot_latency(results, path, size=(420, 300)):
 
 # ---- 3. speed breakdown -----------------------------------------------------------------------------
 def part_speed(args):
-    model, _ = train_run("default", args, {}, args.budget)
+    model, _ = train_run("", args, {}, args.budget)
     env = reach2d.Reach2D()
     obs = to_batch([env.reset(0)], args.device)
     c = model.cfg
@@ -172,14 +220,15 @@ def part_growth(args):
     # training: one doubled-layout pass against K separate passes of the inference path, same batch
     sys.path.insert(0, os.path.join(ROOT, "tests"))
     from test_train_equals_inference import cached_block_losses
-    from tbd_vla import mask_tokens, normalize, to_bins
+    from tbd_vla import mask_tokens, normalize, soft_bin_targets, to_bins
     import numpy as np
     from train import to_torch
     torch.manual_seed(0)
     model = TBDVLA(TBDConfig(words=reach2d.VOCAB, ground_colours=reach2d.COLOUR_NAMES))
     batch = to_torch(reach2d.training_batch(np.random.default_rng(0), 32, model.cfg.H_p), "cpu")
     N = batch["action"].shape[0]
-    x0 = to_bins(normalize(batch["action"], model.action_lo, model.action_hi), model.cfg.N_b).view(N, -1)
+    u = normalize(batch["action"], model.action_lo, model.action_hi).view(N, -1)
+    x0, target = to_bins(u, model.cfg.N_b), soft_bin_targets(u, model.cfg.N_b, model.cfg.target_sigma)
     g = lambda: torch.Generator().manual_seed(3)
     xt, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, model.cfg.mask_rule, model.cfg.p_full,
                              model.cfg.p_full_first, g())
@@ -192,7 +241,7 @@ def part_growth(args):
 
     def k_passes():
         model.zero_grad()
-        loss = cached_block_losses(model, batch, x0, xt, masked)
+        loss = cached_block_losses(model, batch, x0, xt, masked, target)
         loss.backward()
         return loss
 
@@ -202,30 +251,110 @@ def part_growth(args):
           f"{model.K} separate passes {tk:.1f} ms (loss {b:.5f}): {tk / t1:.2f}x.")
 
 
-# ---- 5. training ------------------------------------------------------------------------------------
+# ---- 5. training: the recipe over seeds ------------------------------------------------------------
+def eval_both(model, args):
+    """Success on the held-out seeds 0.. and on the second held-out block 10000.."""
+    return run_eval(model, args.episodes, device=args.device), run_eval(model, args.episodes, device=args.device,
+                                                                        seed_offset=10000)
+
+
 def part_training(args):
-    out = os.path.join(args.runs, "training_curve")
-    cmd = [sys.executable, "train.py", f"--out_dir={out}", *args.budget, f"--eval_interval={args.eval_interval}",
-           f"--eval_episodes={args.episodes}"]
-    print(f"  training with evaluations: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
-    log = subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True).stdout
-    curve = [json.loads(line.split("EVAL ", 1)[1]) for line in log.splitlines() if line.startswith("EVAL ")]
-    print("\n### Training: success against steps (default config)\n")
-    print("| step | training wall time (s) | success [95% CI] |")
+    """The default recipe: success against training time for each seed, and the time to 90 / 95 / 98%."""
+    runs = [train_run("", args, {}, args.budget, seed, curve=True) for seed in args.seeds]
+    print(f"\n### Training: success against steps (default config; seeds {args.seeds}; training time excludes the "
+          f"evaluations)\n")
+    print("| step | " + " | ".join(f"seed {s}: time (s), success [95% CI]" for s in args.seeds) + " |")
+    print("|---|" + "---|" * len(args.seeds))
+    for i, e0 in enumerate(runs[0][1]):
+        cells = []
+        for _, curve in runs:
+            e = curve[i]
+            lo, hi = wilson_interval(round(e["success_rate"] * e["episodes"]), e["episodes"])
+            cells.append(f"{e['train_seconds']:.0f}, {e['success_rate']:.1%} [{lo:.0%}, {hi:.0%}]")
+        print(f"| {e0['iter']} | " + " | ".join(cells) + " |")
+    for target in (0.9, 0.95, 0.98):
+        print(f"\n{target:.0%}: " + "; ".join(f"seed {s} {time_to(c, target)}" for s, (_, c) in zip(args.seeds, runs)))
+
+
+def part_recipe(args):
+    """Soft ordinal targets: sigma in bins (0 = one-hot) over seeds, on both held-out blocks."""
+    print(f"\n### Soft targets: target_sigma over training seeds {args.seeds} (pooled success [95% CI] (each seed))\n")
+    print("| target_sigma | seeds 0-199 | seeds 10000-10199 | time to 90% / 95% / 98% (each seed) |")
+    print("|---|---|---|---|")
+    default = TBDConfig.__dataclass_fields__["target_sigma"].default
+    for sigma in args.sigmas:
+        over = {} if sigma == default else {"target_sigma": sigma}
+        runs = [train_run("", args, over, args.budget, seed, curve=True) for seed in args.seeds]
+        if any(m is None for m, _ in runs):
+            print(f"| {sigma} | not trained | not trained | |")
+            continue
+        evals = [eval_both(m, args) for m, _ in runs]
+        times = " ; ".join(" / ".join(time_to(c, t).split(" (")[0] for t in (0.9, 0.95, 0.98)) for _, c in runs)
+        print(f"| {sigma}{' (default)' if sigma == default else ''} | {pooled([e[0] for e in evals])} | "
+              f"{pooled([e[1] for e in evals])} | {times} |", flush=True)
+
+
+VARIANTS = [("default", {}, {}), ("--n_layer=4", {"n_layer": 4}, {}), ("--d_model=96", {"d_model": 96}, {}),
+            ("--m=16", {"m": 16}, {}), ("--n_d=1 (inference only)", {}, dict(n_d=1)),
+            ("--batch_size=64", {"batch_size": 64}, {}), ("--goal_offset=False (no computed offset)", {"goal_offset": False}, {})]
+
+
+def part_variants(args):
+    """The changes a reader will try first, each at the default budget."""
+    print(f"\n### The recipe under changes (default budget; seeds {args.variant_seeds}; pooled success [95% CI] (each seed))\n")
+    print("| change | seeds 0-199 | seeds 10000-10199 |")
     print("|---|---|---|")
-    for e in curve:
-        lo, hi = wilson_interval(round(e["success_rate"] * e["episodes"]), e["episodes"])
-        print(f"| {e['iter']} | {e['train_seconds']:.0f} | {e['success_rate']:.1%} [{lo:.0%}, {hi:.0%}] |")
-    for target in (0.9, 0.95):
-        hit = next((e for e in curve if e["success_rate"] >= target), None)
-        print(f"\n{target:.0%} success: " + (f"step {hit['iter']}, {hit['train_seconds']:.0f} s of training"
-                                               if hit else "not reached within the budget"))
+    for name, over, ev in VARIANTS:
+        models = [m for m in (train_run("", args, over, args.budget, seed)[0] for seed in args.variant_seeds) if m]
+        if len(models) < len(args.variant_seeds):
+            print(f"| {name} | not trained | not trained |")
+            continue
+        r0 = [run_eval(m, args.episodes, device=args.device, **ev) for m in models]
+        r2 = [run_eval(m, args.episodes, device=args.device, seed_offset=10000, **ev) for m in models]
+        print(f"| {name} | {pooled(r0)} | {pooled(r2)} |", flush=True)
+
+
+# ---- 5b. the block chain, open loop -------------------------------------------------------------------
+def part_chain(args):
+    """Per-block error with each block conditioned on the true previous blocks or on the model's own, and
+    how much a frozen prefix makes the rest of the chunk ignore the observation."""
+    import numpy as np
+    from train import to_torch
+    from tbd_vla import normalize, to_bins
+    model, _ = train_run("", args, {}, args.budget, args.seeds[0])
+    c, n = model.cfg, args.chain_frames
+    b = to_torch(reach2d.training_batch(np.random.default_rng(2024), n, c.H_p), args.device)   # unseen scenes
+    obs = {k: b[k] for k in ("observation.image", "observation.state", "task")}
+    label, x0 = b["action"], to_bins(normalize(b["action"], model.action_lo, model.action_hi), c.N_b).flatten(1)
+    err = lambda a, t: (a - label[:, t]).norm(dim=-1).mean().item()          # mean distance, arena units
+    with torch.no_grad():
+        own = model.predict_action_chunk(obs, horizon=c.H_p)["actions"]
+        print(f"\n### The block chain, open loop ({n} unseen training-distribution frames, seed {args.seeds[0]}; mean "
+              f"action error, arena units; one action bin is {(model.action_hi - model.action_lo).max().item() / c.N_b:.4f})\n")
+        print("| block | timesteps | own previous blocks | true previous blocks |")
+        print("|---|---|---|---|")
+        for k in range(c.H_p // c.m):
+            t = slice(k * c.m, (k + 1) * c.m)
+            true_ctx = model.predict_action_chunk(obs, horizon=(k + 1) * c.m, frozen=x0[:, : k * model.B] if k else None)
+            print(f"| {k} | {k * c.m}-{(k + 1) * c.m - 1} | {err(own[:, t], t):.4f} | {err(true_ctx['actions'][:, t], t):.4f} |")
+        print("\nSwap the observation for another scene's, keep the frozen prefix (the true first L actions): how far "
+              "do the next H_a actions move, against the move with nothing frozen?\n")
+        print("| L frozen | move with prefix | move without prefix | ratio | error with prefix |")
+        print("|---|---|---|---|---|")
+        other = {k: (v[-1:] + v[:-1] if isinstance(v, list) else torch.roll(v, 1, 0)) for k, v in obs.items()}   # another scene each
+        for L in [L for L in args.latencies if L > 0]:
+            t = slice(L, L + c.H_a)
+            run = lambda o, fz: model.predict_action_chunk(o, horizon=L + c.H_a, frozen=fz)["actions"][:, t]
+            a, a_sw = run(obs, x0[:, : L * c.D_a]), run(other, x0[:, : L * c.D_a])
+            f, f_sw = run(obs, None), run(other, None)
+            moved, free = (a - a_sw).norm(dim=-1).mean().item(), (f - f_sw).norm(dim=-1).mean().item()
+            print(f"| {L} | {moved:.4f} | {free:.4f} | {moved / free:.2f} | {err(a, t):.4f} |")
 
 
 # ---- 6. robustness (LIBERO-Plus style) -------------------------------------------------------------
 def part_robustness(args):
     from data.perturb import TYPES, Perturbation
-    model, _ = train_run("default", args, {}, args.budget)
+    model, _ = train_run("", args, {}, args.budget)
     print("\n### Robustness: success under evaluation-time perturbations (trained on the clean world)\n")
     print("| perturbation | " + " | ".join(f"level {lv}" for lv in args.levels) + " |")
     print("|---|" + "---|" * len(args.levels))
@@ -237,7 +366,8 @@ def part_robustness(args):
 
 
 PARTS = {"design": part_design, "latency": part_latency, "speed": part_speed, "growth": part_growth,
-         "training": part_training, "robustness": part_robustness}
+         "training": part_training, "recipe": part_recipe, "variants": part_variants, "chain": part_chain,
+         "robustness": part_robustness}
 
 
 def main(argv=None):
@@ -246,11 +376,14 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="tiny budgets (minutes, not tens of minutes)")
     ap.add_argument("--runs", default="runs", help="folder of the checkpoints bench trains and reuses")
     ap.add_argument("--retrain", action="store_true", help="train again even when a checkpoint exists")
+    ap.add_argument("--reuse_only", action="store_true", help="train nothing: rows without checkpoints say so")
     ap.add_argument("--episodes", type=int, default=None)
     ap.add_argument("--plot", default="docs/latency.png", help="where to draw success against latency ('' = no plot)")
     ap.add_argument("--compile", action="store_true", help="add a torch.compile row to the speed breakdown")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--train_args", default="", help="extra train.py flags for every run, e.g. '--max_iters=500'")
+    ap.add_argument("--seeds", default="0,1,2", help="training seeds for the training, recipe and latency parts")
+    ap.add_argument("--variant_seeds", default="0", help="training seeds for the variants part")
     args = ap.parse_args(argv)
     args.device = pick_device(args.device)
     unknown = set(args.part.split(",")) - set(PARTS)
@@ -260,13 +393,14 @@ def main(argv=None):
         args.episodes = args.episodes or 50
         args.budget = ["--max_iters=300", "--batch_size=16", "--d_model=32", "--n_layer=2"]
         args.repeats, args.image_sizes, args.latencies, args.eval_interval = 20, [32, 64], [0, 4], 150
-        args.levels = [0, 1, 5]
+        args.levels, args.sigmas, args.chain_frames = [0, 1, 5], [0.0, 1.0], 8
     else:
         args.episodes = args.episodes or 200
         args.budget = []
-        args.repeats, args.image_sizes, args.latencies, args.eval_interval = 100, [32, 64, 96, 128], [0, 1, 2, 4], 600
-        args.levels = [0, 1, 2, 3, 4, 5]
+        args.repeats, args.image_sizes, args.latencies, args.eval_interval = 100, [32, 64, 96, 128], [0, 1, 2, 4, 6, 8], 500
+        args.levels, args.sigmas, args.chain_frames = [0, 1, 2, 3, 4, 5], [0.0, 0.5, 1.0, 2.0], 512
     args.budget = args.budget + args.train_args.split()
+    args.seeds, args.variant_seeds = ([int(x) for x in a.split(",")] for a in (args.seeds, args.variant_seeds))
     print(f"bench: {torch.get_num_threads()} threads, device {args.device}, {args.episodes} episodes per cell")
     for p in args.part.split(","):
         PARTS[p](args)

@@ -30,6 +30,10 @@ def make_model(seed=0, **kw):
     # behaviour tests need logits that depend clearly on the input: a separate random head, scaled up.
     with torch.no_grad():
         model.head.weight = torch.nn.Parameter(torch.randn_like(model.head.weight) * 0.4)
+    # Non-trivial normalization statistics, different for state and actions, so that a dropped
+    # denormalize or the state's ranges used for actions show up in every model-level test.
+    c = model.cfg
+    model.set_stats([-1.5] * c.D_s, [2.0] * c.D_s, [-0.3 - 0.1 * i for i in range(c.D_a)], [0.2 + 0.1 * i for i in range(c.D_a)])
     return model
 
 

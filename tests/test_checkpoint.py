@@ -76,10 +76,18 @@ def test_a_checkpoint_from_another_config_or_format_is_refused(tmp_path, model):
 
 
 def test_an_interrupted_write_leaves_the_previous_checkpoint_loadable(tmp_path, monkeypatch, model):
+    """The crash comes after some bytes went out, so a save that wrote straight to `path` would leave a
+    truncated file there."""
     path = str(tmp_path / "ckpt.pt")
     save_checkpoint(path, model, iter_num=1)
+    real_save = torch.save
 
-    def crash(*a, **kw):
+    def crash(obj, f, *a, **kw):
+        real_save(obj, f, *a, **kw)
+        if hasattr(f, "truncate"):
+            f.truncate(100)                             # half-written
+        else:
+            open(f, "r+b").truncate(100)
         raise KeyboardInterrupt("killed mid-save")
 
     monkeypatch.setattr(torch, "save", crash)

@@ -63,3 +63,14 @@ def test_confidence_commit_picks_top_n_among_masked_only():
     commit, tokens = confidence_commit(probs, masked, 2)
     assert commit.tolist() == [[False, True, True, False]]          # 0.9 is already committed
     assert tokens.tolist() == [[0, 0, 1, 0]]
+
+
+@torch.no_grad()
+def test_a_sample_decodes_the_same_alone_or_in_a_batch(model):
+    """Nothing mixes samples: image statistics, norms and attention are per sample."""
+    obs = make_obs(model.cfg, n=3, seed=4)
+    together = model.predict_action_chunk(obs, horizon=12)
+    for i in range(3):
+        alone = model.predict_action_chunk({k: v[i: i + 1] for k, v in obs.items()}, horizon=12)
+        assert torch.equal(alone["tokens"][0], together["tokens"][i])
+        torch.testing.assert_close(alone["actions"][0], together["actions"][i], atol=1e-5, rtol=1e-5)

@@ -33,3 +33,18 @@ def test_expectation_interpolates_between_bins_where_argmax_cannot():
     p = torch.tensor([0.0, 0.5, 0.5, 0.0])
     assert abs(expectation_decode(p, c).item()) < 1e-6
     assert argmax_decode(p, c).item() in (-0.25, 0.25)
+
+
+@torch.no_grad()
+def test_the_decoder_returns_actions_in_the_action_units_not_normalized():
+    """Decoded actions are denormalized with the action statistics (not the state's, and not left in
+    [-1, 1]); the model's statistics are non-trivial and differ between state and actions (conftest)."""
+    from conftest import make_model, make_obs
+    model = make_model()
+    obs = make_obs(model.cfg)
+    out = model.predict_action_chunk(obs, horizon=8, decoding="argmax")
+    lo, hi = model.action_lo, model.action_hi
+    u = model.centres[out["tokens"]].view(3, 8, 2)                      # [N, K_exec*B] -> [N, K_exec*m, D_a]
+    torch.testing.assert_close(out["actions"], (u + 1) / 2 * (hi - lo) + lo)
+    exp = model.predict_action_chunk(obs, horizon=8)["actions"]
+    assert (exp >= lo - 1e-6).all() and (exp <= hi + 1e-6).all() and not torch.allclose(exp, out["actions"])

@@ -6,8 +6,9 @@ from conftest import make_model, make_obs
 
 
 @settings(deadline=None, max_examples=12)
-@given(st.integers(1, 16), st.integers(1, 4), st.integers(0, 3), st.integers(0, 100))
+@given(st.integers(1, 16), st.integers(1, 4), st.integers(0, 9), st.integers(0, 100))
 def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, frozen_steps, seed):
+    """Frozen prefixes of up to 9 timesteps include fully frozen blocks (m = 4), which cost no pass."""
     model = make_model(seed % 3)
     obs = make_obs(model.cfg, n=2, seed=seed)
     frozen_steps = min(frozen_steps, horizon)

@@ -60,3 +60,21 @@ def test_the_last_clean_block_is_never_input(model, obs):
     x0b = x0.clone()
     x0b[:, -model.B:] = (x0b[:, -model.B:] + 5) % model.cfg.N_b
     assert torch.equal(layout_logits(model, obs, x0b, xt)[0], base)
+
+
+@torch.no_grad()
+def test_tokens_inside_a_noisy_block_see_each_other_and_nothing_outside_it_does(model, obs):
+    """Within a block the mask is bidirectional: changing token 0 of noisy block k moves the logits of
+    every other token of block k (the last one included), and of no token in another block. A mask built
+    with K and B swapped keeps the shapes but cuts each block in two, and fails here."""
+    x0, _ = setup(model, obs)
+    xt = torch.full_like(x0, model.tok.MASK)
+    base, _ = layout_logits(model, obs, x0, xt)
+    B = model.B
+    for k in range(model.K):
+        xb = xt.clone()
+        xb[:, k * B] = x0[:, k * B] + model.tok.bin0                  # reveal token 0 of block k
+        out, _ = layout_logits(model, obs, x0, xb)
+        moved = (out - base).abs().amax(dim=(0, 3))                     # [K, B]
+        assert (moved[k, 1:] > 1e-6).all(), (k, moved[k])
+        assert (moved[torch.arange(model.K) != k] == 0).all()
