@@ -246,7 +246,8 @@ def mask_tokens(x0, block_len, mask_id, rule="block", p_full=0.25, p_full_first=
     """
     N, KB = x0.shape
     K = KB // block_len
-    rand = lambda *s: torch.rand(*s, generator=generator, device=x0.device)
+    rand = lambda *s: torch.rand(*s, generator=generator,                   # on the generator's device,
+                                 device=generator.device if generator else x0.device).to(x0.device)   # then moved
     if rule == "token":
         t = rand(N, K, block_len)
     elif rule == "block":
@@ -401,7 +402,7 @@ class VisionEncoder(nn.Module):
 
     def forward(self, image):
         """image uint8 [N, H, W, 3] -> visual tokens [N, V, d]."""
-        x = image.permute(0, 3, 1, 2).float() / 255.0                 # [N, H, W, 3] -> [N, 3, H, W]
+        x = image.permute(0, 3, 1, 2).to(self.coords.dtype) / 255.0   # [N, H, W, 3] -> [N, 3, H, W]
         x = (x - x.mean((2, 3), keepdim=True)) * 4
         x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], 1)
         return self.net(x).flatten(2).transpose(1, 2)                 # [N, d, h', w'] -> [N, V, d]
@@ -623,7 +624,7 @@ class TBDVLA(nn.Module):
                 pend_idx = pend_idx + clean_idx(k + 1)
                 pend_x = torch.cat([pend_x, self.embed(bins[:, blk] + tok.bin0)], 1)
         decode = expectation_decode if decoding == "expectation" else argmax_decode
-        u = decode(probs, self.centres).view(N, K_exec * c.m, c.D_a)     # [N, K_exec*B] -> [N, K_exec*m, D_a]
+        u = decode(probs, self.centres.float()).view(N, K_exec * c.m, c.D_a)   # [N, K_exec*B] -> [N, K_exec*m, D_a]
         return {"actions": denormalize(u, self.action_lo, self.action_hi), "tokens": bins, "passes": passes,
                 "grounding_passes": grounding_passes, "logits": logits_log,
                 "goal": self.centres[goal_bins] if c.goal_query else None}

@@ -96,3 +96,14 @@ def test_an_empty_frozen_prefix_means_nothing_is_frozen(model, obs):
 def test_a_width_the_vision_stem_cannot_normalize_is_refused_in_the_config():
     with pytest.raises(ValueError, match="d_model=36 must be divisible by 8"):
         tiny_config(d_model=36, n_head=2)
+
+
+@torch.no_grad()
+def test_a_bfloat16_model_decodes(obs):
+    """model.to(torch.bfloat16) must not break inference: the image follows the weights' dtype, and the
+    float32 commit distributions meet float32 bin centres."""
+    from conftest import make_model
+    model = make_model().to(torch.bfloat16)
+    out = model.predict_action_chunk(obs, horizon=8)
+    assert out["actions"].shape == (3, 8, 2) and torch.isfinite(out["actions"].float()).all()
+

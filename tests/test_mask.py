@@ -1,4 +1,4 @@
-"""The block-diffusion attention mask over [prefix | clean stream | noisy stream] (NOTES, 'Training sequence')."""
+"""The block-diffusion attention mask over [prefix | clean stream | noisy stream] (the paper's Sec. 4.2)."""
 import torch
 from hypothesis import given, settings, strategies as st
 

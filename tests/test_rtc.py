@@ -1,4 +1,4 @@
-"""Real-time chunking by hard in-painting, and the latency protocol of the policy wrapper (NOTES, 'RTC')."""
+"""Real-time chunking by hard in-painting, and the latency protocol of the policy wrapper."""
 import math
 
 import pytest
