@@ -73,24 +73,17 @@ class TBDConfig:
                 problems.append(f"{f.name} must be {want.__name__}, got {v!r}")
         if problems:
             raise ValueError("invalid TBDConfig: " + "; ".join(problems))
-        if self.H_p % self.m:
-            problems.append(f"H_p={self.H_p} is not divisible by m={self.m}")
-        if not 1 <= self.H_a <= self.H_p:
-            problems.append(f"H_a={self.H_a} must lie in [1, H_p={self.H_p}]")
-        if not 1 <= self.n_d <= self.m * self.D_a:
-            problems.append(f"n_d={self.n_d} must lie in [1, B={self.m * self.D_a}]")
-        if self.decoding not in ("expectation", "argmax"):
-            problems.append(f"decoding={self.decoding!r} is not 'expectation' or 'argmax'")
-        if self.mask_rule not in ("token", "block"):
-            problems.append(f"mask_rule={self.mask_rule!r} is not 'token' or 'block'")
-        if not 0 <= self.target_sigma < float("inf"):
-            problems.append(f"target_sigma={self.target_sigma} must be a finite number >= 0 (0 = one-hot)")
-        if self.d_model % 8:
-            problems.append(f"d_model={self.d_model} must be divisible by 8 (the vision stem's GroupNorm(8, d_model))")
-        if self.d_model % (2 * self.n_head):
-            problems.append(f"d_model={self.d_model} must be divisible by 2*n_head={2 * self.n_head}")
-        if self.image_size % (2 ** self.vision_layers):
-            problems.append(f"image_size={self.image_size} is not divisible by 2**vision_layers")
+        B = self.m * self.D_a
+        checks = [(self.H_p % self.m == 0, f"H_p={self.H_p} is not divisible by m={self.m}"),
+                  (1 <= self.H_a <= self.H_p, f"H_a={self.H_a} must lie in [1, H_p={self.H_p}]"),
+                  (1 <= self.n_d <= B, f"n_d={self.n_d} must lie in [1, B={B}]"),
+                  (self.decoding in ("expectation", "argmax"), f"decoding={self.decoding!r} is not 'expectation' or 'argmax'"),
+                  (self.mask_rule in ("token", "block"), f"mask_rule={self.mask_rule!r} is not 'token' or 'block'"),
+                  (0 <= self.target_sigma < float("inf"), f"target_sigma={self.target_sigma} must be finite and >= 0"),
+                  (self.d_model % 8 == 0, f"d_model={self.d_model} must be divisible by 8 (the vision stem's GroupNorm)"),
+                  (self.d_model % (2 * self.n_head) == 0, f"d_model={self.d_model} must be divisible by 2*n_head={2 * self.n_head}"),
+                  (self.image_size % 2 ** self.vision_layers == 0, f"image_size={self.image_size} is not divisible by 2**vision_layers")]
+        problems = [msg for ok, msg in checks if not ok]
         if problems:
             raise ValueError("invalid TBDConfig: " + "; ".join(problems))
 
@@ -172,10 +165,8 @@ class Tokenizer:
         The colour grounding queries come first (they only look at the image). The goal queries GX GY
         follow the instruction, so they can read it; their answer gx gy and the offset dx dy from the
         agent to it (answer_bins [N, 2 or 4], or MASK while not yet known) follow, so the actions can
-        read them. The K placeholders, one per
-        action block, tell how many action tokens follow (K * B); one per token would cost 25% more
-        compute per training step and carry the same information. The instruction is padded with PAD.
-        """
+        read them. The K placeholders, one per action block, tell how many action tokens follow (K * B);
+        one per token would cost 25% more compute per step for the same information. Text is padded with PAD."""
         c, w = self.cfg, self.word_id
         rows = []
         answers = [[self.MASK] * self.n_ans] * len(tasks) if answer_bins is None else (answer_bins + self.bin0).tolist()
@@ -262,9 +253,8 @@ def mask_tokens(x0, block_len, mask_id, rule="block", p_full=0.25, p_full_first=
 
 def soft_bin_targets(u, N_b, sigma):
     """Ordinal soft target [..., N_b] for values u [...] in [-1, 1]: the mass that a Gaussian of width sigma
-    (in bins) around u puts on each bin, renormalized over the N_b bins (the histogram loss, HL-Gauss).
-    The bins are an ordered quantity: one-hot cross-entropy treats a near miss like a far one, this
-    target does not. sigma = 0 is exactly the one-hot of to_bins(u), the paper's target."""
+    (in bins) around u puts on each bin, renormalized (the histogram loss, HL-Gauss). Bins are ordered: one-hot
+    cross-entropy treats a near miss like a far one. sigma = 0 is exactly the paper's one-hot of to_bins(u)."""
     if sigma == 0:
         return F.one_hot(to_bins(u, N_b), N_b).float()
     x = (u.float().clamp(-1, 1) + 1) / 2 * N_b                     # u in bin units: bin i covers [i, i+1)
@@ -276,9 +266,8 @@ def soft_bin_targets(u, N_b, sigma):
 
 def in_paint_prefix(masked, n_given, block_len):
     """Training-time real-time chunking: sample i's first n_given[i] tokens are given (never masked, so no
-    loss), and the rest of the block they end in is fully masked, as at inference, where the executed
-    actions are frozen and the remainder of their block starts from [MASK]. n_given = 0 leaves a row as it
-    was. masked [N, K*B] bool, n_given [N] -> [N, K*B] bool."""
+    loss), and the rest of the block they end in is fully masked, as at inference, where the rest of a frozen
+    block starts from [MASK]. n_given = 0 leaves a row as it was. masked [N, K*B], n_given [N] -> [N, K*B]."""
     j = torch.arange(masked.shape[1], device=masked.device)[None]   # [1, K*B]
     n = n_given.to(masked.device)[:, None]                          # [N, 1]
     given = j < n
@@ -303,7 +292,6 @@ def commit_count(remaining, steps_left):
 
 def confidence_commit(probs, masked, n):
     """Commit the n most confident masked tokens (confidence = top bin probability).
-
     probs [N, B, N_b], masked [N, B] -> (commit [N, B] bool, argmax tokens [N, B])."""
     conf, tokens = probs.max(-1)
     conf = conf.masked_fill(~masked, -1.0)
@@ -361,10 +349,8 @@ class Attention(nn.Module):
         N, T, d = x.shape
         q, k, v = self.qkv(x).view(N, T, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)  # 3 x [N, h, T, hd]
         q, k = rope(q, rot), rope(k, rot)
-        if cache is not None and "k" in cache:
-            k_all, v_all = torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 2)
-        else:
-            k_all, v_all = k, v
+        past = cache is not None and "k" in cache                     # keys of the cached tokens come first
+        k_all, v_all = (torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 2)) if past else (k, v)
         if cache is not None and n_write:
             cache["k"], cache["v"] = k_all[:, :, : k_all.shape[2] - T + n_write], v_all[:, :, : v_all.shape[2] - T + n_write]
         y = F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask)
@@ -386,7 +372,6 @@ class Block(nn.Module):
 
 class VisionEncoder(nn.Module):
     """Stride-2 conv stem over RGB + two coordinate channels; each cell of the last map is a visual token.
-
     Targets are a few pixels on a flat background, so the input is centred per image and channel, and
     GroupNorm keeps those sparse responses from being drowned by the constant background."""
 
@@ -448,8 +433,7 @@ class TBDVLA(nn.Module):
 
     def bin_logits(self, h, extra=0):
         """Logits over the N_b bin tokens (plus `extra` following specials) from hidden states [..., d]."""
-        tok = self.tok
-        return F.linear(h, self.head.weight[tok.bin0: tok.bin0 + self.cfg.N_b + extra])
+        return F.linear(h, self.head.weight[self.tok.bin0: self.tok.bin0 + self.cfg.N_b + extra])
 
     def _check_obs(self, image, state, tasks):
         c = self.cfg
@@ -467,8 +451,7 @@ class TBDVLA(nn.Module):
     def answer_bins(self, goal, state):
         """Bins [N, n_ans] of the grounding answer gx gy, then of the offset (goal - state[:2]) / 2 from the
         agent to it: arithmetic on the answer, written into the prompt like a calculator's result. The goal
-        is first quantized to its bin centre, because at inference the answer is a bin: so training and
-        inference compute the offset from the same number."""
+        is first quantized to its bin centre, as the answer is at inference, so both compute the same offset."""
         if self.cfg.goal_offset and state.shape[1] < 2:
             raise ValueError(f"goal_offset needs state[:, :2] to be the agent's position, but D_s={state.shape[1]}")
         goal = self.centres[to_bins(goal.to(state.device).float().clamp(-1, 1), self.cfg.N_b)]  # as decoded at inference
@@ -517,11 +500,9 @@ class TBDVLA(nn.Module):
         target = soft_bin_targets(u, c.N_b, c.target_sigma)                # [N, K*B, N_b]
         logits = self.bin_logits(h[:, P + KB:])                           # [N, K*B, N_b]
         action_loss = masked_cross_entropy(logits, target, masked)
-        with torch.no_grad():   # per block, for the log: block 0 has no clean context and is executed first
-            per_block = [masked_cross_entropy(logits[:, b], target[:, b], masked[:, b])
-                         for b in (slice(k * self.B, (k + 1) * self.B) for k in range(self.K))]
+        split = lambda t: t.detach().unflatten(1, (self.K, self.B)).unbind(1)   # [N, K*B, ...] -> K x [N, B, ...]
+        per_block = [masked_cross_entropy(*a) for a in zip(*map(split, (logits, target, masked)))]   # for the log
         out = {"action_loss": action_loss, "block_loss": torch.stack(per_block)}
-        loss = action_loss
         if self.G and "ground.xy" in batch:
             g = self.bin_logits(h[:, self.V: self.V + self.G], extra=1)   # bins + ABSENT, [N, G, N_b + 1]
             xy = soft_bin_targets(batch["ground.xy"].flatten(1), c.N_b, c.target_sigma)  # [N, C, 2] -> [N, G, N_b]
@@ -534,9 +515,7 @@ class TBDVLA(nn.Module):
             target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)   # [N, 2, N_b]
             goal_loss = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
             out["ground_loss"] = out.get("ground_loss", 0.0) + goal_loss
-        if "ground_loss" in out:
-            loss = loss + c.ground_weight * out["ground_loss"]
-        out["loss"] = loss
+        out["loss"] = action_loss + c.ground_weight * out.get("ground_loss", 0.0)
         return out
 
     @torch.no_grad()
@@ -551,29 +530,24 @@ class TBDVLA(nn.Module):
         before it, so all passes are denoising passes. `frozen` [N, F] holds bin ids of the first F tokens
         (F a multiple of D_a): hard in-painting for real-time chunking; they are set, never re-predicted.
         With use_cache=False every pass recomputes the whole sequence (the reference the cache must match).
-        With goal_query, one grounding pass first answers "where is the named target?" (argmax bins), and
-        the answer joins the prompt; `goal` [N, 2] gives the answer instead (the oracle-grounding ablation).
-        Returns dict(actions [N, K_exec*m, D_a], tokens [N, K_exec*B] bin ids, passes (denoising passes),
-        grounding_passes, goal [N, 2] (the answer used), logits per denoising pass).
-        """
+        With goal_query, one grounding pass first answers "where is the named target?" (argmax bins) into
+        the prompt; `goal` [N, 2] gives the answer instead (oracle grounding). Returns dict(actions [N,
+        K_exec*m, D_a], tokens [N, K_exec*B] bin ids, passes, grounding_passes, goal, logits per pass)."""
         c, tok, B, P, KB = self.cfg, self.tok, self.B, self.P, self.K * self.B
         horizon, n_d = c.H_a if horizon is None else horizon, c.n_d if n_d is None else n_d
         decoding = c.decoding if decoding is None else decoding
-        if not 1 <= horizon <= c.H_p:
-            raise ValueError(f"horizon={horizon} must lie in [1, H_p={c.H_p}]")
-        if not 1 <= n_d <= B:
-            raise ValueError(f"n_d={n_d} denoising steps per block must lie in [1, B={B}]")
-        if decoding not in ("expectation", "argmax"):
-            raise ValueError(f"decoding={decoding!r} is not 'expectation' or 'argmax'")
+        for ok, msg in ((1 <= horizon <= c.H_p, f"horizon={horizon} must lie in [1, H_p={c.H_p}]"),
+                        (1 <= n_d <= B, f"n_d={n_d} denoising steps per block must lie in [1, B={B}]"),
+                        (decoding in ("expectation", "argmax"), f"decoding={decoding!r} is not 'expectation' or 'argmax'")):
+            if not ok:
+                raise ValueError(msg)
         image, state, tasks = obs["observation.image"], obs["observation.state"], obs["task"]
         tasks = [tasks] * image.shape[0] if isinstance(tasks, str) else list(tasks)
         prefix = self.embed_prefix(image, state, tasks)
         N, K_exec = image.shape[0], -(-horizon // c.m)
         bins = torch.full((N, K_exec * B), -1, dtype=torch.long, device=image.device)  # -1 = still masked
         probs = torch.zeros(N, K_exec * B, c.N_b, device=image.device)
-        if frozen is not None and frozen.shape[1] == 0:
-            frozen = None                                                   # nothing executed yet: nothing frozen
-        if frozen is not None:
+        if frozen is not None and frozen.shape[1]:                         # an empty prefix freezes nothing
             nf = frozen.shape[1]
             if frozen.shape[0] != N or nf % c.D_a or nf > K_exec * B or frozen.min() < 0 or frozen.max() >= c.N_b:
                 raise ValueError(f"frozen must be [N={N}, F] bin ids with F a multiple of D_a and <= {K_exec * B}")
@@ -639,21 +613,18 @@ class TBDPolicy:
       'none'  - ignore them and execute the new chunk from index 0
       'naive' - execute the new chunk from index L, without in-painting
       'rtc'   - freeze them as the chunk's first L actions (hard in-painting), execute from index L
-    freeze picks which tokens stand for an executed action: 'executed' - the bins of the value that was
-    executed (an expectation, which can lie a whole bin away from the argmax near rest); 'tokens' - the
-    committed token ids of the previous chunk. The first chunk of an episode is planned synchronously:
-    nothing has been executed yet.
-    """
+    freeze: what stands for an executed action, 'executed' (the bins of the executed value, an expectation
+    that can lie a bin away from the argmax) or 'tokens' (the previous chunk's committed tokens). The
+    first chunk of an episode is planned synchronously: nothing has been executed yet."""
 
     def __init__(self, model, H_a=None, n_d=None, decoding=None, latency=0, rtc="rtc", freeze="executed"):
         c = model.cfg
         self.model, self.H_a, self.n_d, self.decoding = model, H_a or c.H_a, n_d, decoding
         self.latency, self.rtc, self.freeze = latency, rtc, freeze
         self.trace = None                         # set to a list to record every denoising step
-        if rtc not in ("none", "naive", "rtc"):
-            raise ValueError(f"rtc={rtc!r} is not 'none', 'naive' or 'rtc'")
-        if freeze not in ("executed", "tokens"):
-            raise ValueError(f"freeze={freeze!r} is not 'executed' or 'tokens'")
+        for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")), ("freeze", freeze, ("executed", "tokens"))):
+            if v not in ok:
+                raise ValueError(f"{name}={v!r} is not one of {ok}")
         if not 0 <= latency <= self.H_a or (rtc != "none" and self.H_a + latency > c.H_p):
             raise ValueError(f"need 0 <= latency <= H_a and H_a + latency <= H_p; got H_a={self.H_a}, "
                              f"latency={latency}, H_p={c.H_p}")
@@ -709,10 +680,10 @@ def save_checkpoint(path, model, **extra):
 
 def load_checkpoint(path, device="cpu"):
     """Return (model, checkpoint dict). Refuses pickled objects, corrupt files and mismatched weights."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(path)
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
-    except FileNotFoundError:
-        raise
     except Exception as e:
         raise ValueError(f"cannot load checkpoint {path}: it is corrupt or holds objects other than plain "
                          f"types and tensors ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
