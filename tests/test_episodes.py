@@ -50,9 +50,16 @@ def test_the_toy_worlds_demos_use_the_same_format(tmp_path):
     ds = EpisodeDataset(a, horizon=16)
     b = ds.batch(np.random.default_rng(0), 8)
     assert b["action"].shape == (8, 16, 2) and b["ground_goal"].shape == (8, 2)
-    last = np.flatnonzero(a["episode_index"] == 0)[-1]           # the chunk never runs into the next episode
-    steps = np.minimum(last - 2 + np.arange(16), last)
-    assert np.array_equal(a["action"][steps][-1], a["action"][last])
+    # a chunk drawn near an episode's end repeats that episode's last action, never the next episode's
+    ends = {e: np.flatnonzero(a["episode_index"] == e)[-1] for e in np.unique(a["episode_index"])}
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        b = ds.batch(rng, 16)
+        for i in range(16):
+            frame = int(np.flatnonzero((a["observation.state"] == b["state"][i]).all(1))[0])
+            end = ends[a["episode_index"][frame]]
+            want = a["action"][np.minimum(frame + np.arange(16), end)]
+            assert np.array_equal(b["action"][i], want), (frame, end)
 
 
 @pytest.mark.parametrize("break_it, msg", [
