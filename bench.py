@@ -62,9 +62,12 @@ def pooled(results):
     return f"{wins / n:.1%} [{lo:.0%}, {hi:.0%}] ({each})"
 
 
-def time_to(curve, target):
+def time_to(curve, target, steps=False):
+    """The first evaluation at or above target: its training time and step (or the step alone)."""
     hit = next((e for e in curve if e["success_rate"] >= target), None)
-    return f"{hit['train_seconds']:.0f} s (step {hit['iter']})" if hit else "not reached"
+    if hit is None:
+        return "not reached"
+    return str(hit["iter"]) if steps else f"{hit['train_seconds']:.0f} s (step {hit['iter']})"
 
 
 def cell(r):
@@ -124,8 +127,13 @@ def part_latency(args):
     print("|---|" + "---|" * len(args.latencies))
     results = {}
     for row, over, ev in LATENCY_ROWS:
-        models = [m for m in (train_run("", args, over, args.budget, seed)[0] for seed in args.seeds) if m is not None]
-        if len(models) < len(args.seeds):
+        if args.rows and args.rows not in row and (row, over, ev) not in LATENCY_ROWS[:3]:
+            continue                                          # --rows picks rows (the three baselines always run)
+        trained = [(s, train_run("", args, over, args.budget, s)[0]) for s in args.seeds]
+        models = [m for _, m in trained if m is not None]
+        if len(models) < len(args.seeds):                     # --reuse_only: report the seeds that exist
+            row = row + (f" (seeds {[s for s, m in trained if m is not None]})" if models else "")
+        if not models:
             print(f"| {row} | " + " | ".join(["not trained"] * len(args.latencies)) + " |")
             for L in args.latencies:
                 results[row, L] = float("nan")
@@ -140,7 +148,8 @@ def part_latency(args):
     for L in args.latencies:
         cost = results[none, 0] - results[none, L] if 0 in args.latencies else float("nan")
         if cost >= 0.2:
-            best = max((r for r in LATENCY_ROWS[2:] if not math.isnan(results[r[0], L])), key=lambda r: results[r[0], L])[0]
+            best = max((k for k in {k for k, _ in results} - {none, naive} if not math.isnan(results[k, L])),
+                       key=lambda k: results[k, L])
             print(f"\nL={L}: stale chunks cost {cost:.1%}; RTC recovers {(results[rtc, L] - results[none, L]) / cost:.0%} "
                   f"of it, naive {(results[naive, L] - results[none, L]) / cost:.0%}; best: {best} "
                   f"({(results[best, L] - results[none, L]) / cost:.0%}).")
@@ -279,7 +288,7 @@ def part_training(args):
 def part_recipe(args):
     """Soft ordinal targets: sigma in bins (0 = one-hot) over seeds, on both held-out blocks."""
     print(f"\n### Soft targets: target_sigma over training seeds {args.seeds} (pooled success [95% CI] (each seed))\n")
-    print("| target_sigma | seeds 0-199 | seeds 10000-10199 | time to 90% / 95% / 98% (each seed) |")
+    print("| target_sigma | seeds 0-199 | seeds 10000-10199 | first step at >= 90% / 95% / 98% (each seed) |")
     print("|---|---|---|---|")
     default = TBDConfig.__dataclass_fields__["target_sigma"].default
     for sigma in args.sigmas:
@@ -289,7 +298,7 @@ def part_recipe(args):
             print(f"| {sigma} | not trained | not trained | |")
             continue
         evals = [eval_both(m, args) for m, _ in runs]
-        times = " ; ".join(" / ".join(time_to(c, t).split(" (")[0] for t in (0.9, 0.95, 0.98)) for _, c in runs)
+        times = " ; ".join(" / ".join(time_to(c, t, steps=True) for t in (0.9, 0.95, 0.98)) for _, c in runs)
         print(f"| {sigma}{' (default)' if sigma == default else ''} | {pooled([e[0] for e in evals])} | "
               f"{pooled([e[1] for e in evals])} | {times} |", flush=True)
 
@@ -377,6 +386,7 @@ def main(argv=None):
     ap.add_argument("--runs", default="runs", help="folder of the checkpoints bench trains and reuses")
     ap.add_argument("--retrain", action="store_true", help="train again even when a checkpoint exists")
     ap.add_argument("--reuse_only", action="store_true", help="train nothing: rows without checkpoints say so")
+    ap.add_argument("--rows", default="", help="latency part: only the rows whose name contains this (and the baselines)")
     ap.add_argument("--episodes", type=int, default=None)
     ap.add_argument("--plot", default="docs/latency.png", help="where to draw success against latency ('' = no plot)")
     ap.add_argument("--compile", action="store_true", help="add a torch.compile row to the speed breakdown")
