@@ -60,7 +60,7 @@ class TBDConfig:
     p_full: float = 0.25       # 'block' rule: probability that a block is fully masked
     p_full_first: float = 0.5  # 'block' rule: further probability that block 0 is fully masked
     ground_weight: float = 1.0 # weight of the grounding loss
-    target_sigma: float = 1.0  # width (in bins) of the Gaussian soft target over ordered bins; 0 = one-hot (paper)
+    target_sigma: float = 2.0  # width (in bins) of the Gaussian soft target over ordered bins; 0 = one-hot (paper)
 
     def __post_init__(self):
         self.words, self.ground_colours = tuple(self.words), tuple(self.ground_colours)

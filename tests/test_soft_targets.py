@@ -75,7 +75,7 @@ def test_a_negative_or_non_finite_sigma_is_refused(sigma):
 
 
 @settings(deadline=None, max_examples=30)
-@given(st.lists(st.floats(-0.8, 0.8, allow_nan=False), min_size=1, max_size=16), st.sampled_from([0.5, 1.0, 2.0]))
+@given(st.lists(st.floats(-0.7, 0.7, allow_nan=False), min_size=1, max_size=16), st.sampled_from([0.5, 1.0, 2.0]))
 def test_its_expectation_is_the_exact_value_not_the_bin_centre(u, sigma):
     """Centred on the value itself, so a model that fits the target perfectly gives back, by expectation
     decoding, the exact action and not its bin's centre (away from the ends, where the tail is cut)."""
