@@ -151,7 +151,7 @@ def part_latency(args):
             best = max((k for k in {k for k, _ in results} - {none, naive} if not math.isnan(results[k, L])),
                        key=lambda k: results[k, L])
             print(f"\nL={L}: stale chunks cost {cost:.1%}; RTC recovers {(results[rtc, L] - results[none, L]) / cost:.0%} "
-                  f"of it, naive {(results[naive, L] - results[none, L]) / cost:.0%}; best: {best} "
+                  f"of it, naive {(results[naive, L] - results[none, L]) / cost:.0%}; best in-painting row: {best} "
                   f"({(results[best, L] - results[none, L]) / cost:.0%}).")
     if args.plot and len(args.latencies) > 1:
         plot_latency({L: [results[none, L], results[naive, L], results[rtc, L]] for L in args.latencies}, args.plot)
