@@ -30,12 +30,12 @@ def run_name(overrides, seed):
     return f"{tag}_seed{seed}"
 
 
-def train_run(name, args, overrides, budget, seed=0, curve=False):
-    """Train (or reuse) runs/<name>_seed<seed>/ckpt.pt with train.py; returns (model, its training curve).
+def train_run(args, overrides, budget, seed=0, curve=False):
+    """Train (or reuse) runs/<run_name>/ckpt.pt with train.py; returns (model, its training curve).
 
     With curve=True the run evaluates every --eval_interval steps on the held-out episodes and the log is
     kept in the run's folder as train.log; the curve is the list of its EVAL lines (empty if none)."""
-    out = os.path.join(args.runs, f"{name}_seed{seed}" if name else run_name(overrides, seed))
+    out = os.path.join(args.runs, run_name(overrides, seed))
     ckpt, log_path = os.path.join(out, "ckpt.pt"), os.path.join(out, "train.log")
     if args.reuse_only and not os.path.exists(ckpt):
         return None, []                                       # reported as "not trained" by the caller
@@ -101,7 +101,7 @@ def part_design(args):
     print("| configuration | stands for | success [95% CI] | latency/chunk (ms) | passes/chunk (counted) | ceil(H_a/m)*n_d |")
     print("|---|---|---|---|---|---|")
     for name, peer, over, ev in rows:
-        model, _ = train_run("", args, over, args.budget)
+        model, _ = train_run(args, over, args.budget)
         r = run_eval(model, args.episodes, device=args.device, **ev)
         n_d = ev.get("n_d", model.cfg.n_d)
         print(f"| {name} | {peer} | {cell(r)} | {r['latency_ms_median']:.1f} | {r['forward_passes_per_chunk']:.2f} | "
@@ -129,21 +129,17 @@ def part_latency(args):
     for row, over, ev in LATENCY_ROWS:
         if args.rows and args.rows not in row and (row, over, ev) not in LATENCY_ROWS[:3]:
             continue                                          # --rows picks rows (the three baselines always run)
-        trained = [(s, train_run("", args, over, args.budget, s)[0]) for s in args.seeds]
+        trained = [(s, train_run(args, over, args.budget, s)[0]) for s in args.seeds]
         models = [m for _, m in trained if m is not None]
-        if len(models) < len(args.seeds):                     # --reuse_only: report the seeds that exist
-            row = row + (f" (seeds {[s for s, m in trained if m is not None]})" if models else "")
-        if not models:
-            print(f"| {row} | " + " | ".join(["not trained"] * len(args.latencies)) + " |")
-            for L in args.latencies:
-                results[row, L] = float("nan")
-            continue
+        label = row                                           # --reuse_only: name the seeds that exist
+        if 0 < len(models) < len(args.seeds):
+            label += f" (seeds {[s for s, m in trained if m is not None]})"
         cells = []
         for L in args.latencies:
             rs = [run_eval(m, args.episodes, latency=L, device=args.device, **ev) for m in models]
-            results[row, L] = sum(r["success_rate"] for r in rs) / len(rs)
-            cells.append(pooled(rs))
-        print(f"| {row} | " + " | ".join(cells) + " |", flush=True)
+            results[row, L] = sum(r["success_rate"] for r in rs) / len(rs) if rs else float("nan")
+            cells.append(pooled(rs) if rs else "not trained")
+        print(f"| {label} | " + " | ".join(cells) + " |", flush=True)
     none, naive, rtc = (r[0] for r in LATENCY_ROWS[:3])
     for L in args.latencies:
         cost = results[none, 0] - results[none, L] if 0 in args.latencies else float("nan")
@@ -183,7 +179,7 @@ def plot_latency(results, path, size=(420, 300)):
 
 # ---- 3. speed breakdown -----------------------------------------------------------------------------
 def part_speed(args):
-    model, _ = train_run("", args, {}, args.budget)
+    model, _ = train_run(args, {}, args.budget)
     env = reach2d.Reach2D()
     obs = to_batch([env.reset(0)], args.device)
     c = model.cfg
@@ -269,7 +265,7 @@ def eval_both(model, args):
 
 def part_training(args):
     """The default recipe: success against training time for each seed, and the time to 90 / 95 / 98%."""
-    runs = [train_run("", args, {}, args.budget, seed, curve=True) for seed in args.seeds]
+    runs = [train_run(args, {}, args.budget, seed, curve=True) for seed in args.seeds]
     print(f"\n### Training: success against steps (default config; seeds {args.seeds}; training time excludes the "
           f"evaluations)\n")
     print("| step | " + " | ".join(f"seed {s}: time (s), success [95% CI]" for s in args.seeds) + " |")
@@ -293,7 +289,7 @@ def part_recipe(args):
     default = TBDConfig.__dataclass_fields__["target_sigma"].default
     for sigma in args.sigmas:
         over = {} if sigma == default else {"target_sigma": sigma}
-        runs = [train_run("", args, over, args.budget, seed, curve=True) for seed in args.seeds]
+        runs = [train_run(args, over, args.budget, seed, curve=True) for seed in args.seeds]
         if any(m is None for m, _ in runs):
             print(f"| {sigma} | not trained | not trained | |")
             continue
@@ -314,7 +310,7 @@ def part_variants(args):
     print("| change | seeds 0-199 | seeds 10000-10199 |")
     print("|---|---|---|")
     for name, over, ev in VARIANTS:
-        models = [m for m in (train_run("", args, over, args.budget, seed)[0] for seed in args.variant_seeds) if m]
+        models = [m for m in (train_run(args, over, args.budget, seed)[0] for seed in args.variant_seeds) if m]
         if len(models) < len(args.variant_seeds):
             print(f"| {name} | not trained | not trained |")
             continue
@@ -330,7 +326,7 @@ def part_chain(args):
     import numpy as np
     from train import to_torch
     from tbd_vla import normalize, to_bins
-    model, _ = train_run("", args, {}, args.budget, args.seeds[0])
+    model, _ = train_run(args, {}, args.budget, args.seeds[0])
     c, n = model.cfg, args.chain_frames
     b = to_torch(reach2d.training_batch(np.random.default_rng(2024), n, c.H_p), args.device)   # unseen scenes
     obs = {k: b[k] for k in ("observation.image", "observation.state", "task")}
@@ -363,7 +359,7 @@ def part_chain(args):
 # ---- 6. robustness (LIBERO-Plus style) -------------------------------------------------------------
 def part_robustness(args):
     from data.perturb import TYPES, Perturbation
-    model, _ = train_run("", args, {}, args.budget)
+    model, _ = train_run(args, {}, args.budget)
     print("\n### Robustness: success under evaluation-time perturbations (trained on the clean world)\n")
     print("| perturbation | " + " | ".join(f"level {lv}" for lv in args.levels) + " |")
     print("|---|" + "---|" * len(args.levels))

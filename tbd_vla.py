@@ -494,7 +494,7 @@ class TBDVLA(nn.Module):
         noisy, masked = mask_tokens(x0 + tok.bin0, self.B, tok.MASK, c.mask_rule, c.p_full, c.p_full_first, generator)
         if "action.prefix_steps" in batch:                                # training-time RTC: a given prefix
             masked = in_paint_prefix(masked, batch["action.prefix_steps"] * c.D_a, self.B)
-            noisy = torch.where(masked, tok.MASK, x0 + tok.bin0)
+            noisy = torch.where(masked, tok.MASK, x0 + tok.bin0)          # the same rule, on the new mask
         x = torch.cat([prefix, self.embed(clean), self.embed(noisy)], 1)  # [N, L, d]
         h = self.forward(x, self.pos, self.mask)
         target = soft_bin_targets(u, c.N_b, c.target_sigma)                # [N, K*B, N_b]
