@@ -183,21 +183,22 @@ def part_speed(args):
     env = reach2d.Reach2D()
     obs = to_batch([env.reset(0)], args.device)
     c = model.cfg
-    steps = [("baseline: all K blocks, no cache", dict(horizon=c.H_p, use_cache=False)),
-             ("+ decode as needed (ceil(H_a/m) blocks)", dict(horizon=c.H_a, use_cache=False)),
-             ("+ prefix KV cache", dict(horizon=c.H_a, use_cache=True))]
+    cached, uncached = model.predict_action_chunk, model.predict_action_chunk_uncached
+    steps = [("baseline: all K blocks, no cache", lambda: uncached(obs, horizon=c.H_p)),
+             ("+ decode as needed (ceil(H_a/m) blocks)", lambda: uncached(obs, horizon=c.H_a)),
+             ("+ prefix KV cache", lambda: cached(obs, horizon=c.H_a))]
     print(f"\n### Inference speed breakdown (batch 1, median of {args.repeats} chunks after warm-up, "
           f"{torch.get_num_threads()} threads, {args.device})\n")
     print("| step | ms/chunk | speed-up vs previous | vs baseline |")
     print("|---|---|---|---|")
     times = []
     with torch.no_grad():
-        for name, kw in steps:
-            times.append(median_ms(lambda: model.predict_action_chunk(obs, **kw), args.repeats))
+        for name, fn in steps:
+            times.append(median_ms(fn, args.repeats))
         if args.compile:
             model.forward = torch.compile(model.forward, dynamic=True)
             steps.append(("+ torch.compile", steps[-1][1]))
-            times.append(median_ms(lambda: model.predict_action_chunk(obs, **steps[-1][1]), args.repeats, warmup=20))
+            times.append(median_ms(steps[-1][1], args.repeats, warmup=20))
     for i, ((name, _), t) in enumerate(zip(steps, times)):
         prev = f"{times[i - 1] / t:.2f}x" if i else ""
         print(f"| {name} | {t:.2f} | {prev} | {times[0] / t:.2f}x |")
@@ -214,14 +215,14 @@ def part_growth(args):
     print("|---|---|---|---|---|")
     for size in args.image_sizes:
         torch.manual_seed(0)
-        cfg = TBDConfig(image_size=size, words=reach2d.VOCAB, ground_colours=reach2d.COLOUR_NAMES)
+        cfg = TBDConfig(image_size=size, **reach2d.MODEL_OPTIONS)
         model = TBDVLA(cfg).eval()
         obs = {"observation.image": torch.randint(0, 256, (1, size, size, 3), dtype=torch.uint8),
                "observation.state": torch.zeros(1, 4), "task": ["reach the red target"]}
         with torch.no_grad():
-            t_nc = median_ms(lambda: model.predict_action_chunk(obs, use_cache=False), args.repeats)
-            t_c = median_ms(lambda: model.predict_action_chunk(obs, use_cache=True), args.repeats)
-        print(f"| {model.V} | {model.P} | {t_nc:.2f} | {t_c:.2f} | {t_nc / t_c:.2f}x |", flush=True)
+            t_nc = median_ms(lambda: model.predict_action_chunk_uncached(obs), args.repeats)
+            t_c = median_ms(lambda: model.predict_action_chunk(obs), args.repeats)
+        print(f"| {model.span['visual'].stop} | {model.P} | {t_nc:.2f} | {t_c:.2f} | {t_nc / t_c:.2f}x |", flush=True)
     # training: one doubled-layout pass against K separate passes of the inference path, same batch
     sys.path.insert(0, os.path.join(ROOT, "tests"))
     from test_train_equals_inference import cached_block_losses
@@ -229,7 +230,7 @@ def part_growth(args):
     import numpy as np
     from train import to_torch
     torch.manual_seed(0)
-    model = TBDVLA(TBDConfig(words=reach2d.VOCAB, ground_colours=reach2d.COLOUR_NAMES))
+    model = TBDVLA(TBDConfig(**reach2d.MODEL_OPTIONS))
     batch = to_torch(reach2d.training_batch(np.random.default_rng(0), 32, model.cfg.H_p), "cpu")
     N = batch["action"].shape[0]
     u = normalize(batch["action"], model.action_lo, model.action_hi).view(N, -1)

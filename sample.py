@@ -125,8 +125,7 @@ def write_gif(model, path, seeds, n_d=None, decoding=None, scale=6):
         env, policy = reach2d.Reach2D(), TBDPolicy(model, n_d=n_d, decoding=decoding)
         obs, done, info = env.reset(int(seed)), False, {}
         while not done:
-            trace = []
-            policy.trace = trace
+            policy.trace = trace = []
             action = policy.select_action(to_batch([obs], "cpu"))[0].numpy()
             for step in trace:                                  # a new chunk was decoded this step
                 tokens = step["tokens"][0]
@@ -159,7 +158,7 @@ def main(argv=None):
     ap.add_argument("--n_d", type=int, default=None, help="denoising steps per block (default: the checkpoint's)")
     ap.add_argument("--decoding", choices=["expectation", "argmax"], default=None)
     ap.add_argument("--H_a", type=int, default=None, help="executed actions per chunk")
-    ap.add_argument("--latency", type=int, default=0, help="simulated inference latency L in env steps")
+    ap.add_argument("--latency", type=int, default=0, help="simulated inference latency in env steps")
     ap.add_argument("--rtc", choices=["none", "naive", "rtc"], default="rtc", help="what to do with latency")
     ap.add_argument("--freeze", choices=["executed", "tokens"], default="executed",
                     help="RTC: in-paint the bins of the executed actions, or the previous chunk's argmax tokens")

@@ -1,23 +1,21 @@
 """TBD-VLA: Temporal Block Diffusion for Vision-Language-Action models, in one file.
 
 A policy reads an image, a proprioceptive state and an instruction, and writes a chunk of H_p future
-actions as discrete tokens. The chunk is cut into K temporal blocks of m timesteps. Blocks are generated
-left to right (temporal autoregression); the tokens inside a block are generated in parallel by masked
-discrete diffusion, in n_d confidence-ordered steps (paper Sec. 3-4). Before acting, the model answers
-"where is the named target?" in its own prompt (grounding, the stand-in for VLM pre-training).
+actions as discrete tokens, cut into K temporal blocks of m timesteps. Blocks are generated left to right
+(temporal autoregression); the tokens inside a block in parallel, by masked discrete diffusion in n_d
+confidence-ordered steps (paper Sec. 3-4). TBDConfig() is the paper's model and prompt. An optional part
+(goal_query, goal_offset, ground_colours; the toy world turns it on) stands in for VLM pre-training: the
+prompt asks "where is the <colour> / named target?" and answers it before the actions.
 
 Dimension legend (used in every shape comment):
-    N    batch
-    H_p  timesteps per chunk (prediction horizon);  H_a  timesteps executed per chunk
-    m    timesteps per block;  K = H_p / m  blocks per chunk
-    D_a  action dims;  D_s  state dims
+    N    batch;  H_p  timesteps per chunk;  H_a  timesteps executed per chunk
+    m    timesteps per block;  K = H_p / m  blocks per chunk;  D_a  action dims;  D_s  state dims
     B    tokens per block = m * D_a   (timestep-major: (t0,d0), (t0,d1), (t1,d0), ...)
     N_b  bins per dimension, shared by state and actions
-    V    visual tokens;  P  prefix tokens (visual + grounding queries + prompt)
+    V    visual tokens;  P  prefix tokens (visual + prompt, see prompt_layout)
     L    training sequence length = P + 2 * K * B   (the doubled layout)
-    T    tokens in one inference pass;  C  tokens held in the KV cache
-    d    model width;  h  heads;  hd = d / h
-
+    T    tokens in one inference pass;  C  tokens held in the KV cache;  d  model width;  h  heads
+The policy's inference delay, in environment steps, is `latency` (never L).
 Imports only torch and the standard library, so it can be copied alone.
 """
 import math
@@ -47,9 +45,10 @@ class TBDConfig:
     vision_layers: int = 3     # stride-2 convs: V = (image_size / 2**vision_layers)**2 visual tokens
     max_text: int = 10         # instruction tokens (padded with PAD)
     words: tuple = ()          # word vocabulary; any other word is spelled in UTF-8 bytes
-    ground_colours: tuple = () # grounding questions "where is the <colour> target?" (stand-in for VLM pre-training)
-    goal_query: bool = True    # "where is the named target?", answered in the prompt before the actions
-    goal_offset: bool = True   # then the prompt also states the offset answer - state[:2]: the way from the agent
+    # optional grounding part of the prompt (off = the paper's prompt)
+    ground_colours: tuple = () # queries "where is the <colour> target?", answered from the image alone
+    goal_query: bool = False   # "where is the named target?", answered in the prompt before the actions
+    goal_offset: bool = False  # with goal_query: the prompt also states (answer - state[:2]) / 2
     # transformer
     d_model: int = 64
     n_layer: int = 3
@@ -64,15 +63,11 @@ class TBDConfig:
 
     def __post_init__(self):
         self.words, self.ground_colours = tuple(self.words), tuple(self.ground_colours)
-        problems = []
         for f in fields(self):                  # a config from a file or the command line: check types
             v, want = getattr(self, f.name), type(f.default)
-            if want is float and type(v) is int:
-                setattr(self, f.name, float(v))
-            elif type(v) is not want:
-                problems.append(f"{f.name} must be {want.__name__}, got {v!r}")
-        if problems:
-            raise ValueError("invalid TBDConfig: " + "; ".join(problems))
+            setattr(self, f.name, float(v) if want is float and type(v) is int else v)
+            if type(getattr(self, f.name)) is not want:
+                raise ValueError(f"invalid TBDConfig: {f.name} must be {want.__name__}, got {v!r}")
         B = self.m * self.D_a
         checks = [(self.H_p % self.m == 0, f"H_p={self.H_p} is not divisible by m={self.m}"),
                   (1 <= self.H_a <= self.H_p, f"H_a={self.H_a} must lie in [1, H_p={self.H_p}]"),
@@ -82,7 +77,9 @@ class TBDConfig:
                   (0 <= self.target_sigma < float("inf"), f"target_sigma={self.target_sigma} must be finite and >= 0"),
                   (self.d_model % 8 == 0, f"d_model={self.d_model} must be divisible by 8 (the vision stem's GroupNorm)"),
                   (self.d_model % (2 * self.n_head) == 0, f"d_model={self.d_model} must be divisible by 2*n_head={2 * self.n_head}"),
-                  (self.image_size % 2 ** self.vision_layers == 0, f"image_size={self.image_size} is not divisible by 2**vision_layers")]
+                  (self.image_size % 2 ** self.vision_layers == 0, f"image_size={self.image_size} is not divisible by 2**vision_layers"),
+                  (self.goal_query or not self.goal_offset, "goal_offset=True needs goal_query=True (it is computed from its answer)"),
+                  (not self.goal_offset or self.D_s >= 2, f"goal_offset needs state[:, :2] to be the agent's position, but D_s={self.D_s}")]
         problems = [msg for ok, msg in checks if not ok]
         if problems:
             raise ValueError("invalid TBDConfig: " + "; ".join(problems))
@@ -123,12 +120,29 @@ def bin_centres(N_b):
     return -1 + (2 * torch.arange(N_b, dtype=torch.float32) + 1) / N_b
 
 
+def prompt_layout(cfg):
+    """The prefix as named spans, {name: slice}, in token order; P = the last stop. The one place that knows
+    the order of `[visual] State: {state} , Task: {instruction} , Actions: {placeholders}` (paper Sec. 4.1),
+    with the optional grounding spans where they must sit: colour queries right after the image (they read
+    only it), goal queries after the instruction (they read it), then their answer, which the actions read.
+    The K placeholders, one per action block, tell how many action tokens follow (K * B); one per token
+    would cost 25% more compute per step for the same information."""
+    V = (cfg.image_size // 2 ** cfg.vision_layers) ** 2
+    n_ans = 2 * cfg.goal_query * (1 + cfg.goal_offset)                 # answer gx gy, then the offset dx dy
+    spans, at = {}, 0
+    for name, n in (("visual", V), ("colour_queries", 2 * len(cfg.ground_colours)), ("State:", 1), ("state", cfg.D_s),
+                    (", Task:", 2), ("task", cfg.max_text), ("goal_queries", 2 * cfg.goal_query), ("answer", n_ans),
+                    (", Actions:", 2), ("placeholders", cfg.H_p // cfg.m)):
+        spans[name], at = slice(at, at + n), at + n
+    return spans
+
+
 class Tokenizer:
     """Vocabulary: [256 bytes | prompt words + cfg.words | N_b bins | ABSENT MASK PAD PH | grounding queries]."""
     PROMPT_WORDS = ("State:", ",", "Task:", "Actions:")
 
     def __init__(self, cfg):
-        self.cfg = cfg
+        self.cfg, self.spans = cfg, prompt_layout(cfg)
         self.words = list(self.PROMPT_WORDS) + [w for w in cfg.words if w not in self.PROMPT_WORDS]
         self.word_id = {w: 256 + i for i, w in enumerate(self.words)}
         self.bin0 = 256 + len(self.words)                       # first bin token
@@ -136,7 +150,6 @@ class Tokenizer:
         self.where0 = self.bin0 + cfg.N_b + 4                   # 2 queries (x, y) per grounding colour
         self.goal0 = self.where0 + 2 * len(cfg.ground_colours)  # 2 queries (x, y) for the named target
         self.vocab_size = self.goal0 + 2 * cfg.goal_query
-        self.n_ans = 2 * cfg.goal_query * (1 + cfg.goal_offset)  # answer gx gy, then the offset dx dy
 
     def encode_text(self, text):
         """Known words map to one token; any other word is spelled as UTF-8 byte tokens (0..255)."""
@@ -148,38 +161,24 @@ class Tokenizer:
                 ids += ([32] if spelled else []) + list(w.encode("utf-8")); spelled = True
         return ids
 
-    def decode_text(self, ids):
-        out, buf = [], bytearray()
-        for i in list(ids) + [None]:
-            if i is not None and i < 256:
-                buf.append(i); continue
-            if buf:
-                out += buf.decode("utf-8", errors="replace").split(" "); buf = bytearray()
-            if i is not None and i != self.PAD:
-                out.append(self.words[i - 256])
-        return " ".join(out)
-
     def prompt_ids(self, state_bins, tasks, answer_bins=None):
-        """`State: {state} , Task: {instruction} GX GY gx gy dx dy , Actions: {placeholders}`, [N, P - V] ids.
-
-        The colour grounding queries come first (they only look at the image). The goal queries GX GY
-        follow the instruction, so they can read it; their answer gx gy and the offset dx dy from the
-        agent to it (answer_bins [N, 2 or 4], or MASK while not yet known) follow, so the actions can
-        read them. The K placeholders, one per action block, tell how many action tokens follow (K * B);
-        one per token would cost 25% more compute per step for the same information. Text is padded with PAD."""
-        c, w = self.cfg, self.word_id
+        """Token ids [N, P - V] of the prompt, span by span in prompt_layout's order (the visual span is the
+        image's). answer_bins [N, n_ans] fills the grounding answer; None leaves MASK there (not yet known)."""
+        c, w, n_ans = self.cfg, self.word_id, self.spans["answer"].stop - self.spans["answer"].start
+        answers = [[self.MASK] * n_ans] * len(tasks) if answer_bins is None else (answer_bins + self.bin0).tolist()
         rows = []
-        answers = [[self.MASK] * self.n_ans] * len(tasks) if answer_bins is None else (answer_bins + self.bin0).tolist()
         for sb, task, ans in zip(state_bins.tolist(), tasks, answers):
             if not isinstance(task, str) or not task.strip():
                 raise ValueError(f"task must be a non-empty string, got {task!r}")
             text = self.encode_text(task)
             if len(text) > c.max_text:
                 raise ValueError(f"instruction {task!r} is {len(text)} tokens, longer than max_text={c.max_text}")
-            rows.append(list(range(self.where0, self.goal0)) + [w["State:"]] + [self.bin0 + b for b in sb]
-                        + [w[","], w["Task:"]] + text + [self.PAD] * (c.max_text - len(text))
-                        + list(range(self.goal0, self.vocab_size)) + ans
-                        + [w[","], w["Actions:"]] + [self.PH] * (c.H_p // c.m))
+            parts = {"colour_queries": list(range(self.where0, self.goal0)), "State:": [w["State:"]],
+                     "state": [self.bin0 + b for b in sb], ", Task:": [w[","], w["Task:"]],
+                     "task": text + [self.PAD] * (c.max_text - len(text)), "goal_queries": list(range(self.goal0, self.vocab_size)),
+                     "answer": ans, ", Actions:": [w[","], w["Actions:"]], "placeholders": [self.PH] * (c.H_p // c.m)}
+            assert all(len(parts[k]) == s.stop - s.start for k, s in self.spans.items() if k != "visual")
+            rows.append([i for k in self.spans if k != "visual" for i in parts[k]])
         return torch.tensor(rows, dtype=torch.long, device=state_bins.device)
 
 
@@ -393,17 +392,35 @@ class VisionEncoder(nn.Module):
         return self.net(x).flatten(2).transpose(1, 2)                 # [N, d, h', w'] -> [N, V, d]
 
 
+class KVCache:
+    """The prefix KV cache (paper Sec. 4.3). Per layer, the keys and values [N, h, C, hd] of every token already
+    run, and `idx`, those tokens' layout indices (the mask columns and positions they stand for). Tokens
+    `append`ed wait, and the next pass computes and writes them as context for its queries."""
+
+    def __init__(self, n_layer):
+        self.layers, self.idx = [dict() for _ in range(n_layer)], []
+        self.wait_idx, self.wait_x = [], []               # layout indices and embeddings [N, ., d] still to write
+
+    def append(self, idx, x):
+        self.wait_idx, self.wait_x = self.wait_idx + list(idx), self.wait_x + [x]
+
+    def take_waiting(self):
+        idx, x, self.wait_idx, self.wait_x = self.wait_idx, self.wait_x, [], []
+        return idx, x
+
+    def extend(self, idx):
+        """A pass has written the keys and values of the tokens idx."""
+        self.idx = self.idx + list(idx)
+        assert all(layer["k"].shape[2] == len(self.idx) for layer in self.layers), "KV cache and its indices disagree"
+
+
 class TBDVLA(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         self.cfg, self.tok = cfg, Tokenizer(cfg)
         self.B, self.K = cfg.m * cfg.D_a, cfg.H_p // cfg.m
-        self.V = (cfg.image_size // 2 ** cfg.vision_layers) ** 2
-        self.G = 2 * len(cfg.ground_colours)
-        self.goal_at = self.V + self.G + 1 + cfg.D_s + 2 + cfg.max_text   # index of the goal queries GX GY
-        self.answer_at = self.goal_at + 2 * cfg.goal_query                 # index of their answer gx gy (dx dy)
-        self.n_ans = self.tok.n_ans
-        self.P = self.answer_at + self.n_ans + 2 + self.K
+        self.span = self.tok.spans                        # named spans of the prefix (prompt_layout)
+        self.P = self.span["placeholders"].stop
         self.vision = VisionEncoder(cfg)
         self.embed = nn.Embedding(self.tok.vocab_size, cfg.d_model)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
@@ -419,6 +436,9 @@ class TBDVLA(nn.Module):
         self.register_buffer("mask", block_diffusion_mask(self.P, self.K, self.B), persistent=False)
         self.register_buffer("pos", layout_positions(self.P, self.K, self.B), persistent=False)
         self.register_buffer("centres", bin_centres(cfg.N_b), persistent=False)
+        bins = torch.arange(self.tok.bin0, self.tok.bin0 + cfg.N_b)
+        self.register_buffer("bin_ids", bins, persistent=False)
+        self.register_buffer("bin_or_absent_ids", torch.cat([bins, torch.tensor([self.tok.ABSENT])]), persistent=False)
 
     @staticmethod
     def _init(mod):
@@ -431,9 +451,15 @@ class TBDVLA(nn.Module):
         for name, v in zip(("state_lo", "state_hi", "action_lo", "action_hi"), (state_lo, state_hi, action_lo, action_hi)):
             getattr(self, name).copy_(torch.as_tensor(v, dtype=torch.float32))
 
-    def bin_logits(self, h, extra=0):
-        """Logits over the N_b bin tokens (plus `extra` following specials) from hidden states [..., d]."""
-        return F.linear(h, self.head.weight[self.tok.bin0: self.tok.bin0 + self.cfg.N_b + extra])
+    def bin_logits(self, h, ids=None):
+        """Logits over the tokens `ids` (default: the N_b bins, in order) from hidden states [..., d]."""
+        return F.linear(h, self.head.weight[self.bin_ids if ids is None else ids])
+
+    def clean_idx(self, k):
+        return list(range(self.P + k * self.B, self.P + (k + 1) * self.B))        # layout indices of clean slot k
+
+    def noisy_idx(self, k):
+        return list(range(self.P + (self.K + k) * self.B, self.P + (self.K + k + 1) * self.B))   # ... of noisy slot k
 
     def _check_obs(self, image, state, tasks):
         c = self.cfg
@@ -449,35 +475,40 @@ class TBDVLA(nn.Module):
             raise ValueError(f"got {len(tasks)} tasks for {image.shape[0]} images")
 
     def answer_bins(self, goal, state):
-        """Bins [N, n_ans] of the grounding answer gx gy, then of the offset (goal - state[:2]) / 2 from the
-        agent to it: arithmetic on the answer, written into the prompt like a calculator's result. The goal
-        is first quantized to its bin centre, as the answer is at inference, so both compute the same offset."""
-        if self.cfg.goal_offset and state.shape[1] < 2:
-            raise ValueError(f"goal_offset needs state[:, :2] to be the agent's position, but D_s={state.shape[1]}")
+        """Bins [N, n_ans] of the grounding answer gx gy, then (goal_offset) of the offset (goal - state[:2]) / 2
+        from the agent to it: arithmetic on the answer, written into the prompt like a calculator's result. The
+        goal is first quantized to its bin centre, as the answer is at inference, so both compute the same offset."""
         goal = self.centres[to_bins(goal.to(state.device).float().clamp(-1, 1), self.cfg.N_b)]  # as decoded at inference
         parts = [goal] + ([(goal - state[:, :2].float()) / 2] if self.cfg.goal_offset else [])
         return to_bins(torch.cat(parts, 1).clamp(-1, 1), self.cfg.N_b)
 
     def embed_prefix(self, image, state, tasks, goal=None):
         """Prefix embeddings [N, P, d]: visual tokens, then the embedded prompt. goal [N, 2] in [-1, 1]
-        fills the grounding answers (teacher forcing); None leaves MASK there, for predict_action_chunk."""
+        fills the grounding answer (teacher forcing); None leaves MASK there, for predict_action_chunk."""
         self._check_obs(image, state, tasks)
         state_bins = to_bins(normalize(state.float(), self.state_lo, self.state_hi), self.cfg.N_b)
         answers = None if goal is None or not self.cfg.goal_query else self.answer_bins(goal, state)
         ids = self.tok.prompt_ids(state_bins, tasks, answers)
         return torch.cat([self.vision(image), self.embed(ids)], 1)
 
-    def forward(self, x, pos, mask, cache=None, n_write=0):
-        """Embeddings x [N, T, d] at positions pos [T] under mask [T, C + T] -> hidden states [N, T, d].
-        `cache` is a list with one dict per layer (or None for a cache-free pass)."""
-        rot = rope_angles(pos, self.cfg.d_model // self.cfg.n_head)
+    def forward(self, x, idx=None, cache=None, n_write=0):
+        """One pass over the layout tokens idx (a list of T indices; default: all L of the doubled layout) with
+        embeddings x [N, T, d] -> hidden states [N, T, d]. They attend to the cached tokens and to each other
+        as block_diffusion_mask allows, at their layout positions. The first n_write are written to a KVCache."""
+        idx = list(range(x.shape[1])) if idx is None else idx
+        keys = (cache.idx if cache is not None else []) + idx
+        rot = rope_angles(self.pos[idx], self.cfg.d_model // self.cfg.n_head)
+        mask = self.mask[idx][:, keys]                                   # [T, C + T]
         for i, blk in enumerate(self.blocks):
-            x = blk(x, rot, mask, None if cache is None else cache[i], n_write)
+            x = blk(x, rot, mask, None if cache is None else cache.layers[i], n_write)
+        if cache is not None and n_write:
+            cache.extend(idx[:n_write])
         return self.norm(x)
 
+    # ---- training (paper Sec. 4.2) -------------------------------------------------------------------
     def loss(self, batch, generator=None):
         """Masked block-diffusion loss over the doubled layout: all K blocks in one pass (paper Sec. 4.2)."""
-        c, tok, P, KB = self.cfg, self.tok, self.P, self.K * self.B
+        c, tok, S, KB = self.cfg, self.tok, self.span, self.K * self.B
         action = batch["action"]
         if action.ndim != 3 or action.shape[1:] != (c.H_p, c.D_a):
             raise ValueError(f"action must be [N, H_p={c.H_p}, D_a={c.D_a}], got {list(action.shape)}")
@@ -496,44 +527,33 @@ class TBDVLA(nn.Module):
             masked = in_paint_prefix(masked, batch["action.prefix_steps"] * c.D_a, self.B)
             noisy = torch.where(masked, tok.MASK, x0 + tok.bin0)          # the same rule, on the new mask
         x = torch.cat([prefix, self.embed(clean), self.embed(noisy)], 1)  # [N, L, d]
-        h = self.forward(x, self.pos, self.mask)
+        h = self.forward(x)
         target = soft_bin_targets(u, c.N_b, c.target_sigma)                # [N, K*B, N_b]
-        logits = self.bin_logits(h[:, P + KB:])                           # [N, K*B, N_b]
+        logits = self.bin_logits(h[:, self.P + KB:])                      # [N, K*B, N_b]
         action_loss = masked_cross_entropy(logits, target, masked)
         split = lambda t: t.detach().unflatten(1, (self.K, self.B)).unbind(1)   # [N, K*B, ...] -> K x [N, B, ...]
         per_block = [masked_cross_entropy(*a) for a in zip(*map(split, (logits, target, masked)))]   # for the log
         out = {"action_loss": action_loss, "block_loss": torch.stack(per_block)}
-        if self.G and "ground.xy" in batch:
-            g = self.bin_logits(h[:, self.V: self.V + self.G], extra=1)   # bins + ABSENT, [N, G, N_b + 1]
+        if c.ground_colours and "ground.xy" in batch:                    # "where is the <colour> target?"
+            g = self.bin_logits(h[:, S["colour_queries"]], self.bin_or_absent_ids)     # [N, G, N_b + 1]
             xy = soft_bin_targets(batch["ground.xy"].flatten(1), c.N_b, c.target_sigma)  # [N, C, 2] -> [N, G, N_b]
             present = batch["ground.present"].bool().repeat_interleave(2, 1)[..., None]  # [N, C] -> [N, G, 1]
             absent = F.one_hot(torch.tensor(c.N_b, device=g.device), c.N_b + 1).float()  # ABSENT stays one-hot
             target = torch.where(present, F.pad(xy, (0, 1)), absent)                    # [N, G, N_b + 1]
             out["ground_loss"] = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
-        if c.goal_query:
-            g = self.bin_logits(h[:, self.goal_at: self.goal_at + 2])     # [N, 2, N_b]
+        if c.goal_query:                                                  # "where is the named target?"
+            g = self.bin_logits(h[:, S["goal_queries"]])                   # [N, 2, N_b]
             target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)   # [N, 2, N_b]
             goal_loss = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
             out["ground_loss"] = out.get("ground_loss", 0.0) + goal_loss
         out["loss"] = action_loss + c.ground_weight * out.get("ground_loss", 0.0)
         return out
 
-    @torch.no_grad()
-    def predict_action_chunk(self, obs, horizon=None, n_d=None, decoding=None, frozen=None, use_cache=True, trace=None,
-                             goal=None):
-        """Decode the first `horizon` timesteps of a chunk (paper Sec. 4.3).
-
-        Blocks go left to right; only K_exec = ceil(horizon / m) blocks are decoded ("decode as needed").
-        Each block starts fully masked (except frozen tokens) and is refined in n_d steps; each step
-        predicts every masked token and commits the most confident ones. A prefix KV cache holds the
-        prefix, the anchor and every committed block; the first pass of each block also writes the block
-        before it, so all passes are denoising passes. `frozen` [N, F] holds bin ids of the first F tokens
-        (F a multiple of D_a): hard in-painting for real-time chunking; they are set, never re-predicted.
-        With use_cache=False every pass recomputes the whole sequence (the reference the cache must match).
-        With goal_query, one grounding pass first answers "where is the named target?" (argmax bins) into
-        the prompt; `goal` [N, 2] gives the answer instead (oracle grounding). Returns dict(actions [N,
-        K_exec*m, D_a], tokens [N, K_exec*B] bin ids, passes, grounding_passes, goal, logits per pass)."""
-        c, tok, B, P, KB = self.cfg, self.tok, self.B, self.P, self.K * self.B
+    # ---- inference (paper Sec. 4.3), in the steps ground, prefill, denoise a block, append it ----------
+    def start_chunk(self, obs, horizon, n_d, decoding, frozen):
+        """Check the arguments, embed the prefix, and set up the chunk: bins [N, K_exec*B] (-1 = still masked)
+        and the committed tokens' probabilities [N, K_exec*B, N_b]; frozen bins [N, F] are committed already."""
+        c, B = self.cfg, self.B
         horizon, n_d = c.H_a if horizon is None else horizon, c.n_d if n_d is None else n_d
         decoding = c.decoding if decoding is None else decoding
         for ok, msg in ((1 <= horizon <= c.H_p, f"horizon={horizon} must lie in [1, H_p={c.H_p}]"),
@@ -544,8 +564,8 @@ class TBDVLA(nn.Module):
         image, state, tasks = obs["observation.image"], obs["observation.state"], obs["task"]
         tasks = [tasks] * image.shape[0] if isinstance(tasks, str) else list(tasks)
         prefix = self.embed_prefix(image, state, tasks)
-        N, K_exec = image.shape[0], -(-horizon // c.m)
-        bins = torch.full((N, K_exec * B), -1, dtype=torch.long, device=image.device)  # -1 = still masked
+        N, K_exec = image.shape[0], -(-horizon // c.m)                      # decode only the blocks needed
+        bins = torch.full((N, K_exec * B), -1, dtype=torch.long, device=image.device)
         probs = torch.zeros(N, K_exec * B, c.N_b, device=image.device)
         if frozen is not None and frozen.shape[1]:                         # an empty prefix freezes nothing
             nf = frozen.shape[1]
@@ -553,66 +573,105 @@ class TBDVLA(nn.Module):
                 raise ValueError(f"frozen must be [N={N}, F] bin ids with F a multiple of D_a and <= {K_exec * B}")
             bins[:, :nf] = frozen
             probs[:, :nf] = F.one_hot(frozen, c.N_b).float()
-        clean_idx = lambda k: list(range(P + k * B, P + (k + 1) * B))
-        noisy_idx = lambda k: list(range(P + KB + k * B, P + KB + (k + 1) * B))
-        cache = [dict() for _ in self.blocks] if use_cache else None
-        cached, grounding_passes, A = [], 0, self.answer_at
-        if c.goal_query:                        # ground first, then act on the answer (it sits in the prompt)
-            if goal is None:
-                h = self.forward(prefix[:, :A], self.pos[:A], self.mask[:A, :A], cache, A)
-                goal_bins, grounding_passes = self.bin_logits(h[:, self.goal_at: A]).argmax(-1), 1   # [N, 2]
-                cached = list(range(A)) if use_cache else []
-            else:
-                goal_bins = to_bins(goal.to(prefix.device).float().clamp(-1, 1), c.N_b)
-            answers = self.answer_bins(self.centres[goal_bins], state)           # [N, n_ans]
-            prefix = torch.cat([prefix[:, :A], self.embed(answers + tok.bin0), prefix[:, A + self.n_ans:]], 1)
-        start = len(cached)                     # the rest of the prefix and the anchor block wait for pass 1
-        pend_idx = list(range(start, P)) + clean_idx(0)
-        pend_x = torch.cat([prefix[:, start:], self.embed(torch.full((N, B), tok.MASK, device=image.device))], 1)
-        passes, logits_log = 0, []
-        for k in range(K_exec):
-            blk = slice(k * B, (k + 1) * B)
-            for s in range(n_d):
-                masked = bins[:, blk] < 0                                   # [N, B]
-                remaining = int(masked[0].sum())
-                if remaining == 0:                                          # a fully frozen block costs no pass
-                    break
-                query = self.embed(torch.where(masked, tok.MASK, bins[:, blk] + tok.bin0))
-                idx = pend_idx + noisy_idx(k)
-                x = torch.cat([pend_x, query], 1)                           # [N, T, d]
-                if use_cache:
-                    h = self.forward(x, self.pos[idx], self.mask[idx][:, cached + idx], cache, len(pend_idx))
-                    cached, pend_idx, pend_x = cached + pend_idx, [], x[:, :0]
-                else:                                                       # recompute all context each pass
-                    h = self.forward(x, self.pos[idx], self.mask[idx][:, idx])
-                passes += 1
-                lg = self.bin_logits(h[:, -B:]).float()                     # [N, B, N_b]
-                logits_log.append(lg)
-                p = lg.softmax(-1)
-                commit, best = confidence_commit(p, masked, commit_count(remaining, n_d - s))  # last step: all
-                bins[:, blk] = torch.where(commit, best, bins[:, blk])
-                probs[:, blk] = torch.where(commit[..., None], p, probs[:, blk])
-                if trace is not None:
-                    trace.append({"block": k, "step": s, "tokens": bins.clone()})
-            if k + 1 < K_exec:                                              # committed block -> clean slot k+1
-                pend_idx = pend_idx + clean_idx(k + 1)
-                pend_x = torch.cat([pend_x, self.embed(bins[:, blk] + tok.bin0)], 1)
+        return prefix, state, bins, probs, n_d, decoding
+
+    def ground(self, prefix, state, goal=None, cache=None):
+        """Optional (goal_query): one causal pass over the prompt up to the goal queries answers "where is the
+        named target?" (argmax bins), and the answer and offset go into the prompt; `goal` [N, 2] gives the
+        answer instead (oracle grounding). With a cache, that pass writes the prompt up to the answer.
+        Returns (prefix [N, P, d] with the answer, goal [N, 2] or None, grounding passes)."""
+        if not self.cfg.goal_query:
+            return prefix, None, 0
+        A, passes = self.span["answer"].start, 0
+        if goal is None:
+            h = self.forward(prefix[:, :A], list(range(A)), cache, A)
+            goal_bins, passes = self.bin_logits(h[:, self.span["goal_queries"]]).argmax(-1), 1   # [N, 2]
+        else:
+            goal_bins = to_bins(goal.to(prefix.device).float().clamp(-1, 1), self.cfg.N_b)
+        answers = self.embed(self.answer_bins(self.centres[goal_bins], state) + self.tok.bin0)   # [N, n_ans, d]
+        return torch.cat([prefix[:, :A], answers, prefix[:, self.span["answer"].stop:]], 1), self.centres[goal_bins], passes
+
+    def denoise_block(self, k, bins, probs, n_d, hidden, log):
+        """Denoise block k in n_d confidence-ordered steps (paper Sec. 4.3): it starts fully masked (except
+        frozen tokens); each pass predicts every masked token and commits the most confident ones, and the
+        last step commits all. hidden(query [N, B, d]) runs one pass and returns block k's hidden states."""
+        blk, tok = slice(k * self.B, (k + 1) * self.B), self.tok
+        for s in range(n_d):
+            masked = bins[:, blk] < 0                                       # [N, B]
+            remaining = int(masked[0].sum())
+            if remaining == 0:                                              # a fully frozen block costs no pass
+                break
+            lg = self.bin_logits(hidden(self.embed(torch.where(masked, tok.MASK, bins[:, blk] + tok.bin0)))).float()
+            p = lg.softmax(-1)                                              # [N, B, N_b]
+            commit, best = confidence_commit(p, masked, commit_count(remaining, n_d - s))
+            bins[:, blk] = torch.where(commit, best, bins[:, blk])
+            probs[:, blk] = torch.where(commit[..., None], p, probs[:, blk])
+            log.append({"block": k, "step": s, "tokens": bins.clone(), "logits": lg})
+
+    def finish_chunk(self, bins, probs, decoding, log, goal, grounding_passes):
+        """Expectation (or argmax) decoding of every committed token to continuous actions."""
         decode = expectation_decode if decoding == "expectation" else argmax_decode
-        u = decode(probs, self.centres.float()).view(N, K_exec * c.m, c.D_a)   # [N, K_exec*B] -> [N, K_exec*m, D_a]
-        return {"actions": denormalize(u, self.action_lo, self.action_hi), "tokens": bins, "passes": passes,
-                "grounding_passes": grounding_passes, "logits": logits_log,
-                "goal": self.centres[goal_bins] if c.goal_query else None}
+        u = decode(probs, self.centres.float()).view(bins.shape[0], -1, self.cfg.D_a)   # [N, K_exec*B] -> [N, K_exec*m, D_a]
+        return {"actions": denormalize(u, self.action_lo, self.action_hi), "tokens": bins, "passes": len(log),
+                "grounding_passes": grounding_passes, "logits": [e["logits"] for e in log], "goal": goal,
+                "trace": [{k: e[k] for k in ("block", "step", "tokens")} for e in log]}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs, horizon=None, n_d=None, decoding=None, frozen=None, goal=None):
+        """Decode the first `horizon` timesteps of a chunk (paper Sec. 4.3) with the prefix KV cache.
+
+        Only K_exec = ceil(horizon / m) blocks are decoded ("decode as needed"), left to right. The cache holds
+        the prefix, the anchor and every committed block; what waits to be written rides along with the next
+        denoising pass (prefill fused into block 0's first pass), so every pass is a denoising pass.
+        `frozen` [N, F] holds bin ids of the first F tokens (F a multiple of D_a; hard in-painting for
+        real-time chunking): set, never re-predicted. Returns dict(actions [N, K_exec*m, D_a], tokens
+        [N, K_exec*B] bin ids, passes, grounding_passes, goal, logits and trace per pass)."""
+        prefix, state, bins, probs, n_d, decoding = self.start_chunk(obs, horizon, n_d, decoding, frozen)
+        cache, log, N = KVCache(len(self.blocks)), [], prefix.shape[0]
+        prefix, goal, grounding_passes = self.ground(prefix, state, goal, cache)
+        anchor = self.embed(torch.full((N, self.B), self.tok.MASK, device=prefix.device))
+        cache.append(range(len(cache.idx), self.P), prefix[:, len(cache.idx):])         # prefill: the prefix
+        cache.append(self.clean_idx(0), anchor)                                          # and the anchor block
+
+        def hidden(k, query):                                   # one pass: write what waits, query noisy slot k
+            idx, x = cache.take_waiting()
+            return self.forward(torch.cat(x + [query], 1), idx + self.noisy_idx(k), cache, len(idx))[:, len(idx):]
+
+        K_exec = bins.shape[1] // self.B
+        for k in range(K_exec):
+            self.denoise_block(k, bins, probs, n_d, lambda q: hidden(k, q), log)
+            if k + 1 < K_exec:                                  # append the committed block as clean slot k+1
+                cache.append(self.clean_idx(k + 1), self.embed(bins[:, k * self.B:(k + 1) * self.B] + self.tok.bin0))
+        return self.finish_chunk(bins, probs, decoding, log, goal, grounding_passes)
+
+    @torch.no_grad()
+    def predict_action_chunk_uncached(self, obs, horizon=None, n_d=None, decoding=None, frozen=None, goal=None):
+        """The reference decoder: the same steps without a KV cache. Every pass runs the whole sequence
+        [prefix | anchor, committed blocks < k | noisy block k] from scratch; predict_action_chunk must give
+        the same tokens and logits (tests/test_kv_cache.py)."""
+        prefix, state, bins, probs, n_d, decoding = self.start_chunk(obs, horizon, n_d, decoding, frozen)
+        prefix, goal, grounding_passes = self.ground(prefix, state, goal)
+        log, P, B = [], self.P, self.B
+
+        def hidden(k, query):
+            clean = shift_blocks(bins[:, :(k + 1) * B] + self.tok.bin0, B, self.tok.MASK)   # anchor, blocks < k
+            idx = list(range(P + (k + 1) * B)) + self.noisy_idx(k)
+            return self.forward(torch.cat([prefix, self.embed(clean), query], 1), idx)[:, -B:]
+
+        for k in range(bins.shape[1] // B):
+            self.denoise_block(k, bins, probs, n_d, lambda q: hidden(k, q), log)
+        return self.finish_chunk(bins, probs, decoding, log, goal, grounding_passes)
 
 
 class TBDPolicy:
     """LeRobot-style wrapper: select_action(obs) serves actions from a queue of H_a and re-plans when the
     queue is empty; reset() clears it between episodes.
 
-    Latency L (in environment steps) is simulated as a delayed observation: a re-plan at step t sees the
-    observation of step t - L. rtc picks what happens to the L actions executed meanwhile:
+    `latency` (in environment steps) is simulated as a delayed observation: a re-plan at step t sees the
+    observation of step t - latency. rtc picks what happens to the actions executed meanwhile:
       'none'  - ignore them and execute the new chunk from index 0
-      'naive' - execute the new chunk from index L, without in-painting
-      'rtc'   - freeze them as the chunk's first L actions (hard in-painting), execute from index L
+      'naive' - execute the new chunk from index `latency`, without in-painting
+      'rtc'   - freeze them as the chunk's first `latency` timesteps (hard in-painting), execute from there
     freeze: what stands for an executed action, 'executed' (the bins of the executed value, an expectation
     that can lie a bin away from the argmax) or 'tokens' (the previous chunk's committed tokens). The
     first chunk of an episode is planned synchronously: nothing has been executed yet."""
@@ -634,6 +693,14 @@ class TBDPolicy:
         self.queue, self.history, self.prev_tokens = [], [], None
         self.passes, self.chunks, self.grounding_passes = 0, 0, 0
 
+    def executed_prefix(self):
+        """Bins [N, latency*D_a] of the last `latency` timesteps executed from the previous chunk (for 'rtc')."""
+        t0, t1, D_a = self.prev_start + self.H_a - self.latency, self.prev_start + self.H_a, self.model.cfg.D_a
+        if self.freeze == "tokens":
+            return self.prev_tokens[:, t0 * D_a: t1 * D_a]
+        executed = normalize(self.prev_actions[:, t0: t1], self.model.action_lo, self.model.action_hi)
+        return to_bins(executed, self.model.cfg.N_b).flatten(1)           # [N, latency, D_a] -> [N, latency*D_a]
+
     def select_action(self, obs):
         single = obs["observation.image"].ndim == 3
         if single:
@@ -641,23 +708,16 @@ class TBDPolicy:
                    "task": [obs["task"]] if isinstance(obs["task"], str) else obs["task"]}
         self.history = (self.history + [obs])[-(self.latency + 1):]
         if not self.queue:
-            L, c = self.latency, self.model.cfg
             first = self.prev_tokens is None
-            start = 0 if first or self.rtc == "none" else L
-            frozen = None
-            if not first and self.rtc == "rtc" and L:
-                t0 = self.prev_start + self.H_a - L                           # the last L executed timesteps
-                if self.freeze == "tokens":
-                    frozen = self.prev_tokens[:, t0 * c.D_a: (t0 + L) * c.D_a]
-                else:                                                         # [N, L, D_a] -> [N, L*D_a]
-                    executed = normalize(self.prev_actions[:, t0: t0 + L], self.model.action_lo, self.model.action_hi)
-                    frozen = to_bins(executed, c.N_b).flatten(1)
+            start = 0 if first or self.rtc == "none" else self.latency
+            frozen = self.executed_prefix() if not first and self.rtc == "rtc" and self.latency else None
             out = self.model.predict_action_chunk(obs if first else self.history[0], horizon=start + self.H_a,
-                                                  n_d=self.n_d, decoding=self.decoding, frozen=frozen,
-                                                  trace=self.trace)
+                                                  n_d=self.n_d, decoding=self.decoding, frozen=frozen)
             self.prev_tokens, self.prev_actions, self.prev_start = out["tokens"], out["actions"], start
             self.passes, self.chunks = self.passes + out["passes"], self.chunks + 1
             self.grounding_passes += out["grounding_passes"]
+            if self.trace is not None:
+                self.trace.extend(out["trace"])
             self.queue = list(out["actions"][:, start: start + self.H_a].unbind(1))
         a = self.queue.pop(0)
         return a[0] if single else a

@@ -63,6 +63,7 @@ eval_interval = 0            # also evaluate every this many steps (0: only at t
 model_overrides = {}
 # ------------------------------------------------------------------------------------------------------
 MODEL_KEYS = [f for f in TBDConfig.__dataclass_fields__ if f not in ("words", "ground_colours")]
+MODEL_DEFAULTS = {**{f.name: f.default for f in TBDConfig.__dataclass_fields__.values()}, **reach2d.MODEL_OPTIONS}
 
 
 def configure(config, argv, extra_keys=()):
@@ -78,7 +79,7 @@ def configure(config, argv, extra_keys=()):
             val = ast.literal_eval(val)
         except (ValueError, SyntaxError):
             pass                                              # a bare word is a string
-        default = config[key] if key in config else TBDConfig.__dataclass_fields__[key].default
+        default = config[key] if key in config else MODEL_DEFAULTS[key]
         val = _coerce(key, default, val)
         if key in config:
             config[key] = val
@@ -190,7 +191,7 @@ def main():
         log(f"dataset {dataset}: {len(act)} frames, {len(np.unique(a['episode_index']))} episodes, D_a={cfg.D_a}, "
             f"D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: {'yes' if has_goal else 'no'}")
     elif init_from == "scratch":
-        cfg = TBDConfig.from_dict({"words": reach2d.VOCAB, "ground_colours": reach2d.COLOUR_NAMES, **model_overrides})
+        cfg = TBDConfig.from_dict({**reach2d.MODEL_OPTIONS, **model_overrides})
         model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
         # MinMax statistics from the training data (a sample of training scenes, not the eval seeds)
         s = reach2d.training_batch(np.random.default_rng(seed + 1), stats_samples, cfg.H_p, noise_frac, noise_std)

@@ -32,6 +32,8 @@ BACKGROUND = (30, 30, 34)
 AGENT_RGB = (245, 245, 245)
 TRAIN_SEED_MIN = 1_000_000    # training scenes use seeds >= this; evaluation uses seeds 0, 1, 2, ...
 VOCAB = tuple(sorted({w for p in PHRASES for w in p.format("").split()} | set(COLOUR_NAMES)))  # instruction words
+# the model options this world trains with: its words, and the optional grounding part of the prompt
+MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True)
 
 
 def _seg_dist(p, a, b):

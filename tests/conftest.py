@@ -18,7 +18,7 @@ torch.set_num_threads(1)      # tests are many small passes; one thread avoids o
 
 def tiny_config(**kw):
     base = dict(d_model=32, n_layer=2, n_head=2, N_b=16, words=("reach", "the", "red", "blue", "target"),
-                ground_colours=("red", "blue"))
+                ground_colours=("red", "blue"), goal_query=True, goal_offset=True)
     return TBDConfig(**{**base, **kw})
 
 

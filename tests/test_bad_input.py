@@ -71,14 +71,19 @@ def test_a_horizon_outside_the_chunk_is_refused(model, obs):
 
 
 def test_the_computed_offset_needs_a_position_in_the_state():
-    """With D_s = 1, goal - state[:, :2] would broadcast [N, 2] - [N, 1] and give 4 bins without a word."""
+    """With D_s = 1, goal - state[:, :2] would broadcast [N, 2] - [N, 1] and give 4 bins without a word:
+    the config is refused when it is made, before any data is read."""
     from conftest import make_model
-    model = make_model(D_s=1)
-    obs = make_obs(model.cfg)
     with pytest.raises(ValueError, match="goal_offset needs state"):
-        model.loss({**obs, "action": torch.zeros(3, 16, 2), "ground.goal": torch.zeros(3, 2)})
+        make_model(D_s=1)
     plain = make_model(D_s=1, goal_offset=False)                     # without the offset, D_s = 1 is fine
+    obs = make_obs(plain.cfg)
     assert torch.isfinite(plain.loss({**obs, "action": torch.zeros(3, 16, 2), "ground.goal": torch.zeros(3, 2)})["loss"])
+
+
+def test_an_offset_without_the_goal_query_it_is_computed_from_is_refused():
+    with pytest.raises(ValueError, match="goal_offset=True needs goal_query=True"):
+        TBDConfig(goal_offset=True)
 
 
 @pytest.mark.parametrize("kw, msg", [(dict(horizon=0), "horizon=0"), (dict(n_d=0), "n_d=0"), (dict(n_d=-1), "n_d=-1"),

@@ -21,8 +21,8 @@ def test_forward_passes_are_ceil_Ha_over_m_times_n_d(H_a, n_d):
 @given(st.integers(1, 8), st.integers(0, 50))
 def test_every_token_committed_once_and_never_changed(n_d, seed):
     model = make_model(seed % 2)
-    trace = []
-    out = model.predict_action_chunk(make_obs(model.cfg, n=2, seed=seed), horizon=16, n_d=n_d, trace=trace)
+    out = model.predict_action_chunk(make_obs(model.cfg, n=2, seed=seed), horizon=16, n_d=n_d)
+    trace = out["trace"]
     assert (out["tokens"] >= 0).all()
     prev = torch.full_like(out["tokens"], -1)
     for t in trace:
@@ -34,8 +34,8 @@ def test_every_token_committed_once_and_never_changed(n_d, seed):
 
 @torch.no_grad()
 def test_each_step_commits_the_most_confident_tokens(model, obs):
-    trace = []
-    out = model.predict_action_chunk(obs, horizon=16, n_d=3, trace=trace)
+    out = model.predict_action_chunk(obs, horizon=16, n_d=3)
+    trace = out["trace"]
     B = model.B
     for p, t in enumerate(trace):
         k, s = t["block"], t["step"]

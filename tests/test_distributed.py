@@ -31,7 +31,7 @@ def test_two_gloo_processes_end_with_identical_weights_that_have_moved(tmp_path)
     assert "2 processes" in r.stdout
     w0, w1 = (torch.load(out / f"rank{i}.pt", weights_only=True) for i in range(2))
     torch.manual_seed(0)                                            # train.py's initialization, seed=0
-    init = TBDVLA(TBDConfig(d_model=32, n_layer=1, words=R.VOCAB, ground_colours=R.COLOUR_NAMES))
+    init = TBDVLA(TBDConfig(d_model=32, n_layer=1, **R.MODEL_OPTIONS))
     params = {n: p for n, p in init.named_parameters()}
     assert all(torch.equal(w0[n], w1[n]) for n in params)                  # the ranks agree exactly
     matrices = [n for n, p in params.items() if p.dim() >= 2]

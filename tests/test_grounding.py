@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from conftest import make_model, make_obs
-from tbd_vla import TBDVLA, bin_embedding_init
+from tbd_vla import TBDConfig, TBDVLA, bin_embedding_init
 from test_no_leakage import layout_logits, setup
 
 
@@ -14,7 +14,7 @@ def test_the_goal_queries_never_see_their_answers_but_the_actions_do(model, obs)
     goal_a, goal_b = torch.zeros(3, 2), torch.full((3, 2), 0.7)
     acts_a, pre_a = layout_logits(model, obs, x0, xt, goal=goal_a)
     acts_b, pre_b = layout_logits(model, obs, x0, xt, goal=goal_b)
-    A = model.answer_at
+    A = model.span["answer"].start
     assert torch.equal(pre_a[:, :A], pre_b[:, :A])               # queries (and all before) are blind to it
     assert not torch.allclose(acts_a, acts_b, atol=1e-6)          # every action block reads it
 
@@ -25,7 +25,7 @@ def test_the_decoder_acts_on_the_argmax_answer_of_one_grounding_pass(model, obs)
     assert out["grounding_passes"] == 1
     x0, xt = setup(model, obs)
     _, pre = layout_logits(model, obs, x0, xt)
-    answer = pre[:, model.goal_at: model.answer_at].argmax(-1)    # [N, 2] bins of the goal queries
+    answer = pre[:, model.span["goal_queries"]].argmax(-1)    # [N, 2] bins of the goal queries
     assert torch.equal(out["goal"], model.centres[answer])
     oracle = model.predict_action_chunk(obs, horizon=8, goal=out["goal"])
     assert oracle["grounding_passes"] == 0 and torch.equal(oracle["tokens"], out["tokens"])
@@ -43,9 +43,24 @@ def test_training_with_goal_queries_needs_the_grounding_label(model, obs):
     with pytest.raises(ValueError, match="ground.goal"):
         model.loss(batch)
     assert model.loss({**batch, "ground.goal": torch.zeros(3, 2)})["ground_loss"] > 0
-    plain = make_model(goal_query=False, ground_colours=())
-    out = plain.loss({**make_obs(plain.cfg), "action": batch["action"]})   # no grounding: actions only
-    assert "ground_loss" not in out and plain.predict_action_chunk(make_obs(plain.cfg))["grounding_passes"] == 0
+
+
+def test_the_default_config_is_the_papers_prompt_and_trains_on_plain_lerobot_batches():
+    """TBDConfig() has no grounding part: the prompt is `State: s , Task: text , Actions: PH..`, and a batch
+    of observation.image, observation.state, task and action is all it needs."""
+    torch.manual_seed(0)
+    plain = TBDVLA(TBDConfig(d_model=32, n_layer=1, n_head=2, N_b=16, words=("reach", "the", "red", "blue", "target")))
+    c, tok = plain.cfg, plain.tok
+    assert [k for k, s in plain.span.items() if s.stop > s.start] == ["visual", "State:", "state", ", Task:", "task",
+                                                                       ", Actions:", "placeholders"]
+    ids = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["go"])[0].tolist()
+    assert ids == ([tok.word_id["State:"]] + [tok.bin0 + b for b in (1, 2, 3, 4)] + [tok.word_id[","], tok.word_id["Task:"]]
+                   + list(b"go") + [tok.PAD] * (c.max_text - 2) + [tok.word_id[","], tok.word_id["Actions:"]]
+                   + [tok.PH] * (c.H_p // c.m))
+    obs = make_obs(c)
+    out = plain.loss({**obs, "action": torch.zeros(3, c.H_p, c.D_a)})    # no grounding labels needed
+    assert "ground_loss" not in out and torch.isfinite(out["loss"])
+    assert plain.predict_action_chunk(obs)["grounding_passes"] == 0
 
 
 def test_bin_embeddings_are_tied_to_the_output_head_and_start_ordered():

@@ -1,8 +1,10 @@
 """The prefix KV cache is exact: the same tokens and logits as recomputing the whole sequence every pass."""
+import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
 from conftest import make_model, make_obs
+from tbd_vla import KVCache
 
 
 @settings(deadline=None, max_examples=12)
@@ -13,8 +15,8 @@ def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, fro
     obs = make_obs(model.cfg, n=2, seed=seed)
     frozen_steps = min(frozen_steps, horizon)
     frozen = torch.randint(0, model.cfg.N_b, (2, frozen_steps * model.cfg.D_a)) if frozen_steps else None
-    a = model.predict_action_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen, use_cache=True)
-    b = model.predict_action_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen, use_cache=False)
+    a = model.predict_action_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen)
+    b = model.predict_action_chunk_uncached(obs, horizon=horizon, n_d=n_d, frozen=frozen)
     assert torch.equal(a["tokens"], b["tokens"])
     assert a["passes"] == b["passes"]
     for la, lb in zip(a["logits"], b["logits"]):
@@ -29,12 +31,23 @@ def test_query_passes_never_write_the_cache(model, obs):
     lens = []
     orig = model.forward
 
-    def spy(x, pos, mask, cache=None, n_write=0):
-        out = orig(x, pos, mask, cache, n_write)
-        lens.append(cache[0]["k"].shape[2])
+    def spy(x, idx=None, cache=None, n_write=0):
+        out = orig(x, idx, cache, n_write)
+        lens.append((cache.layers[0]["k"].shape[2], len(cache.idx)))
         return out
 
     model.forward = spy
     model.predict_action_chunk(obs, horizon=12, n_d=2)           # 3 blocks, 2 passes each
     P, B = model.P, model.B
-    assert lens == [model.answer_at, P + B, P + B, P + 2 * B, P + 2 * B, P + 3 * B, P + 3 * B]
+    A = model.span["answer"].start
+    assert [k for k, _ in lens] == [A, P + B, P + B, P + 2 * B, P + 2 * B, P + 3 * B, P + 3 * B]
+    assert all(k == n for k, n in lens)                           # the cache's index list follows its keys
+
+
+def test_the_cache_refuses_indices_that_do_not_match_its_keys(model, obs):
+    cache = KVCache(len(model.blocks))
+    model.forward(model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"])[:, :5],
+                  list(range(5)), cache, n_write=5)
+    assert cache.idx == list(range(5))
+    with pytest.raises(AssertionError, match="KV cache"):
+        cache.extend([5])                                         # claims a token whose keys it does not hold

@@ -12,7 +12,7 @@ def layout_logits(model, obs, x0, xt, goal=None):
     prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], goal)
     clean = shift_blocks(x0 + tok.bin0, model.B, tok.MASK)
     x = torch.cat([prefix, model.embed(clean), model.embed(xt)], 1)
-    h = model.forward(x, model.pos, model.mask)
+    h = model.forward(x)
     return model.bin_logits(h[:, P + KB:]).view(x0.shape[0], model.K, model.B, -1), model.bin_logits(h[:, :P])
 
 

@@ -64,7 +64,7 @@ def test_with_sigma_zero_the_loss_is_the_one_hot_cross_entropy():
     prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], batch["ground.goal"])
     x = torch.cat([prefix, model.embed(shift_blocks(x0 + model.tok.bin0, model.B, model.tok.MASK)),
                    model.embed(torch.where(masked, model.tok.MASK, x0 + model.tok.bin0))], 1)
-    logits = model.bin_logits(model.forward(x, model.pos, model.mask)[:, model.P + x0.shape[1]:])
+    logits = model.bin_logits(model.forward(x)[:, model.P + x0.shape[1]:])
     torch.testing.assert_close(a, masked_cross_entropy(logits, x0, masked))
 
 

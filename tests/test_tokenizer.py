@@ -39,13 +39,28 @@ def test_exactly_N_b_centres_symmetric_about_zero():
     assert c[0].item() == -1 + 1 / 64 and c[-1].item() == 1 - 1 / 64
 
 
+def decode_text(tok, ids):
+    """The inverse of encode_text: word tokens back to words, runs of byte tokens back to UTF-8 text."""
+    out, buf = [], bytearray()
+    for i in list(ids) + [None]:
+        if i is not None and i < 256:
+            buf.append(i)
+            continue
+        if buf:
+            out += buf.decode("utf-8", errors="replace").split(" ")
+            buf = bytearray()
+        if i is not None and i != tok.PAD:
+            out.append(tok.words[i - 256])
+    return " ".join(out)
+
+
 @settings(deadline=None, max_examples=60)
 @given(st.text(max_size=40))
 def test_any_unicode_text_encodes_to_text_tokens_and_decodes_back(s):
     tok = Tokenizer(tiny_config())
     ids = tok.encode_text(s)
     assert all(0 <= i < tok.bin0 for i in ids)                     # only byte and word tokens
-    assert tok.decode_text(ids) == " ".join(s.split())
+    assert decode_text(tok, ids) == " ".join(s.split())
 
 
 def test_known_words_are_one_token_and_unknown_words_are_bytes():
@@ -69,7 +84,7 @@ def test_prompt_follows_the_paper_template():
     body = ids[G:]
     assert body[0] == tok.word_id["State:"] and body[1:5] == [tok.bin0 + b for b in (1, 2, 3, 4)]
     assert body[5:7] == [tok.word_id[","], tok.word_id["Task:"]]
-    assert tok.decode_text(body[7: 7 + cfg.max_text]) == "reach the red target"
+    assert decode_text(tok, body[7: 7 + cfg.max_text]) == "reach the red target"
     assert body[7 + cfg.max_text: 9 + cfg.max_text] == [tok.goal0, tok.goal0 + 1]   # "where is the named target?"
     assert body[9 + cfg.max_text: 13 + cfg.max_text] == [tok.MASK] * 4               # its answer and offset, not yet known
     assert body[13 + cfg.max_text: 15 + cfg.max_text] == [tok.word_id[","], tok.word_id["Actions:"]]

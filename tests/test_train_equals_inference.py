@@ -1,7 +1,7 @@
 """The central test: one pass over the doubled layout gives what K separate inference passes give."""
 import torch
 
-from tbd_vla import masked_cross_entropy, mask_tokens, normalize, soft_bin_targets, to_bins
+from tbd_vla import KVCache, masked_cross_entropy, mask_tokens, normalize, soft_bin_targets, to_bins
 from test_no_leakage import layout_logits
 
 
@@ -20,8 +20,8 @@ def test_layout_logits_equal_the_cached_block_by_block_decoder(model, obs):
         raise AssertionError("no raw goal found whose offset bins depend on the quantization")
     for goal in (None, raw):
         for n_d in (1, 2):
-            trace = []
-            out = model.predict_action_chunk(obs, horizon=model.cfg.H_p, n_d=n_d, trace=trace, goal=goal)
+            out = model.predict_action_chunk(obs, horizon=model.cfg.H_p, n_d=n_d, goal=goal)
+            trace = out["trace"]
             x0 = out["tokens"]                                         # all K blocks decoded
             for p, lg in enumerate(out["logits"]):
                 k, s = trace[p]["block"], trace[p]["step"]
@@ -37,21 +37,18 @@ def cached_block_losses(model, obs, x0, xt, masked, target=None):
     """The loss computed the inference way: prefill, then for each block a query pass on the KV cache
     followed by writing the clean block. K separate passes instead of one. target: the soft targets
     [N, K*B, N_b] (default: one-hot on x0)."""
-    tok, P, B, KB = model.tok, model.P, model.B, model.K * model.B
-    cache = [dict() for _ in model.blocks]
+    tok, B = model.tok, model.B
+    cache = KVCache(len(model.blocks))
     prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], obs["ground.goal"])
     anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
-    idx = list(range(P + B))
-    model.forward(torch.cat([prefix, anchor], 1), model.pos[idx], model.mask[idx][:, idx], cache, len(idx))
-    cached, logits = idx, []
+    idx = list(range(model.P)) + model.clean_idx(0)
+    model.forward(torch.cat([prefix, anchor], 1), idx, cache, len(idx))        # prefill: prefix and anchor
+    logits = []
     for k in range(model.K):
-        q = list(range(P + KB + k * B, P + KB + (k + 1) * B))
-        h = model.forward(model.embed(xt[:, k * B: (k + 1) * B]), model.pos[q], model.mask[q][:, cached + q], cache, 0)
+        h = model.forward(model.embed(xt[:, k * B: (k + 1) * B]), model.noisy_idx(k), cache)   # query only
         logits.append(model.bin_logits(h))
         if k + 1 < model.K:                                        # block k enters the cache at slot k+1
-            c = list(range(P + (k + 1) * B, P + (k + 2) * B))
-            model.forward(model.embed(x0[:, k * B: (k + 1) * B] + tok.bin0), model.pos[c], model.mask[c][:, cached + c], cache, B)
-            cached = cached + c
+            model.forward(model.embed(x0[:, k * B: (k + 1) * B] + tok.bin0), model.clean_idx(k + 1), cache, B)
     return masked_cross_entropy(torch.cat(logits, 1), x0 if target is None else target, masked)
 
 
