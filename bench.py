@@ -19,8 +19,8 @@ import time
 import torch
 
 from data import reach2d
-from sample import pick_device, run_eval, to_batch, wilson_interval
-from tbd_vla import TBDConfig, TBDVLA, load_checkpoint
+from sample import load_checkpoint, pick_device, run_eval, to_batch, wilson_interval
+from tbd_vla import TBDConfig, TBDVLA
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 
@@ -177,13 +177,20 @@ def plot_latency(results, path, size=(420, 300)):
     img.save(path)
 
 
+
+def tests_module(name):
+    """A module of tests/: the reference implementations the speed tables compare against live there."""
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    return __import__(name)
+
 # ---- 3. speed breakdown -----------------------------------------------------------------------------
 def part_speed(args):
     model, _ = train_run(args, {}, args.budget)
     env = reach2d.Reach2D()
     obs = to_batch([env.reset(0)], args.device)
     c = model.cfg
-    cached, uncached = model.predict_action_chunk, model.predict_action_chunk_uncached
+    reference = tests_module("test_kv_cache").decode_without_cache
+    cached, uncached = model.predict_action_chunk, lambda obs, **kw: reference(model, obs, **kw)
     steps = [("baseline: all K blocks, no cache", lambda: uncached(obs, horizon=c.H_p)),
              ("+ decode as needed (ceil(H_a/m) blocks)", lambda: uncached(obs, horizon=c.H_a)),
              ("+ prefix KV cache", lambda: cached(obs, horizon=c.H_a))]
@@ -213,6 +220,7 @@ def part_growth(args):
           f"{args.repeats})\n")
     print("| visual tokens V | prefix P | no cache (ms) | KV cache (ms) | cache speed-up |")
     print("|---|---|---|---|---|")
+    reference = tests_module("test_kv_cache").decode_without_cache
     for size in args.image_sizes:
         torch.manual_seed(0)
         cfg = TBDConfig(image_size=size, **reach2d.MODEL_OPTIONS)
@@ -220,12 +228,11 @@ def part_growth(args):
         obs = {"observation.image": torch.randint(0, 256, (1, size, size, 3), dtype=torch.uint8),
                "observation.state": torch.zeros(1, 4), "task": ["reach the red target"]}
         with torch.no_grad():
-            t_nc = median_ms(lambda: model.predict_action_chunk_uncached(obs), args.repeats)
+            t_nc = median_ms(lambda: reference(model, obs), args.repeats)
             t_c = median_ms(lambda: model.predict_action_chunk(obs), args.repeats)
         print(f"| {model.span['visual'].stop} | {model.P} | {t_nc:.2f} | {t_c:.2f} | {t_nc / t_c:.2f}x |", flush=True)
     # training: one doubled-layout pass against K separate passes of the inference path, same batch
-    sys.path.insert(0, os.path.join(ROOT, "tests"))
-    from test_train_equals_inference import cached_block_losses
+    cached_block_losses = tests_module("test_train_equals_inference").cached_block_losses
     from tbd_vla import mask_tokens, normalize, soft_bin_targets, to_bins
     import numpy as np
     from train import to_torch

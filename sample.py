@@ -12,6 +12,7 @@ shows each chunk being decoded block by block.
 import argparse
 import json
 import math
+import os
 import time
 
 import numpy as np
@@ -19,7 +20,110 @@ import torch
 
 from data import reach2d
 from data.perturb import TYPES, Perturbation
-from tbd_vla import TBDPolicy, denormalize, load_checkpoint
+from tbd_vla import TBDConfig, TBDVLA, denormalize, normalize, to_bins
+
+
+# ----------------------------------------------------------------------------------------------------
+# Checkpoints (written by train.py, read here and by bench.py): plain types only, written atomically,
+# loaded with weights_only=True.
+
+FORMAT_VERSION = 1
+
+
+def save_checkpoint(path, model, **extra):
+    """Write {format_version, model_args, model, **extra} to a temp file, fsync, then rename over path."""
+    ckpt = {"format_version": FORMAT_VERSION, "model_args": model.cfg.to_dict(), "model": model.state_dict(), **extra}
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        torch.save(ckpt, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, device="cpu"):
+    """Return (model, checkpoint dict). Refuses pickled objects, corrupt files and mismatched weights."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(path)
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:
+        raise ValueError(f"cannot load checkpoint {path}: it is corrupt or holds objects other than plain "
+                         f"types and tensors ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format_version") != FORMAT_VERSION:
+        got = ckpt.get("format_version") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"checkpoint {path} has format_version {got!r}; this code reads version {FORMAT_VERSION}")
+    model = TBDVLA(TBDConfig.from_dict(ckpt["model_args"])).to(device)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise ValueError(f"checkpoint {path} does not match its model_args: {str(e)[:300]}") from None
+    return model, ckpt
+
+
+# ----------------------------------------------------------------------------------------------------
+# The policy at run time: a LeRobot-style action queue, and real-time chunking around inference latency.
+
+class TBDPolicy:
+    """LeRobot-style wrapper: select_action(obs) serves actions from a queue of H_a and re-plans when the
+    queue is empty; reset() clears it between episodes.
+
+    `latency` (in environment steps) is simulated as a delayed observation: a re-plan at step t sees the
+    observation of step t - latency. rtc picks what happens to the actions executed meanwhile:
+      'none'  - ignore them and execute the new chunk from index 0
+      'naive' - execute the new chunk from index `latency`, without in-painting
+      'rtc'   - freeze them as the chunk's first `latency` timesteps (hard in-painting), execute from there
+    freeze: what stands for an executed action, 'executed' (the bins of the executed value, an expectation
+    that can lie a bin away from the argmax) or 'tokens' (the previous chunk's committed tokens). The
+    first chunk of an episode is planned synchronously: nothing has been executed yet."""
+
+    def __init__(self, model, H_a=None, n_d=None, decoding=None, latency=0, rtc="rtc", freeze="executed"):
+        c = model.cfg
+        self.model, self.H_a, self.n_d, self.decoding = model, H_a or c.H_a, n_d, decoding
+        self.latency, self.rtc, self.freeze = latency, rtc, freeze
+        self.trace = None                         # set to a list to record every denoising step
+        for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")), ("freeze", freeze, ("executed", "tokens"))):
+            if v not in ok:
+                raise ValueError(f"{name}={v!r} is not one of {ok}")
+        if not 0 <= latency <= self.H_a or (rtc != "none" and self.H_a + latency > c.H_p):
+            raise ValueError(f"need 0 <= latency <= H_a and H_a + latency <= H_p; got H_a={self.H_a}, "
+                             f"latency={latency}, H_p={c.H_p}")
+        self.reset()
+
+    def reset(self):
+        self.queue, self.history, self.prev_tokens = [], [], None
+        self.passes, self.chunks, self.grounding_passes = 0, 0, 0
+
+    def executed_prefix(self):
+        """Bins [N, latency*D_a] of the last `latency` timesteps executed from the previous chunk (for 'rtc')."""
+        t0, t1, D_a = self.prev_start + self.H_a - self.latency, self.prev_start + self.H_a, self.model.cfg.D_a
+        if self.freeze == "tokens":
+            return self.prev_tokens[:, t0 * D_a: t1 * D_a]
+        executed = normalize(self.prev_actions[:, t0: t1], self.model.action_lo, self.model.action_hi)
+        return to_bins(executed, self.model.cfg.N_b).flatten(1)           # [N, latency, D_a] -> [N, latency*D_a]
+
+    def select_action(self, obs):
+        single = obs["observation.image"].ndim == 3
+        if single:
+            obs = {"observation.image": obs["observation.image"][None], "observation.state": obs["observation.state"][None],
+                   "task": [obs["task"]] if isinstance(obs["task"], str) else obs["task"]}
+        self.history = (self.history + [obs])[-(self.latency + 1):]
+        if not self.queue:
+            first = self.prev_tokens is None
+            start = 0 if first or self.rtc == "none" else self.latency
+            frozen = self.executed_prefix() if not first and self.rtc == "rtc" and self.latency else None
+            out = self.model.predict_action_chunk(obs if first else self.history[0], horizon=start + self.H_a,
+                                                  n_d=self.n_d, decoding=self.decoding, frozen=frozen)
+            self.prev_tokens, self.prev_actions, self.prev_start = out["tokens"], out["actions"], start
+            self.passes, self.chunks = self.passes + out["passes"], self.chunks + 1
+            self.grounding_passes += out["grounding_passes"]
+            if self.trace is not None:
+                self.trace.extend(out["trace"])
+            self.queue = list(out["actions"][:, start: start + self.H_a].unbind(1))
+        a = self.queue.pop(0)
+        return a[0] if single else a
+
 
 
 def pick_device(device):

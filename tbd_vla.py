@@ -1,11 +1,11 @@
 """TBD-VLA: Temporal Block Diffusion for Vision-Language-Action models, in one file.
 
-A policy reads an image, a proprioceptive state and an instruction, and writes a chunk of H_p future
-actions as discrete tokens, cut into K temporal blocks of m timesteps. Blocks are generated left to right
-(temporal autoregression); the tokens inside a block in parallel, by masked discrete diffusion in n_d
-confidence-ordered steps (paper Sec. 3-4). TBDConfig() is the paper's model and prompt. An optional part
-(goal_query, goal_offset, ground_colours; the toy world turns it on) stands in for VLM pre-training: the
-prompt asks "where is the <colour> / named target?" and answers it before the actions.
+A policy reads an image, a state and an instruction, and writes a chunk of H_p future actions as discrete
+tokens in K temporal blocks of m timesteps: blocks left to right (temporal autoregression), the tokens of a
+block in parallel by masked discrete diffusion in n_d confidence-ordered steps (paper Sec. 3-4). TBDConfig()
+is the paper's model and prompt. An optional part (goal_query, goal_offset, ground_colours; the toy world
+turns it on) stands in for VLM pre-training: the prompt asks "where is the <colour> / named target?" and
+answers it before the actions.
 
 Dimension legend (used in every shape comment):
     N    batch;  H_p  timesteps per chunk;  H_a  timesteps executed per chunk
@@ -19,14 +19,11 @@ The policy's inference delay, in environment steps, is `latency` (never L).
 Imports only torch and the standard library, so it can be copied alone.
 """
 import math
-import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-FORMAT_VERSION = 1
 
 
 @dataclass
@@ -87,14 +84,12 @@ class TBDConfig:
     @classmethod
     def from_dict(cls, d):
         valid = [f.name for f in fields(cls)]
-        unknown = sorted(set(d) - set(valid))
-        if unknown:
-            raise ValueError(f"unknown TBDConfig keys {unknown}; valid keys: {valid}")
+        if set(d) - set(valid):
+            raise ValueError(f"unknown TBDConfig keys {sorted(set(d) - set(valid))}; valid keys: {valid}")
         return cls(**d)
 
     def to_dict(self):
-        d = asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}  # plain types only
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}  # plain types only
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -121,12 +116,10 @@ def bin_centres(N_b):
 
 
 def prompt_layout(cfg):
-    """The prefix as named spans, {name: slice}, in token order; P = the last stop. The one place that knows
-    the order of `[visual] State: {state} , Task: {instruction} , Actions: {placeholders}` (paper Sec. 4.1),
-    with the optional grounding spans where they must sit: colour queries right after the image (they read
-    only it), goal queries after the instruction (they read it), then their answer, which the actions read.
-    The K placeholders, one per action block, tell how many action tokens follow (K * B); one per token
-    would cost 25% more compute per step for the same information."""
+    """The prefix as named spans {name: slice} in token order (P = the last stop): the one place that knows the
+    order of `[visual] State: {state} , Task: {instruction} , Actions: {placeholders}` (paper Sec. 4.1). The
+    optional colour queries read only the image, the goal queries the instruction; the actions read their answer.
+    One placeholder per action block tells how many action tokens follow (one per token: 25% more compute)."""
     V = (cfg.image_size // 2 ** cfg.vision_layers) ** 2
     n_ans = 2 * cfg.goal_query * (1 + cfg.goal_offset)                 # answer gx gy, then the offset dx dy
     spans, at = {}, 0
@@ -213,13 +206,6 @@ def layout_positions(prefix_len, num_blocks, block_len):
     return torch.cat([torch.arange(P), P + torch.arange(KB), P + torch.arange(KB)])
 
 
-def mask_grid(prefix_len, num_blocks, block_len):
-    """The mask as text: one row per query, '#' = may attend. Row labels: p prefix, cK clean, nK noisy."""
-    M, P, K, B = block_diffusion_mask(prefix_len, num_blocks, block_len), prefix_len, num_blocks, block_len
-    labels = ["p "] * P + [f"c{(i // B)}" for i in range(K * B)] + [f"n{(i // B)}" for i in range(K * B)]
-    return "\n".join(f"{labels[r]} " + "".join("#" if x else "." for x in row.tolist()) for r, row in enumerate(M))
-
-
 def shift_blocks(x0, block_len, anchor_id):
     """Temporal-level token shift: clean stream = [anchor s | x0 without its last block]. [N, K*B]."""
     anchor = torch.full_like(x0[:, :block_len], anchor_id)
@@ -227,13 +213,10 @@ def shift_blocks(x0, block_len, anchor_id):
 
 
 def mask_tokens(x0, block_len, mask_id, rule="block", p_full=0.25, p_full_first=0.5, generator=None):
-    """Forward process (paper Eq. 1): mask token i of block k with probability t.
-
+    """Forward process (paper Eq. 1): mask token i of block k with probability t. Returns xt and the mask, [N, K*B].
     'token': t_{k,i} ~ U(0,1) per token, as the paper writes it (each token masked with prob. 1/2 overall).
-    'block': one t_k ~ U(0,1) per block, and whole blocks fully masked with probability p_full (block 0:
-    a further p_full_first), since inference starts every block fully masked.
-    Returns the corrupted tokens xt and the boolean mask, both [N, K*B].
-    """
+    'block': one t_k ~ U(0,1) per block, and whole blocks fully masked with probability p_full (block 0: a
+    further p_full_first), since inference starts every block fully masked."""
     N, KB = x0.shape
     K = KB // block_len
     rand = lambda *s: torch.rand(*s, generator=generator,                   # on the generator's device,
@@ -264,9 +247,8 @@ def soft_bin_targets(u, N_b, sigma):
 
 
 def in_paint_prefix(masked, n_given, block_len):
-    """Training-time real-time chunking: sample i's first n_given[i] tokens are given (never masked, so no
-    loss), and the rest of the block they end in is fully masked, as at inference, where the rest of a frozen
-    block starts from [MASK]. n_given = 0 leaves a row as it was. masked [N, K*B], n_given [N] -> [N, K*B]."""
+    """Training-time real-time chunking: sample i's first n_given[i] tokens are given (unmasked, no loss) and the
+    rest of their block is fully masked, as at inference. n_given = 0 keeps a row. [N, K*B], [N] -> [N, K*B]."""
     j = torch.arange(masked.shape[1], device=masked.device)[None]   # [1, K*B]
     n = n_given.to(masked.device)[:, None]                          # [N, 1]
     given = j < n
@@ -309,10 +291,8 @@ def argmax_decode(probs, centres):
 
 
 def bin_embedding_init(N_b, d, std=0.02):
-    """Initial embeddings [N_b, d] of the bin tokens: Fourier features of the bin centre, so that
-    neighbouring bins start out similar. Bins are an ordered quantity; with independent random rows the
-    cross-entropy teaches every bin separately, with these a hidden state that points at bin x also
-    raises the logits of x's neighbours from the first step."""
+    """Initial embeddings [N_b, d] of the bin tokens: Fourier features of the bin centre, so that neighbouring
+    (ordered) bins start out similar and a hidden state that points at bin x raises its neighbours' logits too."""
     freq = torch.logspace(0, math.log10(N_b / 4), d // 2) * math.pi / 2          # from a period of 4 down to ~8 bins
     ang = bin_centres(N_b)[:, None] * freq[None]                               # [N_b, d/2]
     return torch.cat([ang.cos(), ang.sin()], 1) * std * math.sqrt(2)           # each row has norm std * sqrt(d)
@@ -370,9 +350,8 @@ class Block(nn.Module):
 
 
 class VisionEncoder(nn.Module):
-    """Stride-2 conv stem over RGB + two coordinate channels; each cell of the last map is a visual token.
-    Targets are a few pixels on a flat background, so the input is centred per image and channel, and
-    GroupNorm keeps those sparse responses from being drowned by the constant background."""
+    """Stride-2 conv stem over RGB + two coordinate channels; each cell of the last map is a visual token. The
+    input is centred per image and channel, and GroupNorm keeps small objects from drowning in the background."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -393,9 +372,8 @@ class VisionEncoder(nn.Module):
 
 
 class KVCache:
-    """The prefix KV cache (paper Sec. 4.3). Per layer, the keys and values [N, h, C, hd] of every token already
-    run, and `idx`, those tokens' layout indices (the mask columns and positions they stand for). Tokens
-    `append`ed wait, and the next pass computes and writes them as context for its queries."""
+    """The prefix KV cache (paper Sec. 4.3): per layer the keys and values [N, h, C, hd] of the tokens already run,
+    and their layout indices `idx`. `append`ed tokens wait; the next pass computes and writes them."""
 
     def __init__(self, n_layer):
         self.layers, self.idx = [dict() for _ in range(n_layer)], []
@@ -403,10 +381,6 @@ class KVCache:
 
     def append(self, idx, x):
         self.wait_idx, self.wait_x = self.wait_idx + list(idx), self.wait_x + [x]
-
-    def take_waiting(self):
-        idx, x, self.wait_idx, self.wait_x = self.wait_idx, self.wait_x, [], []
-        return idx, x
 
     def extend(self, idx):
         """A pass has written the keys and values of the tokens idx."""
@@ -436,9 +410,7 @@ class TBDVLA(nn.Module):
         self.register_buffer("mask", block_diffusion_mask(self.P, self.K, self.B), persistent=False)
         self.register_buffer("pos", layout_positions(self.P, self.K, self.B), persistent=False)
         self.register_buffer("centres", bin_centres(cfg.N_b), persistent=False)
-        bins = torch.arange(self.tok.bin0, self.tok.bin0 + cfg.N_b)
-        self.register_buffer("bin_ids", bins, persistent=False)
-        self.register_buffer("bin_or_absent_ids", torch.cat([bins, torch.tensor([self.tok.ABSENT])]), persistent=False)
+        self.register_buffer("bin_ids", torch.arange(cfg.N_b) + self.tok.bin0, persistent=False)   # the N_b bin tokens
 
     @staticmethod
     def _init(mod):
@@ -455,29 +427,24 @@ class TBDVLA(nn.Module):
         """Logits over the tokens `ids` (default: the N_b bins, in order) from hidden states [..., d]."""
         return F.linear(h, self.head.weight[self.bin_ids if ids is None else ids])
 
-    def clean_idx(self, k):
-        return list(range(self.P + k * self.B, self.P + (k + 1) * self.B))        # layout indices of clean slot k
-
-    def noisy_idx(self, k):
-        return list(range(self.P + (self.K + k) * self.B, self.P + (self.K + k + 1) * self.B))   # ... of noisy slot k
+    def clean_idx(self, k, noisy=False):
+        """Layout indices of block slot k in the clean stream (noisy=True: in the noisy stream)."""
+        return list(range(self.P + (self.K * noisy + k) * self.B, self.P + (self.K * noisy + k + 1) * self.B))
 
     def _check_obs(self, image, state, tasks):
-        c = self.cfg
-        if not isinstance(image, torch.Tensor) or image.dtype != torch.uint8:
-            raise TypeError(f"observation.image must be a uint8 tensor, got {getattr(image, 'dtype', type(image))}")
-        if image.ndim != 4 or tuple(image.shape[1:]) != (c.image_size, c.image_size, 3):
-            raise ValueError(f"observation.image must be [N, {c.image_size}, {c.image_size}, 3], got {list(image.shape)}")
-        if state.ndim != 2 or state.shape != (image.shape[0], c.D_s):
-            raise ValueError(f"observation.state must be [N={image.shape[0]}, D_s={c.D_s}], got {list(state.shape)}")
-        if not torch.isfinite(state).all():
-            raise ValueError("observation.state contains NaN or inf")
+        S = self.cfg.image_size
+        if not isinstance(image, torch.Tensor) or image.dtype != torch.uint8 or tuple(image.shape[1:]) != (S, S, 3):
+            raise ValueError(f"observation.image must be a uint8 tensor [N, {S}, {S}, 3], got "
+                             f"{getattr(image, 'dtype', type(image))} {list(getattr(image, 'shape', []))}")
+        if state.shape != (image.shape[0], self.cfg.D_s) or not torch.isfinite(state).all():
+            raise ValueError(f"observation.state must be finite, [N={image.shape[0]}, D_s={self.cfg.D_s}]; got "
+                             f"{list(state.shape)}" + ("" if torch.isfinite(state).all() else " with NaN or inf"))
         if len(tasks) != image.shape[0]:
             raise ValueError(f"got {len(tasks)} tasks for {image.shape[0]} images")
 
     def answer_bins(self, goal, state):
-        """Bins [N, n_ans] of the grounding answer gx gy, then (goal_offset) of the offset (goal - state[:2]) / 2
-        from the agent to it: arithmetic on the answer, written into the prompt like a calculator's result. The
-        goal is first quantized to its bin centre, as the answer is at inference, so both compute the same offset."""
+        """Bins [N, n_ans] of the grounding answer, quantized as at inference, then (goal_offset) of the offset
+        (goal - state[:2]) / 2 from the agent to it: arithmetic on the answer, like a calculator's result."""
         goal = self.centres[to_bins(goal.to(state.device).float().clamp(-1, 1), self.cfg.N_b)]  # as decoded at inference
         parts = [goal] + ([(goal - state[:, :2].float()) / 2] if self.cfg.goal_offset else [])
         return to_bins(torch.cat(parts, 1).clamp(-1, 1), self.cfg.N_b)
@@ -492,9 +459,8 @@ class TBDVLA(nn.Module):
         return torch.cat([self.vision(image), self.embed(ids)], 1)
 
     def forward(self, x, idx=None, cache=None, n_write=0):
-        """One pass over the layout tokens idx (a list of T indices; default: all L of the doubled layout) with
-        embeddings x [N, T, d] -> hidden states [N, T, d]. They attend to the cached tokens and to each other
-        as block_diffusion_mask allows, at their layout positions. The first n_write are written to a KVCache."""
+        """Hidden states [N, T, d] of the layout tokens idx (default: all L) with embeddings x [N, T, d], at their
+        positions, attending to the cache and each other by block_diffusion_mask; the first n_write are cached."""
         idx = list(range(x.shape[1])) if idx is None else idx
         keys = (cache.idx if cache is not None else []) + idx
         rot = rope_angles(self.pos[idx], self.cfg.d_model // self.cfg.n_head)
@@ -535,7 +501,7 @@ class TBDVLA(nn.Module):
         per_block = [masked_cross_entropy(*a) for a in zip(*map(split, (logits, target, masked)))]   # for the log
         out = {"action_loss": action_loss, "block_loss": torch.stack(per_block)}
         if c.ground_colours and "ground.xy" in batch:                    # "where is the <colour> target?"
-            g = self.bin_logits(h[:, S["colour_queries"]], self.bin_or_absent_ids)     # [N, G, N_b + 1]
+            g = self.bin_logits(h[:, S["colour_queries"]], F.pad(self.bin_ids, (0, 1), value=tok.ABSENT))   # [N, G, N_b + 1]
             xy = soft_bin_targets(batch["ground.xy"].flatten(1), c.N_b, c.target_sigma)  # [N, C, 2] -> [N, G, N_b]
             present = batch["ground.present"].bool().repeat_interleave(2, 1)[..., None]  # [N, C] -> [N, G, 1]
             absent = F.one_hot(torch.tensor(c.N_b, device=g.device), c.N_b + 1).float()  # ABSENT stays one-hot
@@ -553,14 +519,11 @@ class TBDVLA(nn.Module):
     def start_chunk(self, obs, horizon, n_d, decoding, frozen):
         """Check the arguments, embed the prefix, and set up the chunk: bins [N, K_exec*B] (-1 = still masked)
         and the committed tokens' probabilities [N, K_exec*B, N_b]; frozen bins [N, F] are committed already."""
-        c, B = self.cfg, self.B
-        horizon, n_d = c.H_a if horizon is None else horizon, c.n_d if n_d is None else n_d
-        decoding = c.decoding if decoding is None else decoding
-        for ok, msg in ((1 <= horizon <= c.H_p, f"horizon={horizon} must lie in [1, H_p={c.H_p}]"),
-                        (1 <= n_d <= B, f"n_d={n_d} denoising steps per block must lie in [1, B={B}]"),
-                        (decoding in ("expectation", "argmax"), f"decoding={decoding!r} is not 'expectation' or 'argmax'")):
-            if not ok:
-                raise ValueError(msg)
+        B, over = self.B, {k: v for k, v in (("n_d", n_d), ("decoding", decoding)) if v is not None}
+        c = replace(self.cfg, **over)                                      # checked as in the config
+        horizon = c.H_a if horizon is None else horizon
+        if not 1 <= horizon <= c.H_p:
+            raise ValueError(f"horizon={horizon} must lie in [1, H_p={c.H_p}]")
         image, state, tasks = obs["observation.image"], obs["observation.state"], obs["task"]
         tasks = [tasks] * image.shape[0] if isinstance(tasks, str) else list(tasks)
         prefix = self.embed_prefix(image, state, tasks)
@@ -573,13 +536,11 @@ class TBDVLA(nn.Module):
                 raise ValueError(f"frozen must be [N={N}, F] bin ids with F a multiple of D_a and <= {K_exec * B}")
             bins[:, :nf] = frozen
             probs[:, :nf] = F.one_hot(frozen, c.N_b).float()
-        return prefix, state, bins, probs, n_d, decoding
+        return prefix, state, bins, probs, c.n_d, c.decoding
 
     def ground(self, prefix, state, goal=None, cache=None):
-        """Optional (goal_query): one causal pass over the prompt up to the goal queries answers "where is the
-        named target?" (argmax bins), and the answer and offset go into the prompt; `goal` [N, 2] gives the
-        answer instead (oracle grounding). With a cache, that pass writes the prompt up to the answer.
-        Returns (prefix [N, P, d] with the answer, goal [N, 2] or None, grounding passes)."""
+        """Optional (goal_query): one causal pass (written to the cache) answers "where is the named target?" with
+        argmax bins, or `goal` [N, 2] does (oracle), and the answer goes into the prompt. -> (prefix, goal, passes)"""
         if not self.cfg.goal_query:
             return prefix, None, 0
         A, passes = self.span["answer"].start, 0
@@ -592,9 +553,8 @@ class TBDVLA(nn.Module):
         return torch.cat([prefix[:, :A], answers, prefix[:, self.span["answer"].stop:]], 1), self.centres[goal_bins], passes
 
     def denoise_block(self, k, bins, probs, n_d, hidden, log):
-        """Denoise block k in n_d confidence-ordered steps (paper Sec. 4.3): it starts fully masked (except
-        frozen tokens); each pass predicts every masked token and commits the most confident ones, and the
-        last step commits all. hidden(query [N, B, d]) runs one pass and returns block k's hidden states."""
+        """Denoise block k from [MASK] (but frozen tokens) in n_d passes (paper Sec. 4.3); each commits the most
+        confident masked tokens, the last all. hidden(query [N, B, d]) runs a pass: block k's hidden states."""
         blk, tok = slice(k * self.B, (k + 1) * self.B), self.tok
         for s in range(n_d):
             masked = bins[:, blk] < 0                                       # [N, B]
@@ -613,29 +573,24 @@ class TBDVLA(nn.Module):
         decode = expectation_decode if decoding == "expectation" else argmax_decode
         u = decode(probs, self.centres.float()).view(bins.shape[0], -1, self.cfg.D_a)   # [N, K_exec*B] -> [N, K_exec*m, D_a]
         return {"actions": denormalize(u, self.action_lo, self.action_hi), "tokens": bins, "passes": len(log),
-                "grounding_passes": grounding_passes, "logits": [e["logits"] for e in log], "goal": goal,
-                "trace": [{k: e[k] for k in ("block", "step", "tokens")} for e in log]}
+                "grounding_passes": grounding_passes, "goal": goal, "trace": log}
 
     @torch.no_grad()
     def predict_action_chunk(self, obs, horizon=None, n_d=None, decoding=None, frozen=None, goal=None):
-        """Decode the first `horizon` timesteps of a chunk (paper Sec. 4.3) with the prefix KV cache.
-
-        Only K_exec = ceil(horizon / m) blocks are decoded ("decode as needed"), left to right. The cache holds
-        the prefix, the anchor and every committed block; what waits to be written rides along with the next
-        denoising pass (prefill fused into block 0's first pass), so every pass is a denoising pass.
-        `frozen` [N, F] holds bin ids of the first F tokens (F a multiple of D_a; hard in-painting for
-        real-time chunking): set, never re-predicted. Returns dict(actions [N, K_exec*m, D_a], tokens
-        [N, K_exec*B] bin ids, passes, grounding_passes, goal, logits and trace per pass)."""
+        """Decode the first `horizon` timesteps of a chunk (paper Sec. 4.3): only the K_exec = ceil(horizon / m)
+        blocks needed, left to right, on the prefix KV cache (prefix, anchor, committed blocks). What waits to be
+        written rides along with the next denoising pass, so every pass denoises. `frozen` [N, F] (F a multiple
+        of D_a): bin ids of the first F tokens, never re-predicted (hard in-painting for real-time chunking).
+        -> dict(actions [N, K_exec*m, D_a], tokens [N, K_exec*B] bin ids, passes, grounding_passes, goal, trace)"""
         prefix, state, bins, probs, n_d, decoding = self.start_chunk(obs, horizon, n_d, decoding, frozen)
         cache, log, N = KVCache(len(self.blocks)), [], prefix.shape[0]
         prefix, goal, grounding_passes = self.ground(prefix, state, goal, cache)
-        anchor = self.embed(torch.full((N, self.B), self.tok.MASK, device=prefix.device))
         cache.append(range(len(cache.idx), self.P), prefix[:, len(cache.idx):])         # prefill: the prefix
-        cache.append(self.clean_idx(0), anchor)                                          # and the anchor block
+        cache.append(self.clean_idx(0), self.embed(torch.full((N, self.B), self.tok.MASK, device=prefix.device)))  # anchor
 
         def hidden(k, query):                                   # one pass: write what waits, query noisy slot k
-            idx, x = cache.take_waiting()
-            return self.forward(torch.cat(x + [query], 1), idx + self.noisy_idx(k), cache, len(idx))[:, len(idx):]
+            idx, x, cache.wait_idx, cache.wait_x = cache.wait_idx, cache.wait_x, [], []
+            return self.forward(torch.cat(x + [query], 1), idx + self.clean_idx(k, noisy=True), cache, len(idx))[:, len(idx):]
 
         K_exec = bins.shape[1] // self.B
         for k in range(K_exec):
@@ -643,116 +598,3 @@ class TBDVLA(nn.Module):
             if k + 1 < K_exec:                                  # append the committed block as clean slot k+1
                 cache.append(self.clean_idx(k + 1), self.embed(bins[:, k * self.B:(k + 1) * self.B] + self.tok.bin0))
         return self.finish_chunk(bins, probs, decoding, log, goal, grounding_passes)
-
-    @torch.no_grad()
-    def predict_action_chunk_uncached(self, obs, horizon=None, n_d=None, decoding=None, frozen=None, goal=None):
-        """The reference decoder: the same steps without a KV cache. Every pass runs the whole sequence
-        [prefix | anchor, committed blocks < k | noisy block k] from scratch; predict_action_chunk must give
-        the same tokens and logits (tests/test_kv_cache.py)."""
-        prefix, state, bins, probs, n_d, decoding = self.start_chunk(obs, horizon, n_d, decoding, frozen)
-        prefix, goal, grounding_passes = self.ground(prefix, state, goal)
-        log, P, B = [], self.P, self.B
-
-        def hidden(k, query):
-            clean = shift_blocks(bins[:, :(k + 1) * B] + self.tok.bin0, B, self.tok.MASK)   # anchor, blocks < k
-            idx = list(range(P + (k + 1) * B)) + self.noisy_idx(k)
-            return self.forward(torch.cat([prefix, self.embed(clean), query], 1), idx)[:, -B:]
-
-        for k in range(bins.shape[1] // B):
-            self.denoise_block(k, bins, probs, n_d, lambda q: hidden(k, q), log)
-        return self.finish_chunk(bins, probs, decoding, log, goal, grounding_passes)
-
-
-class TBDPolicy:
-    """LeRobot-style wrapper: select_action(obs) serves actions from a queue of H_a and re-plans when the
-    queue is empty; reset() clears it between episodes.
-
-    `latency` (in environment steps) is simulated as a delayed observation: a re-plan at step t sees the
-    observation of step t - latency. rtc picks what happens to the actions executed meanwhile:
-      'none'  - ignore them and execute the new chunk from index 0
-      'naive' - execute the new chunk from index `latency`, without in-painting
-      'rtc'   - freeze them as the chunk's first `latency` timesteps (hard in-painting), execute from there
-    freeze: what stands for an executed action, 'executed' (the bins of the executed value, an expectation
-    that can lie a bin away from the argmax) or 'tokens' (the previous chunk's committed tokens). The
-    first chunk of an episode is planned synchronously: nothing has been executed yet."""
-
-    def __init__(self, model, H_a=None, n_d=None, decoding=None, latency=0, rtc="rtc", freeze="executed"):
-        c = model.cfg
-        self.model, self.H_a, self.n_d, self.decoding = model, H_a or c.H_a, n_d, decoding
-        self.latency, self.rtc, self.freeze = latency, rtc, freeze
-        self.trace = None                         # set to a list to record every denoising step
-        for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")), ("freeze", freeze, ("executed", "tokens"))):
-            if v not in ok:
-                raise ValueError(f"{name}={v!r} is not one of {ok}")
-        if not 0 <= latency <= self.H_a or (rtc != "none" and self.H_a + latency > c.H_p):
-            raise ValueError(f"need 0 <= latency <= H_a and H_a + latency <= H_p; got H_a={self.H_a}, "
-                             f"latency={latency}, H_p={c.H_p}")
-        self.reset()
-
-    def reset(self):
-        self.queue, self.history, self.prev_tokens = [], [], None
-        self.passes, self.chunks, self.grounding_passes = 0, 0, 0
-
-    def executed_prefix(self):
-        """Bins [N, latency*D_a] of the last `latency` timesteps executed from the previous chunk (for 'rtc')."""
-        t0, t1, D_a = self.prev_start + self.H_a - self.latency, self.prev_start + self.H_a, self.model.cfg.D_a
-        if self.freeze == "tokens":
-            return self.prev_tokens[:, t0 * D_a: t1 * D_a]
-        executed = normalize(self.prev_actions[:, t0: t1], self.model.action_lo, self.model.action_hi)
-        return to_bins(executed, self.model.cfg.N_b).flatten(1)           # [N, latency, D_a] -> [N, latency*D_a]
-
-    def select_action(self, obs):
-        single = obs["observation.image"].ndim == 3
-        if single:
-            obs = {"observation.image": obs["observation.image"][None], "observation.state": obs["observation.state"][None],
-                   "task": [obs["task"]] if isinstance(obs["task"], str) else obs["task"]}
-        self.history = (self.history + [obs])[-(self.latency + 1):]
-        if not self.queue:
-            first = self.prev_tokens is None
-            start = 0 if first or self.rtc == "none" else self.latency
-            frozen = self.executed_prefix() if not first and self.rtc == "rtc" and self.latency else None
-            out = self.model.predict_action_chunk(obs if first else self.history[0], horizon=start + self.H_a,
-                                                  n_d=self.n_d, decoding=self.decoding, frozen=frozen)
-            self.prev_tokens, self.prev_actions, self.prev_start = out["tokens"], out["actions"], start
-            self.passes, self.chunks = self.passes + out["passes"], self.chunks + 1
-            self.grounding_passes += out["grounding_passes"]
-            if self.trace is not None:
-                self.trace.extend(out["trace"])
-            self.queue = list(out["actions"][:, start: start + self.H_a].unbind(1))
-        a = self.queue.pop(0)
-        return a[0] if single else a
-
-
-# ----------------------------------------------------------------------------------------------------
-# Checkpoints: plain types only, written atomically, loaded with weights_only=True.
-
-def save_checkpoint(path, model, **extra):
-    """Write {format_version, model_args, model, **extra} to a temp file, fsync, then rename over path."""
-    ckpt = {"format_version": FORMAT_VERSION, "model_args": model.cfg.to_dict(), "model": model.state_dict(), **extra}
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        torch.save(ckpt, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path, device="cpu"):
-    """Return (model, checkpoint dict). Refuses pickled objects, corrupt files and mismatched weights."""
-    if not os.path.exists(path):
-        raise FileNotFoundError(path)
-    try:
-        ckpt = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:
-        raise ValueError(f"cannot load checkpoint {path}: it is corrupt or holds objects other than plain "
-                         f"types and tensors ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format_version") != FORMAT_VERSION:
-        got = ckpt.get("format_version") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(f"checkpoint {path} has format_version {got!r}; this code reads version {FORMAT_VERSION}")
-    model = TBDVLA(TBDConfig.from_dict(ckpt["model_args"])).to(device)
-    try:
-        model.load_state_dict(ckpt["model"])
-    except RuntimeError as e:
-        raise ValueError(f"checkpoint {path} does not match its model_args: {str(e)[:300]}") from None
-    return model, ckpt

@@ -27,8 +27,8 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
-from sample import format_result, pick_device, run_eval
-from tbd_vla import TBDConfig, TBDVLA, load_checkpoint, save_checkpoint
+from sample import format_result, load_checkpoint, pick_device, run_eval, save_checkpoint
+from tbd_vla import TBDConfig, TBDVLA
 
 # ---- config ------------------------------------------------------------------------------------------
 out_dir = "out"

@@ -55,7 +55,7 @@ def test_a_config_value_of_the_wrong_type_is_named():
 
 
 def test_latency_that_does_not_fit_the_chunk_is_refused(model):
-    from tbd_vla import TBDPolicy
+    from sample import TBDPolicy
     with pytest.raises(ValueError, match=r"H_a \+ latency <= H_p"):
         TBDPolicy(model, H_a=14, latency=4)
 

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from conftest import make_model, make_obs
-from tbd_vla import FORMAT_VERSION, TBDConfig, TBDVLA, load_checkpoint, save_checkpoint
+from sample import FORMAT_VERSION, load_checkpoint, save_checkpoint
+from tbd_vla import TBDConfig, TBDVLA
 
 
 def test_round_trip_gives_the_same_policy(tmp_path, obs):

@@ -43,7 +43,7 @@ def test_each_step_commits_the_most_confident_tokens(model, obs):
         before = trace[p - 1]["tokens"][:, blk] if s > 0 else torch.full_like(t["tokens"][:, blk], -1)
         newly = (before < 0) & (t["tokens"][:, blk] >= 0)
         still = t["tokens"][:, blk] < 0
-        conf, best = out["logits"][p].softmax(-1).max(-1)
+        conf, best = t["logits"].softmax(-1).max(-1)
         assert torch.equal(t["tokens"][:, blk][newly], best[newly])   # committed to the argmax bin
         for i in range(conf.shape[0]):
             if still[i].any():

@@ -8,7 +8,7 @@ import torch
 
 from conftest import ROOT, ROOT_ENV
 from data.episodes import EpisodeDataset, build_reach2d, load_episodes, write_episodes
-from tbd_vla import load_checkpoint
+from sample import load_checkpoint
 
 
 def gripper_world(n_episodes=4, T=10, seed=0):

@@ -35,7 +35,7 @@ def test_the_decoder_acts_on_the_argmax_answer_of_one_grounding_pass(model, obs)
 def test_a_different_answer_changes_the_actions(model, obs):
     a = model.predict_action_chunk(obs, horizon=8, goal=torch.full((3, 2), -0.8))
     b = model.predict_action_chunk(obs, horizon=8, goal=torch.full((3, 2), 0.8))
-    assert not torch.allclose(a["logits"][0], b["logits"][0], atol=1e-5)
+    assert not torch.allclose(a["trace"][0]["logits"], b["trace"][0]["logits"], atol=1e-5)
 
 
 def test_training_with_goal_queries_needs_the_grounding_label(model, obs):

@@ -4,7 +4,25 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 from conftest import make_model, make_obs
-from tbd_vla import KVCache
+from tbd_vla import KVCache, shift_blocks
+
+
+@torch.no_grad()
+def decode_without_cache(model, obs, horizon=None, n_d=None, decoding=None, frozen=None, goal=None):
+    """The reference decoder: predict_action_chunk's steps without a KV cache. Every pass runs the whole
+    sequence [prefix | anchor, committed blocks < k | noisy block k] from scratch (bench.py times it too)."""
+    prefix, state, bins, probs, n_d, decoding = model.start_chunk(obs, horizon, n_d, decoding, frozen)
+    prefix, goal, grounding_passes = model.ground(prefix, state, goal)
+    log, P, B = [], model.P, model.B
+
+    def hidden(k, query):
+        clean = shift_blocks(bins[:, :(k + 1) * B] + model.tok.bin0, B, model.tok.MASK)   # anchor, blocks < k
+        idx = list(range(P + (k + 1) * B)) + model.clean_idx(k, noisy=True)
+        return model.forward(torch.cat([prefix, model.embed(clean), query], 1), idx)[:, -B:]
+
+    for k in range(bins.shape[1] // B):
+        model.denoise_block(k, bins, probs, n_d, lambda q: hidden(k, q), log)
+    return model.finish_chunk(bins, probs, decoding, log, goal, grounding_passes)
 
 
 @settings(deadline=None, max_examples=12)
@@ -16,10 +34,10 @@ def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, fro
     frozen_steps = min(frozen_steps, horizon)
     frozen = torch.randint(0, model.cfg.N_b, (2, frozen_steps * model.cfg.D_a)) if frozen_steps else None
     a = model.predict_action_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen)
-    b = model.predict_action_chunk_uncached(obs, horizon=horizon, n_d=n_d, frozen=frozen)
+    b = decode_without_cache(model, obs, horizon=horizon, n_d=n_d, frozen=frozen)
     assert torch.equal(a["tokens"], b["tokens"])
     assert a["passes"] == b["passes"]
-    for la, lb in zip(a["logits"], b["logits"]):
+    for la, lb in zip((t["logits"] for t in a["trace"]), (t["logits"] for t in b["trace"])):
         torch.testing.assert_close(la, lb, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(a["actions"], b["actions"])
 

@@ -2,7 +2,7 @@
 import torch
 from hypothesis import given, settings, strategies as st
 
-from tbd_vla import block_diffusion_mask, layout_positions, mask_grid
+from tbd_vla import block_diffusion_mask, layout_positions
 
 
 def oracle(P, K, B):
@@ -71,6 +71,13 @@ def test_noisy_and_clean_slot_k_share_positions_the_temporal_shift():
     assert torch.equal(pos[:P], torch.arange(P))
     assert torch.equal(pos[P: P + K * B], pos[P + K * B:])
     assert torch.equal(pos[P: P + K * B], P + torch.arange(K * B))
+
+
+def mask_grid(prefix_len, num_blocks, block_len):
+    """The mask as text: one row per query, '#' = may attend. Row labels: p prefix, cK clean, nK noisy."""
+    M, P, K, B = block_diffusion_mask(prefix_len, num_blocks, block_len), prefix_len, num_blocks, block_len
+    labels = ["p "] * P + [f"c{(i // B)}" for i in range(K * B)] + [f"n{(i // B)}" for i in range(K * B)]
+    return "\n".join(f"{labels[r]} " + "".join("#" if x else "." for x in row.tolist()) for r, row in enumerate(M))
 
 
 def test_mask_grid_draws_one_row_per_query():

@@ -6,7 +6,8 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 from conftest import make_model, make_obs
-from tbd_vla import TBDPolicy, in_paint_prefix, normalize, to_bins
+from sample import TBDPolicy
+from tbd_vla import in_paint_prefix, normalize, to_bins
 
 
 @torch.no_grad()

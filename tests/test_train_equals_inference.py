@@ -23,7 +23,7 @@ def test_layout_logits_equal_the_cached_block_by_block_decoder(model, obs):
             out = model.predict_action_chunk(obs, horizon=model.cfg.H_p, n_d=n_d, goal=goal)
             trace = out["trace"]
             x0 = out["tokens"]                                         # all K blocks decoded
-            for p, lg in enumerate(out["logits"]):
+            for p, lg in enumerate(t["logits"] for t in trace):
                 k, s = trace[p]["block"], trace[p]["step"]
                 before = trace[p - 1]["tokens"] if s > 0 else torch.full_like(x0, -1)
                 blk = slice(k * model.B, (k + 1) * model.B)
@@ -45,7 +45,7 @@ def cached_block_losses(model, obs, x0, xt, masked, target=None):
     model.forward(torch.cat([prefix, anchor], 1), idx, cache, len(idx))        # prefill: prefix and anchor
     logits = []
     for k in range(model.K):
-        h = model.forward(model.embed(xt[:, k * B: (k + 1) * B]), model.noisy_idx(k), cache)   # query only
+        h = model.forward(model.embed(xt[:, k * B: (k + 1) * B]), model.clean_idx(k, noisy=True), cache)   # query only
         logits.append(model.bin_logits(h))
         if k + 1 < model.K:                                        # block k enters the cache at slot k+1
             model.forward(model.embed(x0[:, k * B: (k + 1) * B] + tok.bin0), model.clean_idx(k + 1), cache, B)
