@@ -16,11 +16,13 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import torch
 
+import sample
 from data import reach2d
-from sample import load_checkpoint, pick_device, run_eval, to_batch, wilson_interval
-from tbd_vla import TBDConfig, TBDVLA
+from sample import load_checkpoint, pick_device, to_batch, wilson_interval
+from tbd_vla import TBDConfig, TBDVLA, denormalize, expectation_decode
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 
@@ -35,6 +37,7 @@ def train_run(args, overrides, budget, seed=0, curve=False):
 
     With curve=True the run evaluates every --eval_interval steps on the held-out episodes and the log is
     kept in the run's folder as train.log; the curve is the list of its EVAL lines (empty if none)."""
+    overrides = {**({"world": args.world} if args.world != "reach2d" else {}), **overrides}
     out = os.path.join(args.runs, run_name(overrides, seed))
     ckpt, log_path = os.path.join(out, "ckpt.pt"), os.path.join(out, "train.log")
     if args.reuse_only and not os.path.exists(ckpt):
@@ -51,6 +54,11 @@ def train_run(args, overrides, budget, seed=0, curve=False):
     model, _ = load_checkpoint(ckpt, args.device)
     lines = open(log_path).read().splitlines() if os.path.exists(log_path) else []
     return model.eval(), [json.loads(l.split("EVAL ", 1)[1]) for l in lines if l.startswith("EVAL ")]
+
+
+def run_eval(model, episodes, **kw):
+    """sample.run_eval on the world that bench.py was asked for (--world)."""
+    return sample.run_eval(model, episodes, world=ARGS.world, **kw)
 
 
 def pooled(results):
@@ -86,26 +94,84 @@ def median_ms(fn, repeats, warmup=5):
 
 
 # ---- 1. design choices ------------------------------------------------------------------------------
+DESIGN_ROWS = [  # (row name, the decoder it stands for, block size m (one trained model per m and seed), eval settings)
+    ("m=1, n_d=1", "temporally autoregressive, one timestep per block", 1, dict(n_d=1)),
+    ("m=1, n_d=2", "the same, token by token (B=2)", 1, {}),
+    ("m=4, n_d=1", "", 4, dict(n_d=1)),
+    ("m=4, n_d=2, expectation (TBD-VLA default)", "", 4, {}),
+    ("m=4, n_d=2, argmax", "", 4, dict(decoding="argmax")),
+    ("m=4, n_d=B=8", "token by token in a block (autoregressive token VLAs)", 4, dict(n_d=8)),
+    ("m=16, n_d=1", "one-shot parallel decoding (OpenVLA-OFT)", 16, dict(n_d=1)),
+    ("m=16, n_d=2", "discrete diffusion over the whole chunk (Discrete Diffusion VLA)", 16, {}),
+    ("m=16, n_d=2, argmax", "", 16, dict(decoding="argmax")),
+    ("m=4, n_d=2, mode-local expectation", "the expectation over the bins within 3 of the argmax", 4, dict(decoding="mode")),
+    ("m=16, n_d=1, mode-local expectation", "", 16, dict(n_d=1, decoding="mode")),
+]
+
+
 def part_design(args):
-    rows = [  # (row name, the decoder it stands for, train overrides, eval settings)
-        ("m=4, n_d=2, expectation (TBD-VLA default)", "", {}, {}),
-        ("m=4, n_d=2, argmax", "", {}, dict(decoding="argmax")),
-        ("m=4, n_d=1", "", {}, dict(n_d=1)),
-        ("m=4, n_d=B=8", "token by token in a block (autoregressive token VLAs)", {}, dict(n_d=8)),
-        ("m=1, n_d=2", "temporally autoregressive, one timestep per block", {"m": 1}, {}),
-        ("m=16, n_d=2", "discrete diffusion over the whole chunk (Discrete Diffusion VLA)", {"m": 16}, {}),
-        ("m=16, n_d=1", "one-shot parallel decoding (OpenVLA-OFT)", {"m": 16}, dict(n_d=1)),
-        ("m=4, per-token t (paper's literal rule)", "", {"mask_rule": "token"}, {}),
-    ]
-    print("\n### Design choices\n")
-    print("| configuration | stands for | success [95% CI] | latency/chunk (ms) | passes/chunk (counted) | ceil(H_a/m)*n_d |")
-    print("|---|---|---|---|---|---|")
-    for name, peer, over, ev in rows:
-        model, _ = train_run(args, over, args.budget)
-        r = run_eval(model, args.episodes, device=args.device, **ev)
-        n_d = ev.get("n_d", model.cfg.n_d)
-        print(f"| {name} | {peer} | {cell(r)} | {r['latency_ms_median']:.1f} | {r['forward_passes_per_chunk']:.2f} | "
-              f"{math.ceil(model.cfg.H_a / model.cfg.m) * n_d} |", flush=True)
+    print(f"\n### Design choices (world {args.world}; training seeds {args.seeds}, {args.episodes} episodes each; "
+          f"success pooled over the seeds [95% CI] (each seed))\n")
+    print("| configuration | stands for | success | obstacle hits | distractor hits | passes/chunk (counted) | "
+          "ceil(H_a/m)*n_d | latency/chunk (ms, median over seeds) |")
+    print("|---|---|---|---|---|---|---|---|")
+    models = {}
+    for name, peer, m, ev in DESIGN_ROWS:
+        if m not in models:
+            trained = [train_run(args, {} if m == 4 else {"m": m}, args.budget, s)[0] for s in args.seeds]
+            models[m] = [x for x in trained if x is not None]
+        if not models[m]:
+            print(f"| {name} | {peer} | not trained | | | | | |", flush=True)
+            continue
+        rs = [run_eval(x, args.episodes, device=args.device, **ev) for x in models[m]]
+        n_d, c = ev.get("n_d", models[m][0].cfg.n_d), models[m][0].cfg
+        print(f"| {name} | {peer} | {pooled(rs)} | {sum(r['obstacle'] for r in rs)} | {sum(r['touched'] for r in rs)} | "
+              f"{statistics.mean(r['forward_passes_per_chunk'] for r in rs):.2f} | {math.ceil(c.H_a / c.m) * n_d} | "
+              f"{statistics.median(r['latency_ms_median'] for r in rs):.1f} |", flush=True)
+
+
+# ---- 1b. expectation decoding under two modes ---------------------------------------------------------
+def two_modes(p, window=3, min_mass=0.2):
+    """Is a token's distribution p [N_b] bimodal: besides the argmax's mode (the mass within `window` bins of
+    it), a second mode more than 2 * window + 1 bins away that holds at least `min_mass`?"""
+    i = int(p.argmax())
+    far = p.clone()
+    far[max(0, i - 2 * window - 1): i + 2 * window + 2] = 0
+    j = int(far.argmax())
+    return float(p[max(0, j - window): j + window + 1].sum()) >= min_mass
+
+
+def part_modes(args):
+    """How often the first tokens of an episode's first chunk are bimodal, and what each decoding rule makes
+    of the first action: its component along the obstacle's normal (0 = straight at the obstacle)."""
+    from data import detour
+    print(f"\n### Expectation decoding under two modes (world {args.world}, m=4, training seeds {args.seeds}; the first "
+          f"chunk of episodes 0-{args.episodes - 1}, where the start lies on the symmetric line)\n")
+    print("| seed | tokens of timestep 0 that are bimodal | mean abs. first action across the symmetric line: "
+          "expectation / mode-local / argmax |")
+    print("|---|---|---|")
+    env = reach2d.Reach2D(world=args.world)
+    for seed in args.seeds:
+        model, _ = train_run(args, {}, args.budget, seed)
+        if model is None:
+            continue
+        obs = [env.reset(s) for s in range(args.episodes)]
+        scenes = [detour.sample_scene(s) for s in range(args.episodes)] if args.world == "detour" else None
+        with torch.no_grad():
+            out = model.predict_action_chunk(to_batch(obs, args.device))
+        p0 = out["probs"][:, :model.cfg.D_a].cpu()                               # [N, D_a, N_b]: timestep 0
+        bimodal = sum(two_modes(p) for p in p0.reshape(-1, p0.shape[-1]))
+        cells = []
+        for decoding in ("expectation", "mode", "argmax"):
+            window = {"expectation": None, "argmax": 0, "mode": model.cfg.mode_window}[decoding]
+            a0 = denormalize(expectation_decode(p0, model.centres.cpu(), window), model.action_lo.cpu(), model.action_hi.cpu())
+            if scenes is None:
+                cells.append("-")
+                continue
+            normals = np.stack([detour.geometry(s["obstacle"], s["targets"][s["goal"]])[1] for s in scenes])
+            across = np.abs((a0.numpy() * normals).sum(-1))                          # |lateral| per episode
+            cells.append(f"{across.mean():.4f}")
+        print(f"| {seed} | {bimodal} of {p0.shape[0] * p0.shape[1]} | {' / '.join(cells)} |", flush=True)
 
 
 # ---- 2. latency and real-time chunking --------------------------------------------------------------
@@ -123,9 +189,9 @@ LATENCY_ROWS = [  # (row, train overrides, policy settings)
 def part_latency(args):
     print(f"\n### Latency and real-time chunking (delay L in environment steps; training seeds {args.seeds}, "
           f"{args.episodes} episodes each; pooled success [95% CI] (each seed))\n")
-    print("| method | " + " | ".join(f"L={L}" for L in args.latencies) + " |")
+    print("| method | " + " | ".join(f"lat={L}" for L in args.latencies) + " |")
     print("|---|" + "---|" * len(args.latencies))
-    results = {}
+    results, switches = {}, {}
     for row, over, ev in LATENCY_ROWS:
         if args.rows and args.rows not in row and (row, over, ev) not in LATENCY_ROWS[:3]:
             continue                                          # --rows picks rows (the three baselines always run)
@@ -138,15 +204,23 @@ def part_latency(args):
         for L in args.latencies:
             rs = [run_eval(m, args.episodes, latency=L, device=args.device, **ev) for m in models]
             results[row, L] = sum(r["success_rate"] for r in rs) / len(rs) if rs else float("nan")
+            switches[row, L] = [(sum(r["side_switches"] for r in rs), sum(r["obstacle"] for r in rs))] if rs else []
             cells.append(pooled(rs) if rs else "not trained")
         print(f"| {label} | " + " | ".join(cells) + " |", flush=True)
+    if args.world == "detour":                                # did a new chunk change sides? did it hit?
+        print(f"\nSide switches between consecutive chunks / obstacle hits, summed over the seeds' episodes:\n")
+        print("| method | " + " | ".join(f"lat={L}" for L in args.latencies) + " |")
+        print("|---|" + "---|" * len(args.latencies))
+        for row in dict.fromkeys(r for r, _ in switches):
+            print(f"| {row} | " + " | ".join(" / ".join(map(str, switches[row, L][0])) if switches[row, L] else "-"
+                                             for L in args.latencies) + " |")
     none, naive, rtc = (r[0] for r in LATENCY_ROWS[:3])
     for L in args.latencies:
         cost = results[none, 0] - results[none, L] if 0 in args.latencies else float("nan")
         if cost >= 0.2:
             best = max((k for k in {k for k, _ in results} - {none, naive} if not math.isnan(results[k, L])),
                        key=lambda k: results[k, L])
-            print(f"\nL={L}: stale chunks cost {cost:.1%}; RTC recovers {(results[rtc, L] - results[none, L]) / cost:.0%} "
+            print(f"\nlat={L}: stale chunks cost {cost:.1%}; RTC recovers {(results[rtc, L] - results[none, L]) / cost:.0%} "
                   f"of it, naive {(results[naive, L] - results[none, L]) / cost:.0%}; best in-painting row: {best} "
                   f"({(results[best, L] - results[none, L]) / cost:.0%}).")
     if args.plot and len(args.latencies) > 1:
@@ -169,7 +243,7 @@ def plot_latency(results, path, size=(420, 300)):
         d.text((8, py(s) - 6), f"{s:.0%}", fill="black")
     for L in Ls:
         d.text((px(L) - 3, y1 + 6), str(L), fill="black")
-    d.text(((x0 + x1) // 2 - 40, size[1] - 18), "latency L (steps)", fill="black")
+    d.text(((x0 + x1) // 2 - 40, size[1] - 18), "latency (steps)", fill="black")
     for i, (name, rgb) in enumerate((("no RTC", (200, 40, 40)), ("naive", (230, 150, 0)), ("RTC", (30, 120, 220)))):
         pts = [(px(L), py(results[L][i])) for L in Ls]
         d.line(pts, fill=rgb, width=2)
@@ -234,7 +308,6 @@ def part_growth(args):
     # training: one doubled-layout pass against K separate passes of the inference path, same batch
     cached_block_losses = tests_module("test_train_equals_inference").cached_block_losses
     from tbd_vla import mask_tokens, normalize, soft_bin_targets, to_bins
-    import numpy as np
     from train import to_torch
     torch.manual_seed(0)
     model = TBDVLA(TBDConfig(**reach2d.MODEL_OPTIONS))
@@ -331,7 +404,6 @@ def part_variants(args):
 def part_chain(args):
     """Per-block error with each block conditioned on the true previous blocks or on the model's own, and
     how much a frozen prefix makes the rest of the chunk ignore the observation."""
-    import numpy as np
     from train import to_torch
     from tbd_vla import normalize, to_bins
     model, _ = train_run(args, {}, args.budget, args.seeds[0])
@@ -352,7 +424,7 @@ def part_chain(args):
             print(f"| {k} | {k * c.m}-{(k + 1) * c.m - 1} | {err(own[:, t], t):.4f} | {err(true_ctx['actions'][:, t], t):.4f} |")
         print("\nSwap the observation for another scene's, keep the frozen prefix (the true first L actions): how far "
               "do the next H_a actions move, against the move with nothing frozen?\n")
-        print("| L frozen | move with prefix | move without prefix | ratio | error with prefix |")
+        print("| lat frozen | move with prefix | move without prefix | ratio | error with prefix |")
         print("|---|---|---|---|---|")
         other = {k: (v[-1:] + v[:-1] if isinstance(v, list) else torch.roll(v, 1, 0)) for k, v in obs.items()}   # another scene each
         for L in [L for L in args.latencies if L > 0]:
@@ -378,7 +450,8 @@ def part_robustness(args):
         print(f"| {kind} | " + " | ".join(cells) + " |", flush=True)
 
 
-PARTS = {"design": part_design, "latency": part_latency, "speed": part_speed, "growth": part_growth,
+ARGS = None                                   # the parsed arguments (run_eval reads the world from them)
+PARTS = {"design": part_design, "modes": part_modes, "latency": part_latency, "speed": part_speed, "growth": part_growth,
          "training": part_training, "recipe": part_recipe, "variants": part_variants, "chain": part_chain,
          "robustness": part_robustness}
 
@@ -398,8 +471,11 @@ def main(argv=None):
     ap.add_argument("--train_args", default="", help="extra train.py flags for every run, e.g. '--max_iters=500'")
     ap.add_argument("--seeds", default="0,1,2", help="training seeds for the training, recipe and latency parts")
     ap.add_argument("--variant_seeds", default="0", help="training seeds for the variants part")
+    ap.add_argument("--world", choices=reach2d.WORLDS, default="reach2d", help="the world every part trains and runs on")
     args = ap.parse_args(argv)
     args.device = pick_device(args.device)
+    global ARGS
+    ARGS = args
     unknown = set(args.part.split(",")) - set(PARTS)
     if unknown:
         ap.error(f"unknown part(s) {sorted(unknown)}; choose from {', '.join(PARTS)}")

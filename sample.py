@@ -153,32 +153,57 @@ def to_batch(obs_list, device):
             "task": [o["task"] for o in obs_list]}
 
 
-def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None):
+def chunk_side(env, actions):
+    """Detour world: the side (+1 / -1) of the obstacle that a planned chunk (actions [T, 2] from env.pos)
+    passes on, or 0 once the agent is level with the obstacle or past it (no side left to pick)."""
+    from data import detour
+    s = env.scene
+    axis, normal = detour.geometry(s["obstacle"], env.goal)
+    if np.dot(env.pos - s["obstacle"], axis) > -detour.R_OBS:
+        return 0
+    lateral = (env.pos + np.cumsum(actions, 0) - s["obstacle"]) @ normal
+    return int(np.sign(lateral.mean()))
+
+
+def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="reach2d"):
     """Run one episode per seed, all in one batch, and return (successes, per-episode success list).
-    `outcomes` (a dict) receives how each failure ended: 'touched' (a distractor) or 'timeout', and the
-    final distance to the named target."""
-    envs = [reach2d.Reach2D(perturb=perturb) for _ in seeds]
+    `outcomes` (a dict) receives how each failure ended: 'touched' (a distractor), 'obstacle' (detour
+    world) or 'timeout', with the final distance to the named target; and, on the detour world, under
+    'side_switches', how often a new chunk passed the obstacle on the other side than the chunk before."""
+    envs = [reach2d.Reach2D(perturb=perturb, world=world) for _ in seeds]
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
     done, success = [False] * len(envs), [False] * len(envs)
+    sides, switches = [0] * len(envs), 0
     policy.reset()
     while not all(done):
+        chunks = policy.chunks
         actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
+        if world == "detour" and policy.chunks > chunks:                  # a new chunk: which way does it go?
+            plan = policy.prev_actions[:, policy.prev_start:].float().cpu().numpy()
+            for i, env in enumerate(envs):
+                side = 0 if done[i] else chunk_side(env, plan[i])
+                switches += side != 0 and sides[i] != 0 and side != sides[i]
+                sides[i] = side or sides[i]
         for i, env in enumerate(envs):
             if done[i]:
                 continue
             obs[i], _, terminated, truncated, info = env.step(actions[i])
             done[i], success[i] = terminated or truncated, info["is_success"]
             if done[i] and outcomes is not None:
-                end = "success" if success[i] else "touched" if info["touched_distractor"] else "timeout"
+                end = ("success" if success[i] else "obstacle" if info.get("hit_obstacle") else
+                       "touched" if info["touched_distractor"] else "timeout")
                 outcomes.setdefault(end, []).append(float(np.linalg.norm(env.pos - env.goal)))
+    if outcomes is not None:
+        outcomes["side_switches"] = switches
     return sum(success), success
 
 
-def chunk_latency_ms(model, seeds, n_d=None, decoding=None, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0):
+def chunk_latency_ms(model, seeds, n_d=None, decoding=None, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0,
+                     world="reach2d"):
     """Median wall time of one predict_action_chunk call at batch 1, after warm-up (with RTC, the first
     frozen_steps timesteps are in-painted, as the policy does, so a fully frozen block costs no pass)."""
     frozen = torch.zeros(1, frozen_steps * model.cfg.D_a, dtype=torch.long, device=device) if frozen_steps else None
-    env = reach2d.Reach2D()
+    env = reach2d.Reach2D(world=world)
     obs = [to_batch([env.reset(int(s))], device) for s in seeds[: max(1, min(len(seeds), repeats))]]
     times = []
     for i in range(warmup + repeats):
@@ -191,26 +216,27 @@ def chunk_latency_ms(model, seeds, n_d=None, decoding=None, horizon=None, warmup
 
 
 def run_eval(model, episodes=200, n_d=None, decoding=None, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0,
-             perturb=None, freeze="executed"):
+             perturb=None, freeze="executed", world="reach2d"):
     seeds = list(range(seed_offset, seed_offset + episodes))           # held-out: below TRAIN_SEED_MIN
     if max(seeds) >= reach2d.TRAIN_SEED_MIN:
         raise ValueError(f"evaluation seeds must stay below {reach2d.TRAIN_SEED_MIN} (training seeds)")
     policy = TBDPolicy(model, H_a=H_a, n_d=n_d, decoding=decoding, latency=latency, rtc=rtc, freeze=freeze)
     outcomes = {}
-    wins, _ = evaluate(policy, seeds, device, perturb, outcomes)
+    wins, _ = evaluate(policy, seeds, device, perturb, outcomes, world)
     lo, hi = wilson_interval(wins, len(seeds))
     timeouts = outcomes.get("timeout", [])
     horizon = policy.H_a + (latency if rtc != "none" else 0)
     return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
             "latency_ms_median": chunk_latency_ms(model, seeds, n_d, decoding, horizon, device=device,
-                                                  frozen_steps=latency if rtc == "rtc" else 0),
+                                                  frozen_steps=latency if rtc == "rtc" else 0, world=world),
             "forward_passes_per_chunk": policy.passes / max(policy.chunks, 1),       # denoising passes
             "grounding_passes_per_chunk": policy.grounding_passes / max(policy.chunks, 1),
             "n_d": n_d or model.cfg.n_d, "decoding": decoding or model.cfg.decoding, "H_a": policy.H_a,
             "latency": latency, "rtc": rtc, "freeze": freeze, "threads": torch.get_num_threads(), "device": device,
             "perturb": None if perturb is None else [perturb.kind, perturb.level],
             "touched": len(outcomes.get("touched", [])), "timeout": len(timeouts),        # how the failures ended
-            "timeout_near": sum(d < 2 * reach2d.R_TARGET for d in timeouts)}
+            "timeout_near": sum(d < 2 * reach2d.R_TARGET for d in timeouts), "world": world,
+            "obstacle": len(outcomes.get("obstacle", [])), "side_switches": outcomes["side_switches"]}
 
 
 def format_result(r):
@@ -219,14 +245,14 @@ def format_result(r):
             f"denoising passes/chunk {r['forward_passes_per_chunk']:.2f} (+{r['grounding_passes_per_chunk']:.0f} grounding)")
 
 
-def write_gif(model, path, seeds, n_d=None, decoding=None, scale=6):
+def write_gif(model, path, seeds, n_d=None, decoding=None, scale=6, world="reach2d"):
     """Animate rollouts: at each re-plan, one frame per denoising step shows the committed waypoints."""
     from PIL import Image, ImageDraw
     block_rgb = [(255, 120, 0), (0, 220, 220), (220, 0, 220), (160, 255, 0)]
     frames, size = [], reach2d.IMG * scale
     to_px = lambda xy: ((xy[0] + 1) / 2 * size, (1 - xy[1]) / 2 * size)
     for seed in seeds:
-        env, policy = reach2d.Reach2D(), TBDPolicy(model, n_d=n_d, decoding=decoding)
+        env, policy = reach2d.Reach2D(world=world), TBDPolicy(model, n_d=n_d, decoding=decoding)
         obs, done, info = env.reset(int(seed)), False, {}
         while not done:
             policy.trace = trace = []
@@ -260,7 +286,8 @@ def main(argv=None):
     ap.add_argument("--ckpt", default="out/ckpt.pt")
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--n_d", type=int, default=None, help="denoising steps per block (default: the checkpoint's)")
-    ap.add_argument("--decoding", choices=["expectation", "argmax"], default=None)
+    ap.add_argument("--decoding", choices=["expectation", "argmax", "mode"], default=None,
+                    help="mode: the expectation over the bins near the argmax only (mode-local)")
     ap.add_argument("--H_a", type=int, default=None, help="executed actions per chunk")
     ap.add_argument("--latency", type=int, default=0, help="simulated inference latency in env steps")
     ap.add_argument("--rtc", choices=["none", "naive", "rtc"], default="rtc", help="what to do with latency")
@@ -273,19 +300,21 @@ def main(argv=None):
     ap.add_argument("--device", default="auto")
     ap.add_argument("--perturb", choices=TYPES, default=None, help="an evaluation-time perturbation (robustness)")
     ap.add_argument("--level", type=int, default=1, choices=range(0, 6), help="its severity, 0 (none) to 5")
+    ap.add_argument("--world", choices=reach2d.WORLDS, default=None, help="default: the world it was trained on")
     args = ap.parse_args(argv)
     device = pick_device(args.device)
-    model, _ = load_checkpoint(args.ckpt, device)
+    model, ckpt = load_checkpoint(args.ckpt, device)
     model.eval()
+    world = args.world or ckpt.get("train_config", {}).get("world", "reach2d")
     perturb = Perturbation(args.perturb, args.level) if args.perturb else None
     r = run_eval(model, args.episodes, args.n_d, args.decoding, args.H_a, args.latency, args.rtc, device,
-                 seed_offset=args.seed_offset, perturb=perturb, freeze=args.freeze)
+                 seed_offset=args.seed_offset, perturb=perturb, freeze=args.freeze, world=world)
     print(format_result(r))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(r, f, indent=2)
     if args.gif:
-        write_gif(model.cpu(), args.gif, list(range(args.gif_episodes)), args.n_d, args.decoding)
+        write_gif(model.cpu(), args.gif, list(range(args.gif_episodes)), args.n_d, args.decoding, world=world)
         print(f"wrote {args.gif}")
     return r
 

@@ -15,8 +15,7 @@ Dimension legend (used in every shape comment):
     V    visual tokens;  P  prefix tokens (visual + prompt, see prompt_layout)
     L    training sequence length = P + 2 * K * B   (the doubled layout)
     T    tokens in one inference pass;  C  tokens held in the KV cache;  d  model width;  h  heads
-The policy's inference delay, in environment steps, is `latency` (never L).
-Imports only torch and the standard library, so it can be copied alone.
+A policy's inference delay (in steps) is `latency`, never L. Imports only torch and the standard library.
 """
 import math
 from dataclasses import asdict, dataclass, fields, replace
@@ -36,7 +35,8 @@ class TBDConfig:
     N_b: int = 64              # bins per dimension (paper: 512; 64 suffices for the toy world)
     n_d: int = 2               # denoising steps per block at inference
     H_a: int = 8               # executed timesteps per chunk (paper: 8-12)
-    decoding: str = "expectation"  # 'expectation' (paper) or 'argmax' (ablation)
+    decoding: str = "expectation"  # 'expectation' (paper), 'argmax' (ablation) or 'mode' (mode-local expectation)
+    mode_window: int = 3       # 'mode': the expectation over the bins within this many of the argmax
     # inputs
     image_size: int = 32       # square RGB image side
     vision_layers: int = 3     # stride-2 convs: V = (image_size / 2**vision_layers)**2 visual tokens
@@ -69,7 +69,8 @@ class TBDConfig:
         checks = [(self.H_p % self.m == 0, f"H_p={self.H_p} is not divisible by m={self.m}"),
                   (1 <= self.H_a <= self.H_p, f"H_a={self.H_a} must lie in [1, H_p={self.H_p}]"),
                   (1 <= self.n_d <= B, f"n_d={self.n_d} must lie in [1, B={B}]"),
-                  (self.decoding in ("expectation", "argmax"), f"decoding={self.decoding!r} is not 'expectation' or 'argmax'"),
+                  (self.decoding in ("expectation", "argmax", "mode"), f"decoding={self.decoding!r} is not 'expectation', 'argmax' or 'mode'"),
+                  (self.mode_window >= 0, f"mode_window={self.mode_window} must be >= 0"),
                   (self.mask_rule in ("token", "block"), f"mask_rule={self.mask_rule!r} is not 'token' or 'block'"),
                   (0 <= self.target_sigma < float("inf"), f"target_sigma={self.target_sigma} must be finite and >= 0"),
                   (self.d_model % 8 == 0, f"d_model={self.d_model} must be divisible by 8 (the vision stem's GroupNorm)"),
@@ -147,11 +148,10 @@ class Tokenizer:
     def encode_text(self, text):
         """Known words map to one token; any other word is spelled as UTF-8 byte tokens (0..255)."""
         ids, spelled = [], False
-        for w in text.split():
-            if w in self.word_id:
-                ids.append(self.word_id[w]); spelled = False
-            else:
-                ids += ([32] if spelled else []) + list(w.encode("utf-8")); spelled = True
+        for w in text.split():                                  # a space byte between two spelled words
+            known = w in self.word_id
+            ids += [self.word_id[w]] if known else ([32] if spelled else []) + list(w.encode("utf-8"))
+            spelled = not known
         return ids
 
     def prompt_ids(self, state_bins, tasks, answer_bins=None):
@@ -281,13 +281,14 @@ def confidence_commit(probs, masked, n):
     return commit, tokens
 
 
-def expectation_decode(probs, centres):
-    """a = sum_x p(x) c(x) over the N_b bins (paper Sec. 4.3). probs [..., N_b] -> [...] in [-1, 1]."""
+def expectation_decode(probs, centres, window=None):
+    """a = sum_x p(x) c(x) over the N_b bins (paper Sec. 4.3). probs [..., N_b] -> [...] in [-1, 1]. With a window,
+    only over the bins within `window` of the argmax, renormalized (mode-local: two modes are never averaged);
+    window = 0 is argmax decoding, the centre of the most likely bin."""
+    if window is not None:
+        near = (torch.arange(probs.shape[-1], device=probs.device) - probs.argmax(-1, keepdim=True)).abs() <= window
+        probs = probs * near / (probs * near).sum(-1, keepdim=True)
     return probs @ centres
-
-
-def argmax_decode(probs, centres):
-    return centres[probs.argmax(-1)]
 
 
 def bin_embedding_init(N_b, d, std=0.02):
@@ -510,8 +511,7 @@ class TBDVLA(nn.Module):
         if c.goal_query:                                                  # "where is the named target?"
             g = self.bin_logits(h[:, S["goal_queries"]])                   # [N, 2, N_b]
             target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)   # [N, 2, N_b]
-            goal_loss = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
-            out["ground_loss"] = out.get("ground_loss", 0.0) + goal_loss
+            out["ground_loss"] = out.get("ground_loss", 0.0) + F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
         out["loss"] = action_loss + c.ground_weight * out.get("ground_loss", 0.0)
         return out
 
@@ -520,7 +520,7 @@ class TBDVLA(nn.Module):
         """Check the arguments, embed the prefix, and set up the chunk: bins [N, K_exec*B] (-1 = still masked)
         and the committed tokens' probabilities [N, K_exec*B, N_b]; frozen bins [N, F] are committed already."""
         B, over = self.B, {k: v for k, v in (("n_d", n_d), ("decoding", decoding)) if v is not None}
-        c = replace(self.cfg, **over)                                      # checked as in the config
+        c = replace(self.cfg, **over) if over else self.cfg                # checked as in the config
         horizon = c.H_a if horizon is None else horizon
         if not 1 <= horizon <= c.H_p:
             raise ValueError(f"horizon={horizon} must lie in [1, H_p={c.H_p}]")
@@ -570,10 +570,10 @@ class TBDVLA(nn.Module):
 
     def finish_chunk(self, bins, probs, decoding, log, goal, grounding_passes):
         """Expectation (or argmax) decoding of every committed token to continuous actions."""
-        decode = expectation_decode if decoding == "expectation" else argmax_decode
-        u = decode(probs, self.centres.float()).view(bins.shape[0], -1, self.cfg.D_a)   # [N, K_exec*B] -> [N, K_exec*m, D_a]
+        window = {"expectation": None, "argmax": 0, "mode": self.cfg.mode_window}[decoding]
+        u = expectation_decode(probs, self.centres.float(), window).view(bins.shape[0], -1, self.cfg.D_a)   # [N, K_exec*B] -> [N, K_exec*m, D_a]
         return {"actions": denormalize(u, self.action_lo, self.action_hi), "tokens": bins, "passes": len(log),
-                "grounding_passes": grounding_passes, "goal": goal, "trace": log}
+                "grounding_passes": grounding_passes, "goal": goal, "trace": log, "probs": probs}
 
     @torch.no_grad()
     def predict_action_chunk(self, obs, horizon=None, n_d=None, decoding=None, frozen=None, goal=None):
@@ -581,7 +581,7 @@ class TBDVLA(nn.Module):
         blocks needed, left to right, on the prefix KV cache (prefix, anchor, committed blocks). What waits to be
         written rides along with the next denoising pass, so every pass denoises. `frozen` [N, F] (F a multiple
         of D_a): bin ids of the first F tokens, never re-predicted (hard in-painting for real-time chunking).
-        -> dict(actions [N, K_exec*m, D_a], tokens [N, K_exec*B] bin ids, passes, grounding_passes, goal, trace)"""
+        -> dict(actions [N, K_exec*m, D_a], tokens, probs (at commit), passes, grounding_passes, goal, trace)"""
         prefix, state, bins, probs, n_d, decoding = self.start_chunk(obs, horizon, n_d, decoding, frozen)
         cache, log, N = KVCache(len(self.blocks)), [], prefix.shape[0]
         prefix, goal, grounding_passes = self.ground(prefix, state, goal, cache)

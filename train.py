@@ -58,6 +58,7 @@ ckpt_interval = 1000
 eval_episodes = 200
 eval_block2 = 10000          # the final evaluation also runs seeds eval_block2.. (a second held-out block; -1 = skip)
 dataset = ""                 # a .npz episode file (data/episodes.py); "" = fresh Reach2D scenes every batch
+world = "reach2d"            # 'reach2d', or 'detour': an obstacle on the way with two ways round it (data/detour.py)
 eval_interval = 0            # also evaluate every this many steps (0: only at the end); bench.py's training curve
 # model: every TBDConfig field can be overridden too (--d_model=96, --mask_rule=token, ...)
 model_overrides = {}
@@ -159,11 +160,13 @@ def gather(obj, world):
 
 
 def main():
-    rank, world, dev = setup_distributed()
+    if world not in reach2d.WORLDS:
+        raise SystemExit(f"--world={world!r} is not one of {reach2d.WORLDS}")
+    rank, world_size, dev = setup_distributed()
     master = rank == 0
     log = print if master else (lambda *a, **k: None)
     torch.manual_seed(seed)                                   # the same initial weights on every rank
-    rng = rank_rng(seed, rank, world)
+    rng = rank_rng(seed, rank, world_size)
     ckpt_path = os.path.join(out_dir, "ckpt.pt")
     a = episodes.load_episodes(dataset) if dataset else None        # a dataset file, read once
     if init_from == "resume":
@@ -173,9 +176,9 @@ def main():
         iter_num = ckpt["iter_num"]
         if not isinstance(ckpt.get("numpy_rng"), list) or "optimizer" not in ckpt:
             raise SystemExit(f"{ckpt_path} holds no training state to resume from (was it written by train.py?)")
-        if len(ckpt["numpy_rng"]) != world:
+        if len(ckpt["numpy_rng"]) != world_size:
             raise SystemExit(f"{ckpt_path} was written by {len(ckpt['numpy_rng'])} processes; resume it with as many, "
-                             f"not {world}")
+                             f"not {world_size}")
         rng.bit_generator.state = ckpt["numpy_rng"][rank]
         log(f"resumed from {ckpt_path} at iter {iter_num}")
     elif init_from == "scratch" and dataset:
@@ -194,7 +197,7 @@ def main():
         cfg = TBDConfig.from_dict({**reach2d.MODEL_OPTIONS, **model_overrides})
         model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
         # MinMax statistics from the training data (a sample of training scenes, not the eval seeds)
-        s = reach2d.training_batch(np.random.default_rng(seed + 1), stats_samples, cfg.H_p, noise_frac, noise_std)
+        s = reach2d.training_batch(np.random.default_rng(seed + 1), stats_samples, cfg.H_p, noise_frac, noise_std, world=world)
         act = s["action"].reshape(-1, cfg.D_a)
         model.set_stats(s["state"].min(0), s["state"].max(0), act.min(0), act.max(0))
     else:
@@ -202,6 +205,8 @@ def main():
     torch.manual_seed(seed + rank)                            # different masks per rank from here on
     if ckpt is not None:
         torch.set_rng_state(ckpt["torch_rng"][rank])
+        if dev.startswith("cuda") and ckpt.get("cuda_rng"):          # the masks are drawn on the device
+            torch.cuda.set_rng_state(ckpt["cuda_rng"][rank], dev)
     cfg = model.cfg
     data = episodes.EpisodeDataset(a, cfg.H_p) if dataset else None
     if data is not None and data.dims != {"D_a": cfg.D_a, "D_s": cfg.D_s, "image_size": cfg.image_size}:
@@ -215,18 +220,19 @@ def main():
     n_params = sum(p.numel() for p in model.parameters())
     log(f"TBD-VLA: {n_params / 1e3:.0f}k parameters, prefix P={model.P}, sequence L={model.mask.shape[0]}, "
         f"K={model.K} blocks of m={cfg.m} timesteps (B={model.B} tokens), N_b={cfg.N_b}, device={dev}, "
-        f"threads={torch.get_num_threads()}" + (f", {world} processes" if world > 1 else ""))
+        f"threads={torch.get_num_threads()}" + (f", {world_size} processes" if world_size > 1 else ""))
     loss_module = LossModule(model)
-    if world > 1:
+    if world_size > 1:
         loss_module = DDP(loss_module, device_ids=[dev] if dev.startswith("cuda") else None)
     loss_fn = torch.compile(loss_module) if compile else loss_module   # the uncompiled model is what is saved
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if dev.startswith("cuda") else nullcontext()
 
     def save(it):
-        rngs = gather(rng.bit_generator.state, world), gather(torch.get_rng_state(), world)
+        rngs = gather(rng.bit_generator.state, world_size), gather(torch.get_rng_state(), world_size)
+        cuda_rng = gather(torch.cuda.get_rng_state(dev).cpu(), world_size) if dev.startswith("cuda") else []
         if master:
             save_checkpoint(ckpt_path, model, optimizer=opt.state_dict(), iter_num=it, numpy_rng=rngs[0],
-                            torch_rng=rngs[1], world_size=world, train_config=config_snapshot())
+                            torch_rng=rngs[1], cuda_rng=cuda_rng, world_size=world_size, train_config=config_snapshot())
 
     closed_loop = master and eval_episodes > 0 and (not dataset or str(a.get("world", "")) == "reach2d")
     t0, t_last, start_iter, eval_time = time.time(), time.time(), iter_num, 0.0
@@ -236,11 +242,12 @@ def main():
         nonlocal eval_time
         t1 = time.time()
         model.eval()
-        r = run_eval(model, eval_episodes, device=dev)
+        r = run_eval(model, eval_episodes, device=dev, world=world)
         model.train()
         log("EVAL " + json.dumps({"iter": it, "train_seconds": t1 - t0 - eval_time,   # evaluations excluded
                                   "success_rate": r["success_rate"], "episodes": r["episodes"], "touched": r["touched"],
-                                  "timeout": r["timeout"], "timeout_near": r["timeout_near"]}), flush=True)
+                                  "timeout": r["timeout"], "timeout_near": r["timeout_near"],
+                                  **({"obstacle": r["obstacle"]} if world == "detour" else {})}), flush=True)
         eval_time += time.time() - t1
         return r, time.time() - t1
 
@@ -248,10 +255,10 @@ def main():
     while iter_num < max_iters:
         for g in opt.param_groups:
             g["lr"] = lr_at(iter_num)
-        n = batch_size // world
+        n = batch_size // world_size
         b = data.batch(rng, n) if data else reach2d.training_batch(rng, n, cfg.H_p, noise_frac, noise_std,
                                                                     prefix_frac=prefix_frac, prefix_max=prefix_max,
-                                                                    prefix_noise=prefix_noise)
+                                                                    prefix_noise=prefix_noise, world=world)
         batch = to_torch(b, dev)
         with autocast:
             out = loss_fn(batch)
@@ -280,12 +287,12 @@ def main():
         result, took = evaluate_now(iter_num)
         log(f"eval ({took:.0f}s): {format_result(result)}")
         if eval_block2 >= 0:                                  # the defaults were tuned on seeds 0..: check others
-            r2 = run_eval(model.eval(), eval_episodes, device=dev, seed_offset=eval_block2)
+            r2 = run_eval(model.eval(), eval_episodes, device=dev, seed_offset=eval_block2, world=world)
             lo, hi = r2["ci95"]
             log(f"eval, held-out block 2 (seeds {eval_block2}-{eval_block2 + eval_episodes - 1}): success "
                 f"{r2['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%})")
             result["block2"] = r2
-    if world > 1:
+    if world_size > 1:
         dist.barrier()
         dist.destroy_process_group()
     return model, result

@@ -32,6 +32,7 @@ BACKGROUND = (30, 30, 34)
 AGENT_RGB = (245, 245, 245)
 TRAIN_SEED_MIN = 1_000_000    # training scenes use seeds >= this; evaluation uses seeds 0, 1, 2, ...
 VOCAB = tuple(sorted({w for p in PHRASES for w in p.format("").split()} | set(COLOUR_NAMES)))  # instruction words
+WORLDS = ("reach2d", "detour")
 # the model options this world trains with: its words, and the optional grounding part of the prompt
 MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True)
 
@@ -89,8 +90,9 @@ def clip_speed(action):
     return action * np.minimum(1.0, VMAX / np.maximum(n, 1e-12))
 
 
-def render(pos, targets, colours, background=BACKGROUND, view=None):
-    """Images [N, IMG, IMG, 3] uint8 for agent positions [N, 2], targets [N, T, 2], colours [N][T].
+def render(pos, targets, colours, background=BACKGROUND, view=None, obstacles=None):
+    """Images [N, IMG, IMG, 3] uint8 for agent positions [N, 2], targets [N, T, 2], colours [N][T], and the
+    detour world's grey obstacles [N, 2] (None: no obstacle).
 
     Discs have a one-pixel soft edge, so positions are visible to sub-pixel precision.
     """
@@ -106,12 +108,16 @@ def render(pos, targets, colours, background=BACKGROUND, view=None):
         rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]], np.float32)
         move = lambda p: (p @ rot.T) * zoom + np.asarray(shift, np.float32)
         pos, targets = move(pos), move(targets)
+        obstacles = None if obstacles is None else move(np.asarray(obstacles, np.float32))
 
     def disc(centre, radius, rgb):                                 # centre [N, 2], rgb [N, 3]
         d = np.sqrt((gx[None] - centre[:, 0, None, None]) ** 2 + (gy[None] - centre[:, 1, None, None]) ** 2)
         alpha = np.clip((radius - d) * scale + 0.5, 0.0, 1.0)[..., None]   # [N, IMG, IMG, 1]
         img[:] = img * (1 - alpha) + alpha * rgb[:, None, None, :]
 
+    if obstacles is not None:
+        from data import detour
+        disc(np.asarray(obstacles, np.float32), detour.R_OBS * zoom, np.tile(np.array(detour.OBS_RGB, np.float32), (n, 1)))
     for j in range(targets.shape[1]):
         disc(targets[:, j], R_TARGET * zoom, np.array([COLOURS[c[j]] for c in colours], np.float32))
     disc(pos, R_AGENT * zoom, np.tile(np.array(AGENT_RGB, np.float32), (n, 1)))
@@ -122,15 +128,25 @@ class Reach2D:
     """The world as a gymnasium-style environment with LeRobot observation keys.
 
     `perturb` (a data.perturb.Perturbation) changes the world at evaluation time only: the scene, the
-    start, the instruction, the camera and background of the renderer, or the policy's image."""
+    start, the instruction, the camera and background of the renderer, or the policy's image.
+    `world="detour"` puts an obstacle on the way, with two ways around it (data/detour.py)."""
 
-    def __init__(self, max_steps=MAX_STEPS, perturb=None):
-        self.max_steps, self.perturb = max_steps, perturb
-        self.scene = None
+    def __init__(self, max_steps=None, perturb=None, world="reach2d"):
+        if world not in WORLDS:
+            raise ValueError(f"world={world!r} is not one of {WORLDS}")
+        if world != "reach2d" and perturb is not None:
+            raise ValueError("the perturbation suite runs on the default world only")
+        from data import detour
+        self.world, self.perturb, self.scene = world, perturb, None
+        self.max_steps = max_steps or (detour.MAX_STEPS if world == "detour" else MAX_STEPS)
 
     def reset(self, seed):
         p = self.perturb
-        self.scene = sample_scene(seed) if p is None else p.scene(seed)
+        if self.world == "detour":
+            from data import detour
+            self.scene = detour.sample_scene(seed)
+        else:
+            self.scene = sample_scene(seed) if p is None else p.scene(seed)
         self.seed = seed
         self.pos = self.scene["start"].copy()
         self.vel = np.zeros(2)
@@ -142,7 +158,8 @@ class Reach2D:
         s = self.scene
         p = self.perturb
         background, view = (BACKGROUND, None) if p is None else (p.background(), p.view())
-        image = render(self.pos[None], s["targets"][None], [s["colours"]], background, view)[0]
+        obstacle = s["obstacle"][None] if "obstacle" in s else None
+        image = render(self.pos[None], s["targets"][None], [s["colours"]], background, view, obstacle)[0]
         if p is not None:
             image = p.image(image, self.seed * 1000 + self.t)
         state = np.concatenate([self.pos, self.vel]).astype(np.float32)
@@ -153,6 +170,9 @@ class Reach2D:
         return self.scene["targets"][self.scene["goal"]]
 
     def expert(self):
+        if "obstacle" in self.scene:
+            from data import detour
+            return detour.detour_action(self.pos, self.vel, self.goal, self.scene["obstacle"], self.scene["coin"])
         return expert_action(self.pos, self.vel, self.goal)
 
     def step(self, action):
@@ -164,17 +184,22 @@ class Reach2D:
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
         a = clip_speed(a)
-        self.pos = np.clip(self.pos + a, -1.0, 1.0)
+        prev, self.pos = self.pos, np.clip(self.pos + a, -1.0, 1.0)
         self.vel = a
         self.t += 1
         d = np.linalg.norm(self.scene["targets"] - self.pos, axis=-1)
         touched = any(d[j] < R_TARGET for j in range(len(d)) if j != self.scene["goal"])
+        hit = False
+        if "obstacle" in self.scene:                               # the whole step, so no step jumps across it
+            from data import detour
+            hit = bool(detour._seg_dist(self.scene["obstacle"], prev, self.pos) < detour.R_OBS)
+            touched = touched or hit
         at_rest = d[self.scene["goal"]] < R_TARGET and np.linalg.norm(self.vel) < V_STOP
         self.rest = self.rest + 1 if at_rest else 0
         success = self.rest >= HOLD and not touched
         terminated = success or touched
         truncated = not terminated and self.t >= self.max_steps
-        info = {"is_success": bool(success), "touched_distractor": bool(touched)}
+        info = {"is_success": bool(success), "touched_distractor": bool(touched and not hit), "hit_obstacle": hit}
         return self._obs(), float(success), bool(terminated), bool(truncated), info
 
 
@@ -191,7 +216,7 @@ def grounding_labels(targets, colours):
 
 
 def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_frac=0.3, rest_steps=4,
-                   prefix_frac=0.0, prefix_max=8, prefix_noise=0.0):
+                   prefix_frac=0.0, prefix_max=8, prefix_noise=0.0, world="reach2d"):
     """`n` fresh training samples from training seeds: one random frame of one rollout per scene.
 
     The frame's time is uniform over the scene's approach time plus `rest_steps`, so frames of an agent
@@ -210,19 +235,30 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     labels after it are the expert's correction from wherever the prefix left the agent.
     Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2],
     ground_xy [n, C, 2], ground_present [n, C], ground_goal [n, 2] (the named target's position),
-    and the list of task strings.
+    and the list of task strings. world="detour": detour scenes, each rolled out and labelled by the expert
+    on its own scene's side (data/detour.py).
     """
+    if world not in WORLDS:
+        raise ValueError(f"world={world!r} is not one of {WORLDS}")
     seeds = rng.integers(TRAIN_SEED_MIN, 2**31 - 1, size=n)
-    scenes = [sample_scene(int(s)) for s in seeds]
+    if world == "detour":
+        from data import detour
+        scenes = detour.sample_scenes(seeds)
+        obstacles, coins = np.stack([s["obstacle"] for s in scenes]), np.array([s["coin"] for s in scenes])
+        expert = lambda p, v, g: detour.detour_action(p, v, g, obstacles, coins)
+        dist = detour.path_length(scenes)
+    else:
+        scenes, obstacles, expert = [sample_scene(int(s)) for s in seeds], None, expert_action
     pos = np.stack([s["start"] for s in scenes])
     goal = np.stack([s["targets"][s["goal"]] for s in scenes])
     vel = np.zeros_like(pos)
-    dist = np.linalg.norm(goal - pos, axis=-1)
+    if world != "detour":
+        dist = np.linalg.norm(goal - pos, axis=-1)
     t_frame = np.floor(rng.random(n) * (np.ceil(dist / VMAX + VMAX / AMAX) + rest_steps)).astype(int)
     noisy = (rng.random(n) < noise_frac)[:, None]
     for t in range(int(t_frame.max(initial=0))):
         live = (t < t_frame)[:, None]
-        a = expert_action(pos, vel, goal) + noisy * rng.normal(0, noise_std, size=pos.shape)
+        a = expert(pos, vel, goal) + noisy * rng.normal(0, noise_std, size=pos.shape)
         a = clip_speed(a)
         pos = np.where(live, np.clip(pos + a, -1, 1), pos)
         vel = np.where(live, a, vel)
@@ -232,7 +268,7 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     state = np.concatenate([pos, vel], axis=-1)
     targets = np.stack([s["targets"] for s in scenes])
     colours = [s["colours"] for s in scenes]
-    image = render(pos, targets, colours)
+    image = render(pos, targets, colours, obstacles=obstacles)
     prefix, offset, jitter = np.zeros(n, np.int64), np.zeros((n, 2)), np.zeros((n, 1))
     if prefix_frac > 0:                         # no extra draws otherwise: the default stream stays as it was
         prefix = np.where(rng.random(n) < prefix_frac, rng.integers(1, prefix_max + 1, n), 0)
@@ -240,7 +276,7 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
         jitter = rng.uniform(0, prefix_noise, (n, 1))
     actions, p, v = [], pos.copy(), vel.copy()
     for t in range(horizon):                    # the clean expert's next `horizon` actions (after any prefix)
-        a = expert_action(p, v, goal)
+        a = expert(p, v, goal)
         if prefix_noise > 0:
             a = a + (t < prefix)[:, None] * (offset + jitter * rng.normal(size=(n, 2)))
         a = clip_speed(a)

@@ -41,7 +41,7 @@ def test_empty_or_too_long_instruction(model, obs):
 
 
 @pytest.mark.parametrize("kw, msg", [(dict(H_p=15), "not divisible by m"), (dict(H_a=17), "H_a=17"),
-                                     (dict(n_d=9), "n_d=9"), (dict(decoding="mode"), "decoding"),
+                                     (dict(n_d=9), "n_d=9"), (dict(decoding="median"), "decoding"), (dict(mode_window=-1), "mode_window"),
                                      (dict(mask_rule="sometimes"), "mask_rule")])
 def test_configs_that_do_not_fit_are_refused(kw, msg):
     with pytest.raises(ValueError, match=msg):

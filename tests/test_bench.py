@@ -8,7 +8,7 @@ from conftest import ROOT, ROOT_ENV
 def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
                         "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", f"--plot={tmp_path / 'lat.png'}",
-                        "--seeds=0", "--part=design,latency,speed,growth,training,recipe,variants,chain,robustness"],
+                        "--seeds=0", "--part=design,modes,latency,speed,growth,training,recipe,variants,chain,robustness"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = r.stdout
@@ -17,12 +17,12 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
                   "Robustness"):
         assert title in out, title
     design = [l for l in out.split("### Design choices")[1].split("###")[0].splitlines() if l.startswith("| m=")]
-    assert len(design) == 8
+    assert len(design) == 11
     for row in design:
         cells = [c.strip() for c in row.strip("|").split("|")]
-        assert float(cells[-2]) == float(cells[-1]), row          # counted passes == ceil(H_a/m) * n_d
+        assert float(cells[-3]) == float(cells[-2]), row          # counted passes == ceil(H_a/m) * n_d
     assert (tmp_path / "lat.png").stat().st_size > 0
-    latency = [l for l in out.split("### Latency")[1].split("###")[0].splitlines() if l.startswith("| ") and "L=" not in l]
+    latency = [l for l in out.split("### Latency")[1].split("###")[0].splitlines() if l.startswith("| ") and "lat=" not in l]
     assert len(latency) == 7                                      # none, naive, RTC x freeze and training-time RTC
     chain = out.split("### The block chain")[1].split("###")[0]
-    assert chain.count("\n| 0 | 0-3 |") == 1 and "| 4 |" in chain  # block 0 row; the L=4 swap row
+    assert chain.count("\n| 0 | 0-3 |") == 1 and "| 4 |" in chain  # block 0 row; the lat=4 swap row

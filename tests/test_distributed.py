@@ -29,6 +29,9 @@ def test_two_gloo_processes_end_with_identical_weights_that_have_moved(tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     assert r.stdout.count("step     4/4") == 1, r.stdout          # only rank 0 logs
     assert "2 processes" in r.stdout
+    ckpt = torch.load(out / "ckpt.pt", weights_only=True)            # train.py gave each rank rank_rng's stream:
+    incs = [s["state"]["inc"] for s in ckpt["numpy_rng"]]            # a PCG64 stream's increment never changes
+    assert incs == [rank_rng(0, r, 2).bit_generator.state["state"]["inc"] for r in range(2)] and incs[0] != incs[1]
     w0, w1 = (torch.load(out / f"rank{i}.pt", weights_only=True) for i in range(2))
     torch.manual_seed(0)                                            # train.py's initialization, seed=0
     init = TBDVLA(TBDConfig(d_model=32, n_layer=1, **R.MODEL_OPTIONS))

@@ -1,8 +1,12 @@
-"""Expectation decoding a = sum_x p(x) c(x), and the argmax ablation (paper Sec. 4.3)."""
+"""Expectation decoding a = sum_x p(x) c(x), the argmax ablation (window 0) and the mode-local expectation."""
 import torch
 from hypothesis import given, settings, strategies as st
 
-from tbd_vla import argmax_decode, bin_centres, expectation_decode
+from tbd_vla import bin_centres, expectation_decode
+
+
+def argmax_decode(p, c):
+    return expectation_decode(p, c, window=0)
 
 
 @settings(deadline=None, max_examples=30)
@@ -33,6 +37,27 @@ def test_expectation_interpolates_between_bins_where_argmax_cannot():
     p = torch.tensor([0.0, 0.5, 0.5, 0.0])
     assert abs(expectation_decode(p, c).item()) < 1e-6
     assert argmax_decode(p, c).item() in (-0.25, 0.25)
+
+
+@settings(deadline=None, max_examples=30)
+@given(st.integers(8, 128), st.integers(0, 10_000))
+def test_window_zero_is_exactly_the_centre_of_the_most_likely_bin(N_b, seed):
+    p = (torch.randn(6, N_b, generator=torch.Generator().manual_seed(seed)) * 3).softmax(-1)
+    c = bin_centres(N_b)
+    assert torch.equal(expectation_decode(p, c, window=0), c[p.argmax(-1)])
+
+
+def test_mode_local_expectation_keeps_one_mode_where_the_expectation_averages_two():
+    """Two separated modes: the plain expectation lands between them, where neither mode puts any mass;
+    the mode-local one stays inside the stronger mode, and interpolates within it."""
+    c = bin_centres(64)
+    p = torch.zeros(64)
+    p[[8, 9, 10]] = torch.tensor([0.1, 0.3, 0.15])           # mode A, with the most likely bin (9)
+    p[[50, 51]] = torch.tensor([0.2, 0.25])                  # mode B
+    plain, local = expectation_decode(p, c).item(), expectation_decode(p, c, window=3).item()
+    assert c[11] < plain < c[49]                              # between the modes
+    assert c[8] <= local <= c[10] and local != c[9].item()    # inside mode A, not its bin centre
+    torch.testing.assert_close(torch.tensor(local), (p[8:11] @ c[8:11]) / p[8:11].sum())
 
 
 @torch.no_grad()

@@ -16,7 +16,8 @@ def test_the_goal_queries_never_see_their_answers_but_the_actions_do(model, obs)
     acts_b, pre_b = layout_logits(model, obs, x0, xt, goal=goal_b)
     A = model.span["answer"].start
     assert torch.equal(pre_a[:, :A], pre_b[:, :A])               # queries (and all before) are blind to it
-    assert not torch.allclose(acts_a, acts_b, atol=1e-6)          # every action block reads it
+    for k in range(model.K):                                      # every action block reads it
+        assert not torch.allclose(acts_a[:, k], acts_b[:, k], atol=1e-6), k
 
 
 @torch.no_grad()

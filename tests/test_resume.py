@@ -48,13 +48,22 @@ def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_run(tmp_path):
     assert a["optimizer"]["state"].keys() == b["optimizer"]["state"].keys()
 
 
+def losses(log):
+    """{step: the loss part of its log line}; timings differ from run to run, losses must not."""
+    return {int(l.split()[1].split("/")[0]): l.split("|")[1] for l in log.splitlines() if l.startswith("step")}
+
+
 def test_resume_restores_step_schedule_and_rng(tmp_path):
-    train(tmp_path, "--max_iters=5")
-    ck = weights(tmp_path)
+    """Steps 6-8 after a resume at step 5 log exactly the losses of an uninterrupted 8-step run: the same
+    data (numpy RNG), the same masks (torch RNG) and the same learning rates."""
+    ref = losses(train(tmp_path / "ref", "--max_iters=8", "--log_interval=1"))
+    train(tmp_path / "cut", "--max_iters=5")                      # warmup: the lr does not depend on max_iters
+    ck = weights(tmp_path / "cut")
     assert ck["iter_num"] == 5 and ck["world_size"] == 1 and len(ck["numpy_rng"]) == len(ck["torch_rng"]) == 1
-    assert ck["optimizer"]["param_groups"][0]["lr"] > 0
-    out = train(tmp_path, "--init_from=resume", "--max_iters=8", "--log_interval=1")
-    assert "step     5/8" not in out and "step     6/8" in out   # continues at step 6, not from 1
+    assert ck["cuda_rng"] == []                                    # CPU: nothing to restore on a device
+    out = losses(train(tmp_path / "cut", "--init_from=resume", "--max_iters=8", "--log_interval=1"))
+    assert sorted(out) == [6, 7, 8]                                # continues at step 6, not from 1
+    assert all(out[s] == ref[s] for s in (6, 7, 8)), (out, ref)
 
 
 def test_resume_without_a_checkpoint_says_so(tmp_path):

@@ -75,11 +75,13 @@ def test_everything_is_deterministic_for_a_seed():
 
 
 def test_targets_appear_in_the_image_only_not_in_the_state():
+    """Moving every target changes the image and leaves the state exactly as it was."""
     env = R.Reach2D()
     obs = env.reset(2)
-    moved = dict(env.scene, targets=env.scene["targets"][::-1].copy())
-    img = R.render(env.pos[None], moved["targets"][None], [moved["colours"]])[0]
-    assert not np.array_equal(img, obs["observation.image"])
+    env.scene = dict(env.scene, targets=env.scene["targets"][::-1].copy())   # same agent, targets moved
+    moved = env._obs()
+    assert not np.array_equal(moved["observation.image"], obs["observation.image"])
+    assert np.array_equal(moved["observation.state"], obs["observation.state"])
     assert np.allclose(obs["observation.state"][:2], env.scene["start"])
 
 
@@ -99,9 +101,13 @@ def test_speed_is_bounded():
 
 
 def test_training_labels_are_the_clean_experts_next_actions():
-    b = R.training_batch(np.random.default_rng(0), 4, 16, noise_frac=1.0)
-    assert b["action"].shape == (4, 16, 2) and b["image"].dtype == np.uint8
-    assert (np.linalg.norm(b["action"], axis=-1) <= R.VMAX + 1e-6).all()
+    """Even when every rollout is driven by a noisy expert, each of the 16 labels is the clean expert's action
+    from the state that the labels before it reach."""
+    b = R.training_batch(np.random.default_rng(0), 8, 16, noise_frac=1.0)
+    assert b["action"].shape == (8, 16, 2) and b["image"].dtype == np.uint8
+    for i in range(8):
+        for t, a, expert in _replay(b, i, b["ground_goal"][i].astype(np.float64)):
+            np.testing.assert_allclose(a, expert, atol=1e-5)
 
 
 def _replay(b, i, goal):

@@ -1,0 +1,110 @@
+"""The detour world: an obstacle on the way, two equally good ways around it, and a hidden coin that picks one."""
+import numpy as np
+import pytest
+
+from data import detour as D
+from data import reach2d as R
+
+SEEDS = range(200)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return D.sample_scenes(list(SEEDS))
+
+
+def test_the_expert_succeeds_on_both_sides_of_every_scene(scenes):
+    for s in scenes[:60]:
+        for coin in (-1.0, 1.0):
+            assert D.rollout(s, coin)[1] == "success"
+
+
+def test_the_expert_succeeds_in_closed_loop_in_the_environment():
+    env = R.Reach2D(world="detour")
+    for seed in range(20):
+        env.reset(seed)
+        done, info = False, {}
+        while not done:
+            _, _, terminated, truncated, info = env.step(env.expert())
+            done = terminated or truncated
+        assert info["is_success"] and not info["hit_obstacle"], seed
+
+
+def test_both_sides_occur_about_equally_often(scenes):
+    right = np.mean([s["coin"] > 0 for s in scenes])
+    assert 0.4 <= right <= 0.6, right                   # 200 fair coins: outside [0.4, 0.6] has p < 0.01
+
+
+def test_the_two_ways_are_really_different_and_the_coin_picks_the_way(scenes):
+    for s in scenes[:30]:
+        axis, normal = D.geometry(s["obstacle"], s["targets"][s["goal"]])
+        for coin in (-1.0, 1.0):
+            path, _ = D.rollout(s, coin)
+            lateral = (path - s["obstacle"]) @ normal
+            level = np.argmin(np.abs((path - s["obstacle"]) @ axis))      # the step level with the obstacle
+            assert np.sign(lateral[level]) == coin and abs(lateral[level]) > D.R_OBS
+
+
+def test_the_mean_of_the_two_ways_runs_into_the_obstacle(scenes):
+    for s in scenes[:60]:
+        goal = s["targets"][s["goal"]]
+        mean = lambda p, v: 0.5 * (D.detour_action(p, v, goal, s["obstacle"], -1.0) + D.detour_action(p, v, goal, s["obstacle"], 1.0))
+        assert D.rollout(s, 1.0, policy=mean)[1] == "obstacle"
+
+
+def test_outside_the_band_the_expert_keeps_the_side_it_is_on(scenes):
+    s = scenes[0]
+    goal = s["targets"][s["goal"]]
+    _, normal = D.geometry(s["obstacle"], goal)
+    off = s["start"] + 2 * D.BAND * normal                   # on the + side, outside the band
+    assert D.side_of(off, s["obstacle"], goal, -1.0) == 1.0   # the coin says -, the position says +
+    assert D.side_of(s["start"], s["obstacle"], goal, -1.0) == -1.0   # on the line: the coin decides
+
+
+def test_everything_is_deterministic_per_seed_and_batched_sampling_agrees():
+    a, b = D.sample_scene(7), D.sample_scene(7)
+    assert np.array_equal(a["obstacle"], b["obstacle"]) and a["coin"] == b["coin"] and a["task"] == b["task"]
+    many = D.sample_scenes([5, 7, 9])
+    assert np.array_equal(many[1]["obstacle"], a["obstacle"]) and many[1]["coin"] == a["coin"]
+    e1, e2 = R.Reach2D(world="detour"), R.Reach2D(world="detour")
+    assert np.array_equal(e1.reset(7)["observation.image"], e2.reset(7)["observation.image"])
+
+
+def test_the_obstacle_is_drawn_and_the_coin_is_nowhere_in_the_observation():
+    env = R.Reach2D(world="detour")
+    obs = env.reset(3)
+    x, y = env.scene["obstacle"]
+    col, row = int((x + 1) / 2 * R.IMG), int((1 - y) / 2 * R.IMG)
+    assert tuple(obs["observation.image"][row, col]) == D.OBS_RGB
+    env.scene = dict(env.scene, coin=-env.scene["coin"])                  # the other way round
+    flipped = env._obs()
+    assert all(np.array_equal(obs[k], flipped[k]) for k in ("observation.image", "observation.state"))
+
+
+def test_touching_the_obstacle_fails_the_episode():
+    env = R.Reach2D(world="detour")
+    env.reset(0)
+    done, info = False, {}
+    while not done:                                          # straight at the obstacle
+        _, _, terminated, truncated, info = env.step(R.expert_action(env.pos, env.vel, env.scene["obstacle"]))
+        done = terminated or truncated
+    assert info["hit_obstacle"] and not info["is_success"] and not info["touched_distractor"]
+
+
+def test_training_labels_are_the_clean_experts_way_around_on_the_scenes_side():
+    b = R.training_batch(np.random.default_rng(0), 16, 16, noise_frac=1.0, world="detour")
+    seeds = np.random.default_rng(0).integers(R.TRAIN_SEED_MIN, 2**31 - 1, size=16)
+    for i, s in enumerate(D.sample_scenes(seeds)):
+        goal = s["targets"][s["goal"]]
+        assert np.allclose(goal, b["ground_goal"][i])
+        p, v = b["state"][i, :2].astype(np.float64), b["state"][i, 2:].astype(np.float64)
+        for a in b["action"][i].astype(np.float64):
+            np.testing.assert_allclose(a, R.clip_speed(D.detour_action(p, v, goal, s["obstacle"], s["coin"])), atol=1e-5)
+            p, v = np.clip(p + a, -1, 1), a
+
+
+def test_an_unknown_world_is_refused():
+    with pytest.raises(ValueError, match="world"):
+        R.Reach2D(world="maze")
+    with pytest.raises(ValueError, match="world"):
+        R.training_batch(np.random.default_rng(0), 2, 16, world="maze")
