@@ -112,20 +112,24 @@ DESIGN_ROWS = [  # (row name, the decoder it stands for, block size m (one train
 def part_design(args):
     print(f"\n### Design choices (world {args.world}; training seeds {args.seeds}, {args.episodes} episodes each; "
           f"success pooled over the seeds [95% CI] (each seed))\n")
-    print("| configuration | stands for | success | obstacle hits | distractor hits | passes/chunk (counted) | "
-          "ceil(H_a/m)*n_d | latency/chunk (ms, median over seeds) |")
-    print("|---|---|---|---|---|---|---|---|")
-    models = {}
+    print(f"| configuration | stands for | success, seeds 0-{args.episodes - 1} | success, seeds 10000-{10000 + args.episodes - 1} | "
+          "obstacle hits | distractor hits | passes/chunk (counted) | ceil(H_a/m)*n_d | latency/chunk (ms, median over seeds) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    models, have = {}, {}
     for name, peer, m, ev in DESIGN_ROWS:
         if m not in models:
             trained = [train_run(args, {} if m == 4 else {"m": m}, args.budget, s)[0] for s in args.seeds]
             models[m] = [x for x in trained if x is not None]
+            have[m] = [s for s, x in zip(args.seeds, trained) if x is not None]  # --reuse_only: say which exist
         if not models[m]:
-            print(f"| {name} | {peer} | not trained | | | | | |", flush=True)
+            print(f"| {name} | {peer} | not trained | | | | | | |", flush=True)
             continue
+        name += f" (seeds {have[m]})" if len(have[m]) < len(args.seeds) else ""
         rs = [run_eval(x, args.episodes, device=args.device, **ev) for x in models[m]]
+        rs2 = [run_eval(x, args.episodes, device=args.device, seed_offset=10000, **ev) for x in models[m]]
         n_d, c = ev.get("n_d", models[m][0].cfg.n_d), models[m][0].cfg
-        print(f"| {name} | {peer} | {pooled(rs)} | {sum(r['obstacle'] for r in rs)} | {sum(r['touched'] for r in rs)} | "
+        hits = lambda key: f"{sum(r[key] for r in rs)} / {sum(r[key] for r in rs2)}"      # on block 1 / block 2
+        print(f"| {name} | {peer} | {pooled(rs)} | {pooled(rs2)} | {hits('obstacle')} | {hits('touched')} | "
               f"{statistics.mean(r['forward_passes_per_chunk'] for r in rs):.2f} | {math.ceil(c.H_a / c.m) * n_d} | "
               f"{statistics.median(r['latency_ms_median'] for r in rs):.1f} |", flush=True)
 
@@ -147,9 +151,9 @@ def part_modes(args):
     from data import detour
     print(f"\n### Expectation decoding under two modes (world {args.world}, m=4, training seeds {args.seeds}; the first "
           f"chunk of episodes 0-{args.episodes - 1}, where the start lies on the symmetric line)\n")
-    print("| seed | tokens of timestep 0 that are bimodal | mean abs. first action across the symmetric line: "
-          "expectation / mode-local / argmax |")
-    print("|---|---|---|")
+    print("| seed | bimodal among the tokens committed by block 0's first pass | bimodal among the tokens of timestep 0 | "
+          "mean abs. first action across the symmetric line: expectation / mode-local / argmax (the expert's) |")
+    print("|---|---|---|---|")
     env = reach2d.Reach2D(world=args.world)
     for seed in args.seeds:
         model, _ = train_run(args, {}, args.budget, seed)
@@ -161,6 +165,9 @@ def part_modes(args):
             out = model.predict_action_chunk(to_batch(obs, args.device))
         p0 = out["probs"][:, :model.cfg.D_a].cpu()                               # [N, D_a, N_b]: timestep 0
         bimodal = sum(two_modes(p) for p in p0.reshape(-1, p0.shape[-1]))
+        first = out["trace"][0]["tokens"] >= 0                                   # committed by the first pass
+        firsts = out["probs"][first].cpu()                                       # [n, N_b]
+        bimodal_first = sum(two_modes(p) for p in firsts)
         cells = []
         for decoding in ("expectation", "mode", "argmax"):
             window = {"expectation": None, "argmax": 0, "mode": model.cfg.mode_window}[decoding]
@@ -171,7 +178,11 @@ def part_modes(args):
             normals = np.stack([detour.geometry(s["obstacle"], s["targets"][s["goal"]])[1] for s in scenes])
             across = np.abs((a0.numpy() * normals).sum(-1))                          # |lateral| per episode
             cells.append(f"{across.mean():.4f}")
-        print(f"| {seed} | {bimodal} of {p0.shape[0] * p0.shape[1]} | {' / '.join(cells)} |", flush=True)
+        if scenes is not None:
+            ex = [detour.detour_action(s["start"], np.zeros(2), s["targets"][s["goal"]], s["obstacle"], s["coin"]) for s in scenes]
+            cells[-1] += f" ({np.mean([abs(e @ n) for e, n in zip(ex, normals)]):.4f})"
+        print(f"| {seed} | {bimodal_first} of {firsts.shape[0]} | {bimodal} of {p0.shape[0] * p0.shape[1]} | "
+              f"{' / '.join(cells)} |", flush=True)
 
 
 # ---- 2. latency and real-time chunking --------------------------------------------------------------

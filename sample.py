@@ -155,14 +155,15 @@ def to_batch(obs_list, device):
 
 def chunk_side(env, actions):
     """Detour world: the side (+1 / -1) of the obstacle that a planned chunk (actions [T, 2] from env.pos)
-    passes on, or 0 once the agent is level with the obstacle or past it (no side left to pick)."""
+    passes on, or 0 when it keeps within the band around the symmetric line (no side yet) or once the agent
+    is level with the obstacle or past it (no side left to pick)."""
     from data import detour
     s = env.scene
     axis, normal = detour.geometry(s["obstacle"], env.goal)
     if np.dot(env.pos - s["obstacle"], axis) > -detour.R_OBS:
         return 0
-    lateral = (env.pos + np.cumsum(actions, 0) - s["obstacle"]) @ normal
-    return int(np.sign(lateral.mean()))
+    lateral = ((env.pos + np.cumsum(actions, 0) - s["obstacle"]) @ normal).mean()
+    return int(np.sign(lateral)) if abs(lateral) > detour.BAND else 0
 
 
 def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="reach2d"):

@@ -569,7 +569,7 @@ class TBDVLA(nn.Module):
             log.append({"block": k, "step": s, "tokens": bins.clone(), "logits": lg})
 
     def finish_chunk(self, bins, probs, decoding, log, goal, grounding_passes):
-        """Expectation (or argmax) decoding of every committed token to continuous actions."""
+        """Decode every committed token to a continuous action: expectation, argmax (window 0) or mode-local."""
         window = {"expectation": None, "argmax": 0, "mode": self.cfg.mode_window}[decoding]
         u = expectation_decode(probs, self.centres.float(), window).view(bins.shape[0], -1, self.cfg.D_a)   # [N, K_exec*B] -> [N, K_exec*m, D_a]
         return {"actions": denormalize(u, self.action_lo, self.action_hi), "tokens": bins, "passes": len(log),

@@ -108,3 +108,17 @@ def test_an_unknown_world_is_refused():
         R.Reach2D(world="maze")
     with pytest.raises(ValueError, match="world"):
         R.training_batch(np.random.default_rng(0), 2, 16, world="maze")
+
+
+def test_a_chunk_is_read_as_the_side_it_passes_the_obstacle_on():
+    from sample import chunk_side
+    env = R.Reach2D(world="detour")
+    env.reset(4)
+    s = env.scene
+    for coin in (-1.0, 1.0):
+        path, _ = D.rollout(s, coin)
+        assert chunk_side(env, np.diff(path[:17], axis=0)) == coin          # the expert's first 16 steps
+    axis, _ = D.geometry(s["obstacle"], env.goal)
+    assert chunk_side(env, np.tile(axis * 0.05, (16, 1))) == 0              # straight ahead: no side yet
+    env.pos = s["obstacle"] + axis * 0.2                                     # past the obstacle: no side to pick
+    assert chunk_side(env, np.diff(path[:17], axis=0)) == 0
