@@ -84,11 +84,14 @@ def test_the_obstacle_is_drawn_and_the_coin_is_nowhere_in_the_observation():
 def test_touching_the_obstacle_fails_the_episode():
     env = R.Reach2D(world="detour")
     env.reset(0)
-    done, info = False, {}
+    done, info, truncated = False, {}, False
     while not done:                                          # straight at the obstacle
+        prev = env.pos.copy()
         _, _, terminated, truncated, info = env.step(R.expert_action(env.pos, env.vel, env.scene["obstacle"]))
         done = terminated or truncated
     assert info["hit_obstacle"] and not info["is_success"] and not info["touched_distractor"]
+    assert not truncated and env.t < env.max_steps                      # it ended the episode, there and then
+    assert D._seg_dist(env.scene["obstacle"], prev, env.pos) < D.R_OBS <= np.linalg.norm(prev - env.scene["obstacle"])
 
 
 def test_training_labels_are_the_clean_experts_way_around_on_the_scenes_side():
