@@ -1,13 +1,16 @@
-"""Evaluate a trained TBD-VLA checkpoint in closed loop on held-out Reach2D episodes.
+"""Run a trained TBD-VLA policy: checkpoints, the LeRobot-style policy wrapper, closed-loop evaluation.
 
     python sample.py                                   # 200 episodes, paper defaults (n_d=2, expectation)
     python sample.py --latency=4 --rtc=rtc             # simulated inference latency with real-time chunking
     python sample.py --episodes 200 --json out/eval.json --gif out/rollouts.gif
     python sample.py --perturb=camera --level=3        # robustness: a perturbation at evaluation time only
+    python sample.py --ckpt=out/ckpt.pt --world=detour # another world (default: the one it was trained on)
 
 Prints the success rate with its 95% Wilson interval, the median latency per chunk (batch 1) and the
-denoising passes per chunk (counted; plus the one grounding pass); --json writes the same numbers, --gif an animation of rollouts that
-shows each chunk being decoded block by block.
+denoising passes per chunk (counted; plus the one grounding pass); --json writes the same numbers (with
+how the failures ended and, on the detour world, the side switches), --gif an animation of rollouts that
+shows each chunk being decoded block by block. Also here, for train.py, bench.py and your own loop:
+save_checkpoint / load_checkpoint, and TBDPolicy (select_action, reset).
 """
 import argparse
 import json
