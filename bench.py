@@ -155,12 +155,18 @@ def part_modes(args):
           "mean abs. first action across the symmetric line: expectation / mode-local / argmax (the expert's) |")
     print("|---|---|---|---|")
     env = reach2d.Reach2D(world=args.world)
+    obs, scenes = [], []
+    for s in range(args.episodes):                            # the same first observations for every seed
+        obs.append(env.reset(s))
+        scenes.append(env.scene)
+    if args.world == "detour":
+        normals = np.stack([detour.geometry(s["obstacle"], s["targets"][s["goal"]])[1] for s in scenes])
+        expert = np.stack([detour.detour_action(s["start"], np.zeros(2), s["targets"][s["goal"]], s["obstacle"], s["coin"])
+                           for s in scenes])
     for seed in args.seeds:
         model, _ = train_run(args, {}, args.budget, seed)
         if model is None:
             continue
-        obs = [env.reset(s) for s in range(args.episodes)]
-        scenes = [detour.sample_scene(s) for s in range(args.episodes)] if args.world == "detour" else None
         with torch.no_grad():
             out = model.predict_action_chunk(to_batch(obs, args.device))
         p0 = out["probs"][:, :model.cfg.D_a].cpu()                               # [N, D_a, N_b]: timestep 0
@@ -168,21 +174,16 @@ def part_modes(args):
         first = out["trace"][0]["tokens"] >= 0                                   # committed by the first pass
         firsts = out["probs"][first].cpu()                                       # [n, N_b]
         bimodal_first = sum(two_modes(p) for p in firsts)
-        cells = []
-        for decoding in ("expectation", "mode", "argmax"):
-            window = {"expectation": None, "argmax": 0, "mode": model.cfg.mode_window}[decoding]
-            a0 = denormalize(expectation_decode(p0, model.centres.cpu(), window), model.action_lo.cpu(), model.action_hi.cpu())
-            if scenes is None:
-                cells.append("-")
-                continue
-            normals = np.stack([detour.geometry(s["obstacle"], s["targets"][s["goal"]])[1] for s in scenes])
-            across = np.abs((a0.numpy() * normals).sum(-1))                          # |lateral| per episode
-            cells.append(f"{across.mean():.4f}")
-        if scenes is not None:
-            ex = [detour.detour_action(s["start"], np.zeros(2), s["targets"][s["goal"]], s["obstacle"], s["coin"]) for s in scenes]
-            cells[-1] += f" ({np.mean([abs(e @ n) for e, n in zip(ex, normals)]):.4f})"
-        print(f"| {seed} | {bimodal_first} of {firsts.shape[0]} | {bimodal} of {p0.shape[0] * p0.shape[1]} | "
-              f"{' / '.join(cells)} |", flush=True)
+        cells = "-"
+        if args.world == "detour":                             # expectation, mode-local, argmax (window 0)
+            across = []
+            for window in (None, model.cfg.mode_window, 0):
+                a0 = denormalize(expectation_decode(p0, model.centres.cpu(), window), model.action_lo.cpu(),
+                                 model.action_hi.cpu())
+                across.append(f"{np.abs((a0.numpy() * normals).sum(-1)).mean():.4f}")   # |lateral| per episode
+            cells = " / ".join(across) + f" ({np.abs((expert * normals).sum(-1)).mean():.4f})"
+        print(f"| {seed} | {bimodal_first} of {firsts.shape[0]} | {bimodal} of {p0.shape[0] * p0.shape[1]} | {cells} |",
+              flush=True)
 
 
 # ---- 2. latency and real-time chunking --------------------------------------------------------------
@@ -265,7 +266,8 @@ def plot_latency(results, path, size=(420, 300)):
 
 def tests_module(name):
     """A module of tests/: the reference implementations the speed tables compare against live there."""
-    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    if os.path.join(ROOT, "tests") not in sys.path:
+        sys.path.insert(0, os.path.join(ROOT, "tests"))
     return __import__(name)
 
 # ---- 3. speed breakdown -----------------------------------------------------------------------------
