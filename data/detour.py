@@ -25,13 +25,6 @@ BAND = 0.03                   # within this lateral distance of the symmetric li
 MAX_STEPS = 70                # a detour is longer than the straight way
 
 
-def _seg_dist(p, a, b):
-    """Distance from points p to segments a-b, all [..., 2] -> [...]."""
-    ab = b - a
-    t = np.clip(np.sum((p - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
-
-
 def geometry(obstacle, goal):
     """The symmetric line's unit direction (from the obstacle to the goal) and its unit normal, [..., 2]."""
     axis = goal - obstacle
@@ -52,55 +45,50 @@ def detour_action(pos, vel, goal, obstacle, coin):
     chosen side; after that, for the goal."""
     _, normal = geometry(obstacle, goal)
     side = side_of(pos, obstacle, goal, coin)
-    blocked = _seg_dist(obstacle, pos, goal) < R_OBS + CLEAR
+    blocked = R._seg_dist(obstacle, pos, goal) < R_OBS + CLEAR
     aim = np.where(blocked[..., None], obstacle + side[..., None] * normal * WAYPOINT, goal)
     return R.expert_action(pos, vel, aim)
 
 
-def rollout(scene, coin, policy=None, max_steps=MAX_STEPS):
-    """Run the expert (or policy(pos, vel) -> action) in a scene; returns (positions [T+1, 2], outcome), where
-    outcome is 'success', 'obstacle', 'distractor' or 'timeout'. The world's rules, without rendering."""
-    pos, vel, rest, path = scene["start"].astype(np.float64), np.zeros(2), 0, [scene["start"]]
-    goal, obs = scene["targets"][scene["goal"]], scene["obstacle"]
-    for _ in range(max_steps):
-        a = R.clip_speed(detour_action(pos, vel, goal, obs, coin) if policy is None else policy(pos, vel))
+def simulate(scenes, coins, policy=None, max_steps=MAX_STEPS):
+    """The world's rules without rendering, for M scenes at once: run the expert with coins [M] (or
+    policy(pos [M, 2], vel [M, 2]) -> actions). Returns (positions [M, T+1, 2], each held after its episode
+    ends, the outcomes: 'success', 'obstacle', 'distractor' or 'timeout', and the steps [M] they took)."""
+    start = np.stack([s["start"] for s in scenes]).astype(np.float64)
+    targets = np.stack([s["targets"] for s in scenes])
+    gi, M = np.array([s["goal"] for s in scenes]), len(scenes)
+    goal, obs, coins = targets[np.arange(M), gi], np.stack([s["obstacle"] for s in scenes]), np.asarray(coins)
+    others = np.arange(targets.shape[1])[None] != gi[:, None]                   # [M, T] distractor mask
+    pos, vel, rest, path = start, np.zeros_like(start), np.zeros(M, int), [start]
+    outcome, steps = np.array(["timeout"] * M, dtype=object), np.full(M, max_steps)
+    for t in range(max_steps):
+        live = outcome == "timeout"
+        steps[live] = t + 1
+        if not live.any():
+            break
+        a = R.clip_speed(detour_action(pos, vel, goal, obs, coins) if policy is None else policy(pos, vel))
         new = np.clip(pos + a, -1, 1)
-        if _seg_dist(obs, pos, new) < R_OBS:
-            return np.array(path + [new]), "obstacle"
-        pos, vel = new, a
+        outcome[live & (R._seg_dist(obs, pos, new) < R_OBS)] = "obstacle"
+        pos, vel = np.where(live[:, None], new, pos), np.where(live[:, None], a, vel)
         path.append(pos)
-        d = np.linalg.norm(scene["targets"] - pos, axis=-1)
-        if any(d[j] < R.R_TARGET for j in range(len(d)) if j != scene["goal"]):
-            return np.array(path), "distractor"
-        rest = rest + 1 if d[scene["goal"]] < R.R_TARGET and np.linalg.norm(vel) < R.V_STOP else 0
-        if rest >= R.HOLD:
-            return np.array(path), "success"
-    return np.array(path), "timeout"
+        live = outcome == "timeout"
+        d = np.linalg.norm(targets - pos[:, None], axis=-1)
+        outcome[live & ((d < R.R_TARGET) & others).any(1)] = "distractor"
+        at_rest = (d[np.arange(M), gi] < R.R_TARGET) & (np.linalg.norm(vel, axis=-1) < R.V_STOP)
+        rest = np.where(at_rest, rest + 1, 0)
+        outcome[(outcome == "timeout") & (rest >= R.HOLD)] = "success"
+    return np.stack(path, 1), list(outcome), steps
+
+
+def rollout(scene, coin, policy=None, max_steps=MAX_STEPS):
+    """simulate for one scene: (positions [T+1, 2] up to the step the episode ended, outcome)."""
+    path, (outcome,), (steps,) = simulate([scene], [coin], policy, max_steps)
+    return path[0][:steps + 1], outcome
 
 
 def expert_succeeds(scenes, coins, max_steps=MAX_STEPS - 10):
-    """For M scenes and coins [M]: does the expert succeed (the world's rules, vectorized; as `rollout`)?"""
-    start = np.stack([s["start"] for s in scenes]).astype(np.float64)
-    targets = np.stack([s["targets"] for s in scenes])
-    gi = np.array([s["goal"] for s in scenes])
-    goal, obs, coins = targets[np.arange(len(scenes)), gi], np.stack([s["obstacle"] for s in scenes]), np.asarray(coins)
-    others = np.arange(targets.shape[1])[None] != gi[:, None]                   # [M, T] distractor mask
-    pos, vel, rest = start, np.zeros_like(start), np.zeros(len(scenes), int)
-    alive, ok = np.ones(len(scenes), bool), np.zeros(len(scenes), bool)
-    for _ in range(max_steps):
-        a = R.clip_speed(detour_action(pos, vel, goal, obs, coins))
-        new = np.clip(pos + a, -1, 1)
-        alive &= _seg_dist(obs, pos, new) >= R_OBS
-        pos, vel = np.where(alive[:, None], new, pos), a
-        d = np.linalg.norm(targets - pos[:, None], axis=-1)
-        alive &= ~((d < R.R_TARGET) & others).any(1)
-        at_rest = (d[np.arange(len(scenes)), gi] < R.R_TARGET) & (np.linalg.norm(vel, axis=-1) < R.V_STOP)
-        rest = np.where(at_rest, rest + 1, 0)
-        ok |= alive & (rest >= R.HOLD)
-        alive &= ~ok
-        if not alive.any():
-            break
-    return ok
+    """For M scenes and coins [M]: does the expert succeed?"""
+    return np.array(simulate(scenes, coins, max_steps=max_steps)[1]) == "success"
 
 
 def _candidate(rng, n_targets):

@@ -38,10 +38,10 @@ MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, 
 
 
 def _seg_dist(p, a, b):
-    """Distance from point p to the segment a-b."""
+    """Distance from points p to the segments a-b, all [..., 2] -> [...]."""
     ab = b - a
-    t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(p - (a + t * ab)))
+    t = np.clip(np.sum((p - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
 
 
 def sample_scene(seed, n_targets=N_TARGETS, min_sep=0.45):
@@ -116,7 +116,6 @@ def render(pos, targets, colours, background=BACKGROUND, view=None, obstacles=No
         img[:] = img * (1 - alpha) + alpha * rgb[:, None, None, :]
 
     if obstacles is not None:
-        from data import detour
         disc(np.asarray(obstacles, np.float32), detour.R_OBS * zoom, np.tile(np.array(detour.OBS_RGB, np.float32), (n, 1)))
     for j in range(targets.shape[1]):
         disc(targets[:, j], R_TARGET * zoom, np.array([COLOURS[c[j]] for c in colours], np.float32))
@@ -136,14 +135,12 @@ class Reach2D:
             raise ValueError(f"world={world!r} is not one of {WORLDS}")
         if world != "reach2d" and perturb is not None:
             raise ValueError("the perturbation suite runs on the default world only")
-        from data import detour
         self.world, self.perturb, self.scene = world, perturb, None
         self.max_steps = max_steps or (detour.MAX_STEPS if world == "detour" else MAX_STEPS)
 
     def reset(self, seed):
         p = self.perturb
         if self.world == "detour":
-            from data import detour
             self.scene = detour.sample_scene(seed)
         else:
             self.scene = sample_scene(seed) if p is None else p.scene(seed)
@@ -171,7 +168,6 @@ class Reach2D:
 
     def expert(self):
         if "obstacle" in self.scene:
-            from data import detour
             return detour.detour_action(self.pos, self.vel, self.goal, self.scene["obstacle"], self.scene["coin"])
         return expert_action(self.pos, self.vel, self.goal)
 
@@ -191,8 +187,7 @@ class Reach2D:
         touched = any(d[j] < R_TARGET for j in range(len(d)) if j != self.scene["goal"])
         hit = False
         if "obstacle" in self.scene:                               # the whole step, so no step jumps across it
-            from data import detour
-            hit = bool(detour._seg_dist(self.scene["obstacle"], prev, self.pos) < detour.R_OBS)
+            hit = bool(_seg_dist(self.scene["obstacle"], prev, self.pos) < detour.R_OBS)
             touched = touched or hit
         at_rest = d[self.scene["goal"]] < R_TARGET and np.linalg.norm(self.vel) < V_STOP
         self.rest = self.rest + 1 if at_rest else 0
@@ -242,7 +237,6 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
         raise ValueError(f"world={world!r} is not one of {WORLDS}")
     seeds = rng.integers(TRAIN_SEED_MIN, 2**31 - 1, size=n)
     if world == "detour":
-        from data import detour
         scenes = detour.sample_scenes(seeds)
         obstacles, coins = np.stack([s["obstacle"] for s in scenes]), np.array([s["coin"] for s in scenes])
         expert = lambda p, v, g: detour.detour_action(p, v, g, obstacles, coins)
@@ -286,3 +280,6 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     return dict(image=image, state=state.astype(np.float32), action=np.stack(actions, 1).astype(np.float32),
                 ground_xy=xy, ground_present=present, ground_goal=goal.astype(np.float32), task=[s["task"] for s in scenes],
                 prefix_steps=prefix)
+
+
+from data import detour  # noqa: E402  (the detour world builds on this module, so it comes last)

@@ -91,7 +91,7 @@ def test_touching_the_obstacle_fails_the_episode():
         done = terminated or truncated
     assert info["hit_obstacle"] and not info["is_success"] and not info["touched_distractor"]
     assert not truncated and env.t < env.max_steps                      # it ended the episode, there and then
-    assert D._seg_dist(env.scene["obstacle"], prev, env.pos) < D.R_OBS <= np.linalg.norm(prev - env.scene["obstacle"])
+    assert R._seg_dist(env.scene["obstacle"], prev, env.pos) < D.R_OBS <= np.linalg.norm(prev - env.scene["obstacle"])
 
 
 def test_training_labels_are_the_clean_experts_way_around_on_the_scenes_side():
