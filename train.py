@@ -48,6 +48,9 @@ grad_clip = 1.0
 # data
 noise_frac = 0.6             # share of rollouts driven by a noisy expert (labels stay clean)
 noise_std = 0.02             # action noise, arena units per step
+random_vel_frac = 0.3        # share of frames whose velocity is replaced by a random one (labels follow it)
+labels = "clean"             # 'clean': the expert's H_p actions from the frame; 'recorded': those of the noisy rollout
+colour_queries = True        # the toy's "where is the <colour> target?" queries in the prompt
 stats_samples = 2048         # samples used for the MinMax normalization statistics
 prefix_frac = 0.0            # training-time RTC: share of samples whose first d ~ U{1..prefix_max} actions are given
 prefix_max = 8               # the largest latency trained for (L <= H_p - H_a)
@@ -194,7 +197,8 @@ def main():
         log(f"dataset {dataset}: {len(act)} frames, {len(np.unique(a['episode_index']))} episodes, D_a={cfg.D_a}, "
             f"D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: {'yes' if has_goal else 'no'}")
     elif init_from == "scratch":
-        cfg = TBDConfig.from_dict({**reach2d.MODEL_OPTIONS, **model_overrides})
+        cfg = TBDConfig.from_dict({**reach2d.MODEL_OPTIONS, **({} if colour_queries else {"ground_colours": ()}),
+                                   **model_overrides})
         model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
         # MinMax statistics from the training data (a sample of training scenes, not the eval seeds)
         s = reach2d.training_batch(np.random.default_rng(seed + 1), stats_samples, cfg.H_p, noise_frac, noise_std, world=world)
@@ -256,7 +260,8 @@ def main():
         for g in opt.param_groups:
             g["lr"] = lr_at(iter_num)
         n = batch_size // world_size
-        b = data.batch(rng, n) if data else reach2d.training_batch(rng, n, cfg.H_p, noise_frac, noise_std,
+        b = data.batch(rng, n) if data else reach2d.training_batch(rng, n, cfg.H_p, noise_frac, noise_std, random_vel_frac,
+                                                                    labels=labels,
                                                                     prefix_frac=prefix_frac, prefix_max=prefix_max,
                                                                     prefix_noise=prefix_noise, world=world)
         batch = to_torch(b, dev)

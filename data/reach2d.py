@@ -211,7 +211,7 @@ def grounding_labels(targets, colours):
 
 
 def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_frac=0.3, rest_steps=4,
-                   prefix_frac=0.0, prefix_max=8, prefix_noise=0.0, world="reach2d"):
+                   prefix_frac=0.0, prefix_max=8, prefix_noise=0.0, world="reach2d", labels="clean"):
     """`n` fresh training samples from training seeds: one random frame of one rollout per scene.
 
     The frame's time is uniform over the scene's approach time plus `rest_steps`, so frames of an agent
@@ -228,6 +228,8 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     prefix_noise > 0 it comes from a perturbed expert (a constant offset and per-step noise, each with a
     standard deviation drawn from U(0, prefix_noise)), as an older, imperfect plan would be, and the
     labels after it are the expert's correction from wherever the prefix left the agent.
+    labels="recorded" instead labels a noisy rollout's frame as a recording would: the expert's action at each
+    of the next `horizon` states the rollout itself (noise included) goes through.
     Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2],
     ground_xy [n, C, 2], ground_present [n, C], ground_goal [n, 2] (the named target's position),
     and the list of task strings. world="detour": detour scenes, each rolled out and labelled by the expert
@@ -235,6 +237,8 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     """
     if world not in WORLDS:
         raise ValueError(f"world={world!r} is not one of {WORLDS}")
+    if labels not in ("clean", "recorded"):
+        raise ValueError(f"labels={labels!r} is not 'clean' or 'recorded'")
     seeds = rng.integers(TRAIN_SEED_MIN, 2**31 - 1, size=n)
     if world == "detour":
         scenes = detour.sample_scenes(seeds)
@@ -275,6 +279,8 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
             a = a + (t < prefix)[:, None] * (offset + jitter * rng.normal(size=(n, 2)))
         a = clip_speed(a)
         actions.append(a)
+        if labels == "recorded":                # the rollout goes on with its own noise; the label stays clean
+            a = clip_speed(a + noisy * rng.normal(0, noise_std, size=a.shape))
         p, v = np.clip(p + a, -1, 1), a
     xy, present = grounding_labels(targets, colours)
     return dict(image=image, state=state.astype(np.float32), action=np.stack(actions, 1).astype(np.float32),
