@@ -1,7 +1,7 @@
 """Reproduce the paper's analyses on the toy world; prints markdown tables.
 
     python bench.py                         # every part (tens of minutes on 2 cores)
-    python bench.py --part=speed,growth     # only some parts: design, latency, speed, growth, training, robustness
+    python bench.py --part=speed,growth     # only some parts: design, latency, speed, growth, training, robustness, demos
     python bench.py --quick                 # tiny budgets, a few minutes; the test suite runs it smaller still
 
 Every success rate is over the same held-out episode seeds (0..episodes-1), with its 95% Wilson interval.
@@ -28,7 +28,8 @@ ROOT = os.path.dirname(os.path.abspath(__file__))
 
 
 def run_name(overrides, seed):
-    tag = "_".join(f"{k}{v}" for k, v in overrides.items()) or "default"
+    short = lambda k, v: os.path.splitext(os.path.basename(v))[0] if k == "dataset" else v   # a file by its name
+    tag = "_".join(f"{k}{short(k, v)}" for k, v in overrides.items()) or "default"
     return f"{tag}_seed{seed}"
 
 
@@ -301,6 +302,41 @@ def part_speed(args):
           f"{K / K_exec:.2f}x.")
 
 
+def part_step_cost(args):
+    """The cost of one training step (data, forward, backward, AdamW) for this round's additions, side by side:
+    the configs run in turn, step by step, so the machine's drift hits them alike."""
+    from train import to_torch
+    base = dict(reach2d.MODEL_OPTIONS, agent_query=False, max_text=10)
+    rows = [("previous prompt (max_text=10, no agent query), no augmentation", base, {}),
+            ("+ max_text=12", dict(base, max_text=12), {}),
+            ("+ agent query (the default prompt)", dict(base, max_text=12, agent_query=True), {}),
+            ("+ augmentation and rephrasing (the default recipe)", dict(base, max_text=12, agent_query=True),
+             dict(augment_frac=0.5, rephrase_frac=0.5, filler_frac=0.2))]
+    if args.quick:
+        rows = [(n, dict(c, d_model=32, n_layer=2), d) for n, c, d in rows]
+    runs = []
+    for name, cfg, data_kw in rows:
+        torch.manual_seed(0)
+        model = TBDVLA(TBDConfig(**cfg)).to(args.device).train()
+        runs.append((name, model, torch.optim.AdamW(model.parameters(), lr=1e-4), data_kw, np.random.default_rng(0), []))
+    for i in range(args.repeats + 5):
+        for name, model, opt, data_kw, rng, times in runs:
+            t0 = time.perf_counter()
+            b = reach2d.training_batch(rng, 32, model.cfg.H_p, **data_kw)
+            loss = model.loss(to_torch(b, args.device))["loss"]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if i >= 5:                                             # after warm-up
+                times.append(time.perf_counter() - t0)
+    print(f"\n### The cost of a training step (batch 32, median of {args.repeats} steps, run in turn, "
+          f"{torch.get_num_threads()} threads, {args.device})\n")
+    print("| configuration | prefix P | ms/step | vs the first row |\n|---|---|---|---|")
+    first = statistics.median(runs[0][5])
+    for name, model, _, _, _, times in runs:
+        print(f"| {name} | {model.P} | {1000 * statistics.median(times):.1f} | {statistics.median(times) / first:.2f}x |")
+
+
 # ---- 4. cost growth ---------------------------------------------------------------------------------
 def part_growth(args):
     print(f"\n### Cost growth: latency per chunk against prefix length (untrained weights, batch 1, median of "
@@ -395,7 +431,7 @@ def part_recipe(args):
 
 VARIANTS = [("default", {}, {}), ("--n_layer=4", {"n_layer": 4}, {}), ("--d_model=96", {"d_model": 96}, {}),
             ("--m=16", {"m": 16}, {}), ("--n_d=1 (inference only)", {}, dict(n_d=1)),
-            ("--batch_size=64", {"batch_size": 64}, {}), ("--goal_offset=False (no computed offset)", {"goal_offset": False}, {})]
+            ("--batch_size=64", {"batch_size": 64}, {}), ("--goal_offset=False (no computed offset, so no agent query)", {"goal_offset": False, "agent_query": False}, {})]
 
 
 def part_variants(args):
@@ -452,21 +488,37 @@ def part_chain(args):
 # ---- 6. robustness (LIBERO-Plus style) -------------------------------------------------------------
 def part_robustness(args):
     from data.perturb import TYPES, Perturbation
-    model, _ = train_run(args, {}, args.budget)
-    print("\n### Robustness: success under evaluation-time perturbations (trained on the clean world)\n")
+    models = [train_run(args, {}, args.budget, s)[0] for s in args.seeds]
+    print(f"\n### Robustness: success under evaluation-time perturbations, seeds {args.seeds} pooled (trained on "
+          f"the clean world, with training-time augmentation)\n")
     print("| perturbation | " + " | ".join(f"level {lv}" for lv in args.levels) + " |")
     print("|---|" + "---|" * len(args.levels))
-    clean = run_eval(model, args.episodes, device=args.device)
+    clean = pooled([run_eval(m, args.episodes, device=args.device) for m in models])
     for kind in TYPES:
-        cells = [cell(clean) if lv == 0 else cell(run_eval(model, args.episodes, device=args.device,
-                                                               perturb=Perturbation(kind, lv))) for lv in args.levels]
+        cells = [clean if lv == 0 else pooled([run_eval(m, args.episodes, device=args.device, perturb=Perturbation(kind, lv))
+                                                for m in models]) for lv in args.levels]
         print(f"| {kind} | " + " | ".join(cells) + " |", flush=True)
+
+
+def part_demos(args):
+    """Training on recorded demonstrations (train.py --dataset): success against the number of episodes."""
+    from data.episodes import build_reach2d, load_episodes
+    print("\n### Recorded demonstrations: success against the number of episodes (`--dataset`)\n")
+    print("| episodes | frames | training seeds | seeds 0-199 | seeds 10000-10199 |\n|---|---|---|---|---|")
+    for count in args.demo_counts:
+        path = os.path.join(args.runs, f"demos{count}.npz")
+        if not os.path.exists(path):
+            build_reach2d(path, episodes=count)
+        seeds = args.seeds if count == args.demo_counts[-1] or len(args.demo_counts) == 1 else args.seeds[:1]
+        models = [train_run(args, {"dataset": path}, args.budget, s)[0] for s in seeds]
+        r = [pooled([run_eval(m, args.episodes, device=args.device, seed_offset=o) for m in models]) for o in (0, 10000)]
+        print(f"| {count} | {len(load_episodes(path)['action'])} | {', '.join(map(str, seeds))} | {r[0]} | {r[1]} |", flush=True)
 
 
 ARGS = None                                   # the parsed arguments (run_eval reads the world from them)
 PARTS = {"design": part_design, "modes": part_modes, "latency": part_latency, "speed": part_speed, "growth": part_growth,
          "training": part_training, "recipe": part_recipe, "variants": part_variants, "chain": part_chain,
-         "robustness": part_robustness}
+         "robustness": part_robustness, "demos": part_demos, "step_cost": part_step_cost}
 
 
 def main(argv=None):
@@ -484,6 +536,8 @@ def main(argv=None):
     ap.add_argument("--train_args", default="", help="extra train.py flags for every run, e.g. '--max_iters=500'")
     ap.add_argument("--seeds", default="0,1,2", help="training seeds for the training, recipe and latency parts")
     ap.add_argument("--variant_seeds", default="0", help="training seeds for the variants part")
+    ap.add_argument("--demo_counts", default="250,500,1000,4000,2000",
+                    help="demos part: episode counts; the last is trained on every --seeds, the others on the first")
     ap.add_argument("--world", choices=reach2d.WORLDS, default="reach2d", help="the world every part trains and runs on")
     args = ap.parse_args(argv)
     args.device = pick_device(args.device)
@@ -503,7 +557,8 @@ def main(argv=None):
         args.repeats, args.image_sizes, args.latencies, args.eval_interval = 100, [32, 64, 96, 128], [0, 1, 2, 4, 6, 8], 500
         args.levels, args.sigmas, args.chain_frames = [0, 1, 2, 3, 4, 5], [0.0, 0.5, 1.0, 2.0], 512
     args.budget = args.budget + args.train_args.split()
-    args.seeds, args.variant_seeds = ([int(x) for x in a.split(",")] for a in (args.seeds, args.variant_seeds))
+    args.seeds, args.variant_seeds, args.demo_counts = ([int(x) for x in a.split(",")] for a in
+                                                        (args.seeds, args.variant_seeds, args.demo_counts))
     print(f"bench: {torch.get_num_threads()} threads, device {args.device}, {args.episodes} episodes per cell")
     for p in args.part.split(","):
         PARTS[p](args)

@@ -30,7 +30,7 @@ from tbd_vla import TBDConfig, TBDVLA, denormalize, normalize, to_bins
 # Checkpoints (written by train.py, read here and by bench.py): plain types only, written atomically,
 # loaded with weights_only=True.
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2                 # 2: one token per word (typos read as the word, others hashed)
 
 
 def save_checkpoint(path, model, **extra):

@@ -18,6 +18,8 @@ Dimension legend (used in every shape comment):
 A policy's inference delay (in steps) is `latency`, never L. Imports only torch and the standard library.
 """
 import math
+import re
+import zlib
 from dataclasses import asdict, dataclass, fields, replace
 
 import torch
@@ -40,12 +42,14 @@ class TBDConfig:
     # inputs
     image_size: int = 32       # square RGB image side
     vision_layers: int = 3     # stride-2 convs: V = (image_size / 2**vision_layers)**2 visual tokens
-    max_text: int = 10         # instruction tokens (padded with PAD)
-    words: tuple = ()          # word vocabulary; any other word is spelled in UTF-8 bytes
+    max_text: int = 12         # instruction words, one token each (padded with PAD)
+    words: tuple = ()          # word vocabulary; a typo of one is read as it, any other word hashes to a bucket
+    unknown_buckets: int = 256 # token ids shared by the words not in `words` (by a stable hash)
     # optional grounding part of the prompt (off = the paper's prompt)
     ground_colours: tuple = () # queries "where is the <colour> target?", answered from the image alone
     goal_query: bool = False   # "where is the named target?", answered in the prompt before the actions
     goal_offset: bool = False  # with goal_query: the prompt also states (answer - state[:2]) / 2
+    agent_query: bool = False  # with goal_offset: "where is the agent?" too, and the offset is taken from that answer
     # transformer
     d_model: int = 64
     n_layer: int = 3
@@ -71,13 +75,15 @@ class TBDConfig:
                   (1 <= self.n_d <= B, f"n_d={self.n_d} must lie in [1, B={B}]"),
                   (self.decoding in ("expectation", "argmax", "mode"), f"decoding={self.decoding!r} is not 'expectation', 'argmax' or 'mode'"),
                   (self.mode_window >= 0, f"mode_window={self.mode_window} must be >= 0"),
+                  (self.unknown_buckets >= 1, f"unknown_buckets={self.unknown_buckets} must be >= 1"),
                   (self.mask_rule in ("token", "block"), f"mask_rule={self.mask_rule!r} is not 'token' or 'block'"),
                   (0 <= self.target_sigma < float("inf"), f"target_sigma={self.target_sigma} must be finite and >= 0"),
                   (self.d_model % 8 == 0, f"d_model={self.d_model} must be divisible by 8 (the vision stem's GroupNorm)"),
                   (self.d_model % (2 * self.n_head) == 0, f"d_model={self.d_model} must be divisible by 2*n_head={2 * self.n_head}"),
                   (self.image_size % 2 ** self.vision_layers == 0, f"image_size={self.image_size} is not divisible by 2**vision_layers"),
                   (self.goal_query or not self.goal_offset, "goal_offset=True needs goal_query=True (it is computed from its answer)"),
-                  (not self.goal_offset or self.D_s >= 2, f"goal_offset needs state[:, :2] to be the agent's position, but D_s={self.D_s}")]
+                  (self.goal_offset or not self.agent_query, "agent_query=True needs goal_offset=True (the offset uses its answer)"),
+                  (not self.goal_offset or self.D_s >= 2 or self.agent_query, f"goal_offset needs state[:, :2] to be the agent's position, but D_s={self.D_s}")]
         problems = [msg for ok, msg in checks if not ok]
         if problems:
             raise ValueError("invalid TBDConfig: " + "; ".join(problems))
@@ -122,36 +128,50 @@ def prompt_layout(cfg):
     optional colour queries read only the image, the goal queries the instruction; the actions read their answer.
     One placeholder per action block tells how many action tokens follow (one per token: 25% more compute)."""
     V = (cfg.image_size // 2 ** cfg.vision_layers) ** 2
-    n_ans = 2 * cfg.goal_query * (1 + cfg.goal_offset)                 # answer gx gy, then the offset dx dy
+    n_q = 2 * cfg.goal_query * (1 + cfg.agent_query)                  # queries: the target's x y (then the agent's)
+    n_ans = n_q + 2 * cfg.goal_offset                                  # their answers, then the offset dx dy
     spans, at = {}, 0
     for name, n in (("visual", V), ("colour_queries", 2 * len(cfg.ground_colours)), ("State:", 1), ("state", cfg.D_s),
-                    (", Task:", 2), ("task", cfg.max_text), ("goal_queries", 2 * cfg.goal_query), ("answer", n_ans),
+                    (", Task:", 2), ("task", cfg.max_text), ("goal_queries", n_q), ("answer", n_ans),
                     (", Actions:", 2), ("placeholders", cfg.H_p // cfg.m)):
         spans[name], at = slice(at, at + n), at + n
     return spans
 
 
+def one_edit(a, b):
+    """True when b is a with one letter dropped, added or changed, or two neighbouring letters swapped."""
+    i = next((i for i, (x, y) in enumerate(zip(a, b)) if x != y), min(len(a), len(b)))   # the first difference
+    swapped = len(a) > i + 1 and a[i:i + 2] == b[i:i + 2][::-1] and a[i + 2:] == b[i + 2:]
+    return a != b and (a[i + 1:] in (b[i:], b[i + 1:]) or a[i:] == b[i + 1:] or swapped)   # drop, change, add, swap
+
+
 class Tokenizer:
-    """Vocabulary: [256 bytes | prompt words + cfg.words | N_b bins | ABSENT MASK PAD PH | grounding queries]."""
+    """Vocabulary: [unknown-word buckets | prompt words + cfg.words | N_b bins | ABSENT MASK PAD PH | grounding queries]."""
     PROMPT_WORDS = ("State:", ",", "Task:", "Actions:")
 
     def __init__(self, cfg):
-        self.cfg, self.spans = cfg, prompt_layout(cfg)
+        self.cfg, self.spans, n = cfg, prompt_layout(cfg), cfg.unknown_buckets
         self.words = list(self.PROMPT_WORDS) + [w for w in cfg.words if w not in self.PROMPT_WORDS]
-        self.word_id = {w: 256 + i for i, w in enumerate(self.words)}
-        self.bin0 = 256 + len(self.words)                       # first bin token
+        self.word_id = {w: n + i for i, w in enumerate(self.words)}
+        self.bin0 = n + len(self.words)                         # first bin token
         self.ABSENT, self.MASK, self.PAD, self.PH = (self.bin0 + cfg.N_b + i for i in range(4))
         self.where0 = self.bin0 + cfg.N_b + 4                   # 2 queries (x, y) per grounding colour
-        self.goal0 = self.where0 + 2 * len(cfg.ground_colours)  # 2 queries (x, y) for the named target
-        self.vocab_size = self.goal0 + 2 * cfg.goal_query
+        self.goal0 = self.where0 + 2 * len(cfg.ground_colours)  # 2 queries (x, y) for the named target (and the agent)
+        self.vocab_size = self.goal0 + self.spans["goal_queries"].stop - self.spans["goal_queries"].start
+
+    @staticmethod
+    def words_of(text):
+        """The words of a text as encode_text reads them: lower case, punctuation dropped, "don't" one word."""
+        return re.findall(r"[^\W_]+(?:'[^\W_]+)?", text.lower())
 
     def encode_text(self, text):
-        """Known words map to one token; any other word is spelled as UTF-8 byte tokens (0..255)."""
-        ids, spelled = [], False
-        for w in text.split():                                  # a space byte between two spelled words
-            known = w in self.word_id
-            ids += [self.word_id[w]] if known else ([32] if spelled else []) + list(w.encode("utf-8"))
-            spelled = not known
+        """One token per word, so max_text counts words (lower case, punctuation dropped). A known word is its
+        own token; a word one edit from exactly one known word of >= 3 letters is read as that word (a typo);
+        any other word is one of unknown_buckets tokens, by a hash that is the same in every process (crc32)."""
+        ids = []
+        for w in self.words_of(text):
+            near = [w] if w in self.word_id else [k for k in self.cfg.words if len(k) >= 3 and one_edit(k, w)]
+            ids.append(self.word_id[near[0]] if len(near) == 1 else zlib.crc32(w.encode()) % self.cfg.unknown_buckets)
         return ids
 
     def prompt_ids(self, state_bins, tasks, answer_bins=None):
@@ -164,8 +184,8 @@ class Tokenizer:
             if not isinstance(task, str) or not task.strip():
                 raise ValueError(f"task must be a non-empty string, got {task!r}")
             text = self.encode_text(task)
-            if len(text) > c.max_text:
-                raise ValueError(f"instruction {task!r} is {len(text)} tokens, longer than max_text={c.max_text}")
+            if not 1 <= len(text) <= c.max_text:
+                raise ValueError(f"instruction {task!r} is {len(text)} words, not 1..max_text={c.max_text}")
             parts = {"colour_queries": list(range(self.where0, self.goal0)), "State:": [w["State:"]],
                      "state": [self.bin0 + b for b in sb], ", Task:": [w[","], w["Task:"]],
                      "task": text + [self.PAD] * (c.max_text - len(text)), "goal_queries": list(range(self.goal0, self.vocab_size)),
@@ -444,11 +464,22 @@ class TBDVLA(nn.Module):
             raise ValueError(f"got {len(tasks)} tasks for {image.shape[0]} images")
 
     def answer_bins(self, goal, state):
-        """Bins [N, n_ans] of the grounding answer, quantized as at inference, then (goal_offset) of the offset
-        (goal - state[:2]) / 2 from the agent to it: arithmetic on the answer, like a calculator's result."""
+        """Bins [N, n_ans] of the grounding answer goal [N, 2] (agent_query: [N, 4], then the agent's x y), quantized
+        as at inference, then (goal_offset) of the offset (goal - agent) / 2 from the agent to it, the agent being
+        the answer (agent_query) or state[:2]: arithmetic on the answer, like a calculator's result."""
         goal = self.centres[to_bins(goal.to(state.device).float().clamp(-1, 1), self.cfg.N_b)]  # as decoded at inference
-        parts = [goal] + ([(goal - state[:, :2].float()) / 2] if self.cfg.goal_offset else [])
+        agent = goal[:, 2:4] if self.cfg.agent_query else state[:, :2].float()
+        parts = [goal] + ([(goal[:, :2] - agent) / 2] if self.cfg.goal_offset else [])
         return to_bins(torch.cat(parts, 1).clamp(-1, 1), self.cfg.N_b)
+
+    def goal_label(self, batch):
+        """The goal queries' label [N, 2] (agent_query: [N, 4]) from batch['ground.goal'] (and 'ground.agent')."""
+        c = self.cfg
+        for key, need in (("ground.goal", c.goal_query), ("ground.agent", c.agent_query)):
+            if need and key not in batch:
+                raise ValueError(f"goal_query / agent_query need the grounding label batch[{key!r}] (where the named target / "
+                                 "the agent is); without grounding labels train with goal_query=False")
+        return torch.cat([batch["ground.goal"]] + ([batch["ground.agent"]] if c.agent_query else []), 1) if c.goal_query else None
 
     def embed_prefix(self, image, state, tasks, goal=None):
         """Prefix embeddings [N, P, d]: visual tokens, then the embedded prompt. goal [N, 2] in [-1, 1]
@@ -481,10 +512,7 @@ class TBDVLA(nn.Module):
             raise ValueError(f"action must be [N, H_p={c.H_p}, D_a={c.D_a}], got {list(action.shape)}")
         if not torch.isfinite(action).all():
             raise ValueError("action contains NaN or inf")
-        if c.goal_query and "ground.goal" not in batch:
-            raise ValueError("goal_query=True needs the grounding label batch['ground.goal'] (the named target's "
-                             "position); without grounding labels train with goal_query=False")
-        goal = batch["ground.goal"] if c.goal_query else None
+        goal = self.goal_label(batch)
         prefix = self.embed_prefix(batch["observation.image"], batch["observation.state"], batch["task"], goal)
         u = normalize(action, self.action_lo, self.action_hi).reshape(-1, KB)   # [N, H_p, D_a] -> [N, K*B]
         x0 = to_bins(u, c.N_b)
@@ -509,8 +537,8 @@ class TBDVLA(nn.Module):
             target = torch.where(present, F.pad(xy, (0, 1)), absent)                    # [N, G, N_b + 1]
             out["ground_loss"] = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
         if c.goal_query:                                                  # "where is the named target?"
-            g = self.bin_logits(h[:, S["goal_queries"]])                   # [N, 2, N_b]
-            target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)   # [N, 2, N_b]
+            g = self.bin_logits(h[:, S["goal_queries"]])                   # [N, 2 or 4, N_b]
+            target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)   # [N, 2 or 4, N_b]
             out["ground_loss"] = out.get("ground_loss", 0.0) + F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
         out["loss"] = action_loss + c.ground_weight * out.get("ground_loss", 0.0)
         return out
@@ -540,13 +568,13 @@ class TBDVLA(nn.Module):
 
     def ground(self, prefix, state, goal=None, cache=None):
         """Optional (goal_query): one causal pass (written to the cache) answers "where is the named target?" with
-        argmax bins, or `goal` [N, 2] does (oracle), and the answer goes into the prompt. -> (prefix, goal, passes)"""
+        argmax bins, or `goal` [N, 2] ([N, 4] with the agent's) does (oracle), and the answer goes into the prompt."""
         if not self.cfg.goal_query:
             return prefix, None, 0
         A, passes = self.span["answer"].start, 0
         if goal is None:
             h = self.forward(prefix[:, :A], list(range(A)), cache, A)
-            goal_bins, passes = self.bin_logits(h[:, self.span["goal_queries"]]).argmax(-1), 1   # [N, 2]
+            goal_bins, passes = self.bin_logits(h[:, self.span["goal_queries"]]).argmax(-1), 1   # [N, 2 or 4]
         else:
             goal_bins = to_bins(goal.to(prefix.device).float().clamp(-1, 1), self.cfg.N_b)
         answers = self.embed(self.answer_bins(self.centres[goal_bins], state) + self.tok.bin0)   # [N, n_ans, d]

@@ -28,7 +28,7 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
 from sample import format_result, load_checkpoint, pick_device, run_eval, save_checkpoint
-from tbd_vla import TBDConfig, TBDVLA
+from tbd_vla import TBDConfig, TBDVLA, Tokenizer
 
 # ---- config ------------------------------------------------------------------------------------------
 out_dir = "out"
@@ -51,6 +51,9 @@ noise_std = 0.02             # action noise, arena units per step
 random_vel_frac = 0.3        # share of frames whose velocity is replaced by a random one (labels follow it)
 labels = "clean"             # 'clean': the expert's H_p actions from the frame; 'recorded': those of the noisy rollout
 colour_queries = True        # the toy's "where is the <colour> target?" queries in the prompt
+augment_frac = 0.5           # share of samples seen through a random camera, background and sensor (data/augment.py)
+rephrase_frac = 0.5          # share of instructions re-drawn from the larger set of training phrasings
+filler_frac = 0.2            # share of instructions given one made-up word (so unseen words are skipped)
 stats_samples = 2048         # samples used for the MinMax normalization statistics
 prefix_frac = 0.0            # training-time RTC: share of samples whose first d ~ U{1..prefix_max} actions are given
 prefix_max = 8               # the largest latency trained for (L <= H_p - H_a)
@@ -106,7 +109,8 @@ def to_torch(b, device):
            "action": t(b["action"])}
     if "prefix_steps" in b and b["prefix_steps"].any():             # training-time RTC, when switched on
         out["action.prefix_steps"] = t(b["prefix_steps"])
-    for src, dst in (("ground_xy", "ground.xy"), ("ground_present", "ground.present"), ("ground_goal", "ground.goal")):
+    for src, dst in (("ground_xy", "ground.xy"), ("ground_present", "ground.present"), ("ground_goal", "ground.goal"),
+                     ("ground_agent", "ground.agent")):
         if src in b:                                  # grounding labels are optional in a dataset file
             out[dst] = t(b[src])
     return out
@@ -186,16 +190,20 @@ def main():
         log(f"resumed from {ckpt_path} at iter {iter_num}")
     elif init_from == "scratch" and dataset:
         # a dataset file: dimensions, vocabulary and statistics come from the data given
-        words = sorted({w for t in a["task"] for w in str(t).split()})
-        has_goal = "ground.goal" in a
-        cfg = TBDConfig.from_dict({"words": words, "ground_colours": (), "goal_query": has_goal, "goal_offset": has_goal,
+        words = sorted({w for t in np.unique(a["task"]) for w in Tokenizer.words_of(str(t))})
+        has_goal, colours = "ground.goal" in a, tuple(str(c) for c in a.get("ground.colours", ()))
+        agent = has_goal and "ground.agent" in a
+        offset = has_goal and (agent or a["observation.state"].shape[1] >= 2)
+        cfg = TBDConfig.from_dict({"words": words, "ground_colours": colours, "goal_query": has_goal, "goal_offset": offset,
+                                   "agent_query": agent,
                                    "D_a": int(a["action"].shape[1]), "D_s": int(a["observation.state"].shape[1]),
                                    "image_size": int(a["observation.image"].shape[1]), **model_overrides})
         model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
         st, act = a["observation.state"], a["action"]
         model.set_stats(st.min(0), st.max(0), act.min(0), act.max(0))
         log(f"dataset {dataset}: {len(act)} frames, {len(np.unique(a['episode_index']))} episodes, D_a={cfg.D_a}, "
-            f"D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: {'yes' if has_goal else 'no'}")
+            f"D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: {'yes' if has_goal else 'no'}"
+            f"{f', colour labels: {len(colours)}' if colours else ''}")
     elif init_from == "scratch":
         cfg = TBDConfig.from_dict({**reach2d.MODEL_OPTIONS, **({} if colour_queries else {"ground_colours": ()}),
                                    **model_overrides})
@@ -212,7 +220,7 @@ def main():
         if dev.startswith("cuda") and ckpt.get("cuda_rng"):          # the masks are drawn on the device
             torch.cuda.set_rng_state(ckpt["cuda_rng"][rank], dev)
     cfg = model.cfg
-    data = episodes.EpisodeDataset(a, cfg.H_p) if dataset else None
+    data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac) if dataset else None
     if data is not None and data.dims != {"D_a": cfg.D_a, "D_s": cfg.D_s, "image_size": cfg.image_size}:
         raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")
     decay = [p for p in model.parameters() if p.dim() >= 2]
@@ -261,7 +269,8 @@ def main():
             g["lr"] = lr_at(iter_num)
         n = batch_size // world_size
         b = data.batch(rng, n) if data else reach2d.training_batch(rng, n, cfg.H_p, noise_frac, noise_std, random_vel_frac,
-                                                                    labels=labels,
+                                                                    labels=labels, augment_frac=augment_frac,
+                                                                    rephrase_frac=rephrase_frac, filler_frac=filler_frac,
                                                                     prefix_frac=prefix_frac, prefix_max=prefix_max,
                                                                     prefix_noise=prefix_noise, world=world)
         batch = to_torch(b, dev)

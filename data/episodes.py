@@ -8,22 +8,34 @@ One `.npz` file holds every frame of every episode, in episode order, with LeRob
     task               str     [F]            the instruction (constant within an episode)
     episode_index      int64   [F]            0, 0, ..., 1, 1, ...
     frame_index        int64   [F]            0, 1, 2, ... within each episode
-    ground.goal        float32 [F, 2]         optional: the named target's position in [-1, 1]
+    ground.goal        float32 [F, 2]         optional: where the image shows the named target (see below)
+    ground.agent       float32 [F, 2]         optional: where the image shows the agent (the model then takes
+                                              the offset to the goal from the image, not from the state)
+    ground.xy          float32 [F, C, 2]      optional, with the next two: where each of C colours' target is
+    ground.present     bool    [F, C]         whether that colour's target is in the scene
+    ground.colours     str     [C]            the C colour words (they become "where is the <colour>?" queries)
     world              str     []             optional: "reach2d" lets train.py evaluate in closed loop
 
 A training sample is one frame and the chunk of the next H_p actions of its episode; past the episode's
 end the chunk repeats the last action (the agent holds still). Without `ground.goal` the model trains
-without the grounding objective (goal_query=False).
+without the grounding objective (goal_query=False). Positions in the ground.* keys are image coordinates:
+x from -1 (left edge) to 1 (right edge), y from -1 (bottom) to 1 (top); in the toy world these are also
+the world's coordinates. Training-time augmentation of recorded frames (`augment_frac`) shifts the image
+by up to SHIFT_PX pixels (the edge pixels repeat, as in DrQ), moving the ground.* positions with it, and
+adds sensor noise, blur and JPEG. The actions are not changed: a moved camera does not move the robot.
 """
 import os
 
 import numpy as np
 
+from data import augment as A
 from data import reach2d as R
 
 REQUIRED = {"observation.image": np.uint8, "observation.state": np.float32, "action": np.float32,
             "episode_index": np.int64, "frame_index": np.int64}
 LIMITS = {"D_s": 16, "D_a": 8}
+COLOUR_KEYS = ("ground.xy", "ground.present", "ground.colours")
+SHIFT_PX = 2
 
 
 def write_episodes(path, frames):
@@ -54,7 +66,7 @@ def check(a, path="episodes"):
     if "task" not in a or a["task"].dtype.kind != "U":
         raise ValueError(f"{path}: missing key 'task' (one instruction string per frame)")
     F = len(a["action"])
-    for key in list(REQUIRED) + ["task"] + (["ground.goal"] if "ground.goal" in a else []):
+    for key in list(REQUIRED) + ["task"]:
         if len(a[key]) != F:
             raise ValueError(f"{path}: {key!r} has {len(a[key])} rows but 'action' has {F}")
     img = a["observation.image"]
@@ -63,8 +75,21 @@ def check(a, path="episodes"):
     for key, name in (("observation.state", "D_s"), ("action", "D_a")):
         if a[key].ndim != 2 or not 1 <= a[key].shape[1] <= LIMITS[name]:
             raise ValueError(f"{path}: {key!r} must be [F, {name}] with 1 <= {name} <= {LIMITS[name]}, got {list(a[key].shape)}")
-    if "ground.goal" in a and (a["ground.goal"].dtype != np.float32 or a["ground.goal"].shape[1:] != (2,)):
-        raise ValueError(f"{path}: 'ground.goal' must be float32 [F, 2]")
+    for key in ("ground.goal", "ground.agent"):
+        if key in a and (a[key].dtype != np.float32 or a[key].shape != (F, 2)):
+            raise ValueError(f"{path}: {key!r} must be float32 [F, 2]")
+    if "ground.agent" in a and "ground.goal" not in a:
+        raise ValueError(f"{path}: 'ground.agent' is used with 'ground.goal' only")
+    if any(k in a for k in COLOUR_KEYS):
+        if not all(k in a for k in COLOUR_KEYS):
+            raise ValueError(f"{path}: the colour labels need all of {COLOUR_KEYS}, got {[k for k in COLOUR_KEYS if k in a]}")
+        C = len(a["ground.colours"])
+        if a["ground.colours"].dtype.kind != "U" or a["ground.colours"].ndim != 1 or C < 1:
+            raise ValueError(f"{path}: 'ground.colours' must be a list of C >= 1 words")
+        if a["ground.xy"].dtype != np.float32 or a["ground.xy"].shape != (F, C, 2):
+            raise ValueError(f"{path}: 'ground.xy' must be float32 [F={F}, C={C}, 2], got {a['ground.xy'].dtype} {list(a['ground.xy'].shape)}")
+        if a["ground.present"].dtype != bool or a["ground.present"].shape != (F, C):
+            raise ValueError(f"{path}: 'ground.present' must be bool [F={F}, C={C}]")
     ep, fr = a["episode_index"], a["frame_index"]
     for e in np.unique(ep):
         rows = np.flatnonzero(ep == e)
@@ -72,7 +97,7 @@ def check(a, path="episodes"):
             raise ValueError(f"{path}: episode {e}: its frames are not contiguous")
         if not np.array_equal(fr[rows], np.arange(len(rows))):
             raise ValueError(f"{path}: episode {e}: 'frame_index' must run 0, 1, 2, ...")
-        for key in ("observation.state", "action") + (("ground.goal",) if "ground.goal" in a else ()):
+        for key in ("observation.state", "action") + tuple(k for k in ("ground.goal", "ground.agent", "ground.xy") if k in a):
             if not np.isfinite(a[key][rows]).all():
                 raise ValueError(f"{path}: episode {e}: {key!r} contains NaN or inf")
         if len(set(a["task"][rows])) != 1:
@@ -82,8 +107,8 @@ def check(a, path="episodes"):
 class EpisodeDataset:
     """Random training samples from a loaded file: frames, and the chunk of the next `horizon` actions."""
 
-    def __init__(self, arrays, horizon):
-        self.a, self.horizon = arrays, horizon
+    def __init__(self, arrays, horizon, augment_frac=0.0, filler_frac=0.0):
+        self.a, self.horizon, self.augment_frac, self.filler_frac = arrays, horizon, augment_frac, filler_frac
         _, first, inverse, counts = np.unique(arrays["episode_index"], return_index=True, return_inverse=True,
                                               return_counts=True)
         self.last = (first + counts - 1)[inverse]      # each frame's episode's last frame (episodes are contiguous)
@@ -99,25 +124,49 @@ class EpisodeDataset:
         steps = np.minimum(idx[:, None] + np.arange(self.horizon)[None], self.last[idx][:, None])   # [n, H_p]
         out = {"image": self.a["observation.image"][idx], "state": self.a["observation.state"][idx],
                "action": self.a["action"][steps], "task": [str(t) for t in self.a["task"][idx]]}
-        if "ground.goal" in self.a:
-            out["ground_goal"] = self.a["ground.goal"][idx]
+        for key in ("ground.goal", "ground.agent", "ground.xy", "ground.present"):
+            if key in self.a:
+                out[key.replace(".", "_")] = self.a[key][idx].copy()
+        aug = rng.random(n) < self.augment_frac if self.augment_frac > 0 else np.zeros(n, bool)
+        if aug.any():
+            shifted, moved = shift_images(out["image"][aug], rng, SHIFT_PX)
+            out["image"] = out["image"].copy()
+            out["image"][aug] = A.random_sensor(shifted, rng)
+            for key in ("ground_goal", "ground_agent", "ground_xy"):      # the drawn positions move with the image
+                if key in out:
+                    out[key][aug] = np.clip(out[key][aug] + moved.reshape((-1,) + (1,) * (out[key].ndim - 2) + (2,)), -1, 1)
+        if self.filler_frac > 0:
+            out["task"] = A.rephrase(out["task"], [None] * n, rng, 0.0, self.filler_frac)
         return out
 
 
-def build_reach2d(path, episodes=400, noise_frac=0.6, noise_std=0.02, seed=0):
-    """The toy world's demonstrations in this format: expert rollouts from training seeds."""
+def shift_images(images, rng, k):
+    """Each image [n, H, W, 3] moved by up to k pixels along each axis; the edge pixels repeat (DrQ).
+    -> (images, how far the content moved [n, 2] in image coordinates: x right, y up, 2 / H per pixel)."""
+    H, W = images.shape[1:3]
+    pad = np.pad(images, ((0, 0), (k, k), (k, k), (0, 0)), mode="edge")
+    dy, dx = rng.integers(0, 2 * k + 1, (2, len(images)))
+    out = np.stack([p[y: y + H, x: x + W] for p, y, x in zip(pad, dy, dx)])
+    return out, np.stack([(k - dx) * 2 / W, (dy - k) * 2 / H], -1).astype(np.float32)   # a crop further right moves it left
+
+
+def build_reach2d(path, episodes=400, noise_frac=0.6, noise_std=0.02, seed=0, colour_labels=True):
+    """The toy world's demonstrations in this format: expert rollouts from training seeds (colour_labels=False:
+    without the optional ground.agent, ground.xy, ground.present and ground.colours, as the file was before)."""
     rng = np.random.default_rng(seed)
     cols = {k: [] for k in ("observation.image", "observation.state", "action", "task", "episode_index",
-                            "frame_index", "ground.goal")}
+                            "frame_index", "ground.goal", "ground.agent", "ground.xy", "ground.present")}
     for e in range(episodes):
         env = R.Reach2D()
         obs = env.reset(int(rng.integers(R.TRAIN_SEED_MIN, 2**31 - 1)))
         noisy = rng.random() < noise_frac
         for t in range(R.MAX_STEPS):
             a = env.expert()                                        # the label: the clean expert's action
+            xy, present = R.grounding_labels(env.scene["targets"][None], [env.scene["colours"]])
             for k, v in (("observation.image", obs["observation.image"]), ("observation.state", obs["observation.state"]),
                          ("action", a.astype(np.float32)), ("task", obs["task"]), ("episode_index", e),
-                         ("frame_index", t), ("ground.goal", env.goal.astype(np.float32))):
+                         ("frame_index", t), ("ground.goal", env.goal.astype(np.float32)),
+                         ("ground.agent", env.pos.astype(np.float32)), ("ground.xy", xy[0]), ("ground.present", present[0])):
                 cols[k].append(v)
             obs, _, term, trunc, _ = env.step(a + noisy * rng.normal(0, noise_std, 2))
             if term or trunc:
@@ -126,5 +175,8 @@ def build_reach2d(path, episodes=400, noise_frac=0.6, noise_std=0.02, seed=0):
     frames["episode_index"] = frames["episode_index"].astype(np.int64)
     frames["frame_index"] = frames["frame_index"].astype(np.int64)
     frames["world"] = np.asarray("reach2d")
+    frames["ground.colours"] = np.asarray(R.COLOUR_NAMES)
+    if not colour_labels:                                           # the file as it was before these keys
+        frames = {k: v for k, v in frames.items() if k not in COLOUR_KEYS + ("ground.agent",)}
     write_episodes(path, frames)
     return path

@@ -10,14 +10,16 @@ identity for every type. Each type is a small, pure function of the level and th
     background  unseen background colours, then a checker texture
     sensor      Gaussian noise, blur and JPEG artefacts on the policy's image only
     layout      a fourth target (one more distractor) and targets closer together
+    phrasing    instructions in phrasings held out from training (data/augment.py), up to 11 words
 """
 import io
 
 import numpy as np
 
+from data import augment as A
 from data import reach2d as R
 
-TYPES = ("camera", "robot_init", "language", "light", "background", "sensor", "layout")
+TYPES = ("camera", "robot_init", "language", "light", "background", "sensor", "layout", "phrasing")
 LEVELS = range(0, 6)
 # unseen recombinations of the training words (short enough for the model's 10 instruction tokens)
 UNSEEN_PHRASES = ("go to the {} dot", "touch the {} target", "reach the {} one", "move to the {} dot")
@@ -48,6 +50,20 @@ def perturb_task(task, colour, level, seed):
     phrase = UNSEEN_PHRASES[int(rng.integers(len(UNSEEN_PHRASES)))]
     word = {1: colour, 2: SYNONYMS[colour], 3: _typo(colour, rng), 4: SYNONYMS[colour], 5: _typo(colour, rng)}[level]
     return task.replace(colour, word) if level in (2, 3) else phrase.format(word)
+
+
+def held_out_task(colour, level, seed):
+    """The instruction at a phrasing level: 1 a held-out form with training verbs and nouns, 2 a training form
+    with held-out verbs and nouns, 3 all held out, 4 as 3 with capitals and punctuation, 5 as 3 with a typo
+    in the colour."""
+    rng = np.random.default_rng(seed)
+    held = {"verbs": A.HELD_OUT_VERBS, "nouns": A.HELD_OUT_NOUNS}
+    with_both = tuple(f for f in A.FORMS if "{v}" in f and "{n}" in f)        # forms that use a verb and a noun
+    parts = {1: {"forms": A.HELD_OUT_FORMS}, 2: dict(held, forms=with_both)}.get(level, dict(held, forms=A.HELD_OUT_FORMS))
+    task = A.phrase(_typo(colour, rng) if level == 5 else colour, rng, **parts)
+    if level == 4:                              # as typed: "Hey, could you find the RED marker for me?"
+        task = "Hey, " + " ".join(w.upper() if w == colour else w for w in task.split()) + "?!."[int(rng.integers(3))]
+    return task
 
 
 def light(image, level):
@@ -111,6 +127,8 @@ class Perturbation:
             s = dict(s, start=push_start(s["start"], lv))
         if k == "language":
             s = dict(s, task=perturb_task(s["task"], s["colours"][s["goal"]], lv, seed))
+        if k == "phrasing" and lv:
+            s = dict(s, task=held_out_task(s["colours"][s["goal"]], lv, seed))
         return s
 
     def view(self):

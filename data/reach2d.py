@@ -16,6 +16,8 @@ cruises at VMAX and brakes so that it stops on the target, so an action chunk ha
 """
 import numpy as np
 
+from data import augment
+
 IMG = 32                      # image side in pixels
 VMAX = 0.12                   # max speed (arena units per step)
 AMAX = 0.03                   # expert's max change of velocity per step
@@ -31,10 +33,12 @@ PHRASES = ("reach the {} target", "go to the {} target", "move to the {} one", "
 BACKGROUND = (30, 30, 34)
 AGENT_RGB = (245, 245, 245)
 TRAIN_SEED_MIN = 1_000_000    # training scenes use seeds >= this; evaluation uses seeds 0, 1, 2, ...
-VOCAB = tuple(sorted({w for p in PHRASES for w in p.format("").split()} | set(COLOUR_NAMES)))  # instruction words
+# instruction words: the scenes' phrases, the training-time phrasings (data/augment.py) and the colours
+VOCAB = tuple(sorted({w for p in PHRASES for w in p.format("").split()} | set(augment.WORDS) | set(COLOUR_NAMES)))
 WORLDS = ("reach2d", "detour")
 # the model options this world trains with: its words, and the optional grounding part of the prompt
-MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True)
+# (agent_query: the offset to the goal is taken from where the image shows the agent, not from the state)
+MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True, agent_query=True)
 
 
 def _seg_dist(p, a, b):
@@ -92,7 +96,8 @@ def clip_speed(action):
 
 def render(pos, targets, colours, background=BACKGROUND, view=None, obstacles=None):
     """Images [N, IMG, IMG, 3] uint8 for agent positions [N, 2], targets [N, T, 2], colours [N][T], and the
-    detour world's grey obstacles [N, 2] (None: no obstacle).
+    detour world's grey obstacles [N, 2] (None: no obstacle). background: RGB [3] or one per image [N, 3];
+    view: the camera (angle, shift [2], zoom), each one value or one per image ([N], [N, 2], [N]).
 
     Discs have a one-pixel soft edge, so positions are visible to sub-pixel precision.
     """
@@ -100,19 +105,18 @@ def render(pos, targets, colours, background=BACKGROUND, view=None, obstacles=No
     n = pos.shape[0]
     px = ((np.arange(IMG) + 0.5) / IMG * 2 - 1).astype(np.float32)                     # pixel centres in arena units
     gx, gy = np.meshgrid(px, -px)                                  # image row 0 is the top (y = +1)
-    img = np.empty((n, IMG, IMG, 3), np.float32); img[:] = np.asarray(background, np.float32)
+    img = np.empty((n, IMG, IMG, 3), np.float32)
+    img[:] = np.asarray(background, np.float32).reshape(-1, 1, 1, 3)
     scale = IMG / 2                                                # pixels per arena unit
-    zoom = 1.0
+    zoom = np.ones(n, np.float32)
     if view is not None:                       # a camera change: rotate by angle, zoom, then shift the scene
-        angle, shift, zoom = view
-        rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]], np.float32)
-        move = lambda p: (p @ rot.T) * zoom + np.asarray(shift, np.float32)
-        pos, targets = move(pos), move(targets)
+        move = camera(view, n)
+        pos, targets, zoom = move(pos), move(targets), camera_zoom(view, n)
         obstacles = None if obstacles is None else move(np.asarray(obstacles, np.float32))
 
-    def disc(centre, radius, rgb):                                 # centre [N, 2], rgb [N, 3]
+    def disc(centre, radius, rgb):                                 # centre [N, 2], radius [N], rgb [N, 3]
         d = np.sqrt((gx[None] - centre[:, 0, None, None]) ** 2 + (gy[None] - centre[:, 1, None, None]) ** 2)
-        alpha = np.clip((radius - d) * scale + 0.5, 0.0, 1.0)[..., None]   # [N, IMG, IMG, 1]
+        alpha = np.clip((radius[:, None, None] - d) * scale + 0.5, 0.0, 1.0)[..., None]   # [N, IMG, IMG, 1]
         img[:] = img * (1 - alpha) + alpha * rgb[:, None, None, :]
 
     if obstacles is not None:
@@ -121,6 +125,19 @@ def render(pos, targets, colours, background=BACKGROUND, view=None, obstacles=No
         disc(targets[:, j], R_TARGET * zoom, np.array([COLOURS[c[j]] for c in colours], np.float32))
     disc(pos, R_AGENT * zoom, np.tile(np.array(AGENT_RGB, np.float32), (n, 1)))
     return np.round(img).astype(np.uint8)
+
+
+def camera_zoom(view, n):
+    return np.broadcast_to(np.asarray(view[2], np.float32), (n,))
+
+
+def camera(view, n):
+    """The map from arena to camera coordinates of a view (angle, shift, zoom): points [N, ..., 2] -> same."""
+    angle = np.broadcast_to(np.asarray(view[0], np.float32), (n,))
+    shift = np.broadcast_to(np.asarray(view[1], np.float32), (n, 2))
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2) * camera_zoom(view, n)[:, None, None]  # [N, 2, 2]
+    return lambda p: np.einsum("nij,n...j->n...i", rot, p) + shift.reshape((n,) + (1,) * (p.ndim - 2) + (2,))
 
 
 class Reach2D:
@@ -211,7 +228,8 @@ def grounding_labels(targets, colours):
 
 
 def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_frac=0.3, rest_steps=4,
-                   prefix_frac=0.0, prefix_max=8, prefix_noise=0.0, world="reach2d", labels="clean"):
+                   prefix_frac=0.0, prefix_max=8, prefix_noise=0.0, world="reach2d", labels="clean", augment_frac=0.0,
+                   rephrase_frac=0.0, filler_frac=0.0):
     """`n` fresh training samples from training seeds: one random frame of one rollout per scene.
 
     The frame's time is uniform over the scene's approach time plus `rest_steps`, so frames of an agent
@@ -230,9 +248,12 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     labels after it are the expert's correction from wherever the prefix left the agent.
     labels="recorded" instead labels a noisy rollout's frame as a recording would: the expert's action at each
     of the next `horizon` states the rollout itself (noise included) goes through.
-    Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2],
-    ground_xy [n, C, 2], ground_present [n, C], ground_goal [n, 2] (the named target's position),
-    and the list of task strings. world="detour": detour scenes, each rolled out and labelled by the expert
+    augment_frac: the share of samples seen through a random camera, background and sensor; rephrase_frac and
+    filler_frac: the shares of instructions re-drawn and given a made-up word (data/augment.py).
+    Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2], and the
+    grounding answers as the image shows them (in the camera's coordinates; the world's without a view):
+    ground_xy [n, C, 2] per palette colour, ground_present [n, C], ground_goal [n, 2] for the named target,
+    ground_agent [n, 2] for the agent; goal [n, 2] is the named target in the world, task the instructions. world="detour": detour scenes, each rolled out and labelled by the expert
     on its own scene's side (data/detour.py).
     """
     if world not in WORLDS:
@@ -266,7 +287,18 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     state = np.concatenate([pos, vel], axis=-1)
     targets = np.stack([s["targets"] for s in scenes])
     colours = [s["colours"] for s in scenes]
-    image = render(pos, targets, colours, obstacles=obstacles)
+    aug = rng.random(n) < augment_frac
+    view, background = None, BACKGROUND
+    if augment_frac > 0:                             # no extra draws otherwise: the default stream stays as it was
+        angle, shift, zoom = augment.random_views(rng, n)
+        view = (np.where(aug, angle, 0.0), np.where(aug[:, None], shift, 0.0), np.where(aug, zoom, 1.0))
+        background = np.where(aug[:, None], augment.random_backgrounds(rng, n, BACKGROUND), BACKGROUND)
+    image = render(pos, targets, colours, background, view, obstacles)
+    if aug.any():
+        image[aug] = augment.random_sensor(image[aug], rng)
+    tasks = [s["task"] for s in scenes]
+    if rephrase_frac > 0 or filler_frac > 0:
+        tasks = augment.rephrase(tasks, [s["colours"][s["goal"]] for s in scenes], rng, rephrase_frac, filler_frac)
     prefix, offset, jitter = np.zeros(n, np.int64), np.zeros((n, 2)), np.zeros((n, 1))
     if prefix_frac > 0:                         # no extra draws otherwise: the default stream stays as it was
         prefix = np.where(rng.random(n) < prefix_frac, rng.integers(1, prefix_max + 1, n), 0)
@@ -283,8 +315,10 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
             a = clip_speed(a + noisy * rng.normal(0, noise_std, size=a.shape))
         p, v = np.clip(p + a, -1, 1), a
     xy, present = grounding_labels(targets, colours)
+    drawn = lambda p: np.clip(p if view is None else camera(view, n)(p), -1, 1).astype(np.float32)   # as the image shows
     return dict(image=image, state=state.astype(np.float32), action=np.stack(actions, 1).astype(np.float32),
-                ground_xy=xy, ground_present=present, ground_goal=goal.astype(np.float32), task=[s["task"] for s in scenes],
+                ground_xy=np.where(present[..., None], drawn(xy), 0.0).astype(np.float32), ground_present=present,
+                ground_goal=drawn(goal), ground_agent=drawn(pos), goal=goal.astype(np.float32), task=tasks,
                 prefix_steps=prefix)
 
 

@@ -36,12 +36,15 @@ def test_wrong_state_or_action_shape(model, obs):
 def test_empty_or_too_long_instruction(model, obs):
     with pytest.raises(ValueError, match="non-empty"):
         model.predict_action_chunk({**obs, "task": ["", "a", "b"]})
-    with pytest.raises(ValueError, match="longer than max_text"):
+    with pytest.raises(ValueError, match="24 words, not 1..max_text=12"):
         model.predict_action_chunk({**obs, "task": ["reach the " + "very " * 20 + "red target"] * 3})
+    with pytest.raises(ValueError, match="0 words"):
+        model.predict_action_chunk({**obs, "task": ["?!", "a", "b"]})
 
 
 @pytest.mark.parametrize("kw, msg", [(dict(H_p=15), "not divisible by m"), (dict(H_a=17), "H_a=17"),
                                      (dict(n_d=9), "n_d=9"), (dict(decoding="median"), "decoding"), (dict(mode_window=-1), "mode_window"),
+                                     (dict(unknown_buckets=0), "unknown_buckets"),
                                      (dict(mask_rule="sometimes"), "mask_rule")])
 def test_configs_that_do_not_fit_are_refused(kw, msg):
     with pytest.raises(ValueError, match=msg):

@@ -3,18 +3,19 @@ import subprocess
 import sys
 
 from conftest import ROOT, ROOT_ENV
+from data.perturb import TYPES
 
 
 def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
                         "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", f"--plot={tmp_path / 'lat.png'}",
-                        "--seeds=0", "--part=design,modes,latency,speed,growth,training,recipe,variants,chain,robustness"],
+                        "--seeds=0", "--demo_counts=4", "--part=design,modes,latency,speed,growth,training,recipe,variants,chain,robustness,demos,step_cost"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = r.stdout
     for title in ("Design choices", "Latency and real-time chunking", "Inference speed breakdown", "Cost growth",
                   "Training: success against steps", "Soft targets", "The recipe under changes", "The block chain",
-                  "Robustness"):
+                  "Robustness", "Recorded demonstrations", "The cost of a training step"):
         assert title in out, title
     design = [l for l in out.split("### Design choices")[1].split("###")[0].splitlines() if l.startswith("| m=")]
     assert len(design) == 11
@@ -26,3 +27,6 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     assert len(latency) == 7                                      # none, naive, RTC x freeze and training-time RTC
     chain = out.split("### The block chain")[1].split("###")[0]
     assert chain.count("\n| 0 | 0-3 |") == 1 and "| 4 |" in chain  # block 0 row; the lat=4 swap row
+    robust = [l for l in out.split("### Robustness")[1].split("###")[0].splitlines() if l.startswith("| ") and "level" not in l]
+    assert [l.split("|")[1].strip() for l in robust] == list(TYPES)          # every perturbation type, phrasing too
+    assert "\n| 4 | " in out.split("### Recorded demonstrations")[1]       # the row of the 4-episode file

@@ -99,7 +99,9 @@ def test_training_labels_are_the_clean_experts_way_around_on_the_scenes_side():
     seeds = np.random.default_rng(0).integers(R.TRAIN_SEED_MIN, 2**31 - 1, size=16)
     for i, s in enumerate(D.sample_scenes(seeds)):
         goal = s["targets"][s["goal"]]
-        assert np.allclose(goal, b["ground_goal"][i])
+        assert np.allclose(goal, b["goal"][i])
+        np.testing.assert_allclose(b["ground_goal"][i], goal, atol=1e-6)             # no camera: as drawn = world
+        np.testing.assert_allclose(b["ground_agent"][i], b["state"][i, :2], atol=1e-6)
         p, v = b["state"][i, :2].astype(np.float64), b["state"][i, 2:].astype(np.float64)
         for a in b["action"][i].astype(np.float64):
             np.testing.assert_allclose(a, R.clip_speed(D.detour_action(p, v, goal, s["obstacle"], s["coin"])), atol=1e-5)

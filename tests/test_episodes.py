@@ -7,6 +7,8 @@ import pytest
 import torch
 
 from conftest import ROOT, ROOT_ENV
+from data import episodes as E
+from data import reach2d as R
 from data.episodes import EpisodeDataset, build_reach2d, load_episodes, write_episodes
 from sample import load_checkpoint
 
@@ -80,3 +82,22 @@ def test_a_malformed_file_is_refused_naming_the_key_and_episode(tmp_path, break_
 def test_a_missing_file_is_named(tmp_path):
     with pytest.raises(ValueError, match="no episode file"):
         load_episodes(tmp_path / "nope.npz")
+
+
+def test_a_shifted_frame_moves_its_drawn_positions_by_as_much_as_the_pixels_moved():
+    from test_augment import centroid
+    sc = R.sample_scene(3)
+    image = R.render(sc["start"][None], sc["targets"][None], [sc["colours"]])
+    shifted, moved = E.shift_images(np.repeat(image, 12, 0), np.random.default_rng(0), E.SHIFT_PX)
+    assert len({tuple(m) for m in moved}) > 3
+    for img, m in zip(shifted, moved):
+        np.testing.assert_allclose(centroid(img, R.AGENT_RGB) - centroid(image[0], R.AGENT_RGB), m, atol=0.01)
+
+
+def test_colour_labels_need_all_three_keys(tmp_path):
+    path = E.build_reach2d(str(tmp_path / "d.npz"), episodes=2)
+    a = E.load_episodes(path)
+    assert a["ground.xy"].shape[1:] == (4, 2) and list(a["ground.colours"]) == list(R.COLOUR_NAMES)
+    del a["ground.present"]
+    with pytest.raises(ValueError, match="colour labels need all of"):
+        E.check(a)

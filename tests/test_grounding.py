@@ -1,5 +1,6 @@
 """Grounding, the stand-in for VLM pre-training: the goal queries answer "where is the named target?" in
 the prompt, and the actions read the answer (a short chain of thought before acting)."""
+import zlib
 import pytest
 import torch
 
@@ -46,6 +47,32 @@ def test_training_with_goal_queries_needs_the_grounding_label(model, obs):
     assert model.loss({**batch, "ground.goal": torch.zeros(3, 2)})["ground_loss"] > 0
 
 
+def test_with_agent_query_the_offset_comes_from_the_agents_answer_not_the_state():
+    model = make_model(agent_query=True)
+    state = torch.tensor([[0.5, -0.5, 0.0, 0.0]])
+    answer = torch.tensor([[0.3, 0.2, -0.4, 0.6]])                # target x y, then agent x y, as drawn
+    bins = model.answer_bins(answer, state)[0]
+    c = model.centres
+    assert bins.shape == (6,) and torch.equal(bins[:4], model.answer_bins(answer, state * 0)[0][:4])
+    offset = c[bins[4:]]
+    expected = (c[bins[:2]] - c[bins[2:4]]) / 2                    # (target - agent) / 2, both as decoded
+    assert (offset - expected).abs().max() <= 1 / model.cfg.N_b + 1e-6
+    moved = model.answer_bins(answer, torch.tensor([[-0.9, 0.9, 0.0, 0.0]]))[0]
+    assert torch.equal(moved, bins)                               # the state plays no part in the answer
+
+
+def test_agent_query_asks_four_values_and_needs_its_label(obs):
+    model = make_model(agent_query=True)
+    assert model.span["goal_queries"].stop - model.span["goal_queries"].start == 4
+    assert model.predict_action_chunk(obs)["goal"].shape == (3, 4)
+    batch = {**obs, "action": torch.zeros(3, model.cfg.H_p, model.cfg.D_a), "ground.goal": torch.zeros(3, 2)}
+    with pytest.raises(ValueError, match="ground.agent"):
+        model.loss(batch)
+    assert model.loss({**batch, "ground.agent": torch.zeros(3, 2)})["ground_loss"] > 0
+    with pytest.raises(ValueError, match="agent_query=True needs goal_offset=True"):
+        TBDConfig(goal_query=True, agent_query=True)
+
+
 def test_the_default_config_is_the_papers_prompt_and_trains_on_plain_lerobot_batches():
     """TBDConfig() has no grounding part: the prompt is `State: s , Task: text , Actions: PH..`, and a batch
     of observation.image, observation.state, task and action is all it needs."""
@@ -55,8 +82,9 @@ def test_the_default_config_is_the_papers_prompt_and_trains_on_plain_lerobot_bat
     assert [k for k, s in plain.span.items() if s.stop > s.start] == ["visual", "State:", "state", ", Task:", "task",
                                                                        ", Actions:", "placeholders"]
     ids = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["go"])[0].tolist()
+    go = zlib.crc32(b"go") % c.unknown_buckets                              # an unknown word: one hashed token
     assert ids == ([tok.word_id["State:"]] + [tok.bin0 + b for b in (1, 2, 3, 4)] + [tok.word_id[","], tok.word_id["Task:"]]
-                   + list(b"go") + [tok.PAD] * (c.max_text - 2) + [tok.word_id[","], tok.word_id["Actions:"]]
+                   + [go] + [tok.PAD] * (c.max_text - 1) + [tok.word_id[","], tok.word_id["Actions:"]]
                    + [tok.PH] * (c.H_p // c.m))
     obs = make_obs(c)
     out = plain.loss({**obs, "action": torch.zeros(3, c.H_p, c.D_a)})    # no grounding labels needed

@@ -1,9 +1,13 @@
 """Tokenization: MinMax + N_b shared bins, the text tokens, and the prompt (paper Sec. 4.1)."""
+import re
+import zlib
+
 import torch
 from hypothesis import given, settings, strategies as st
 
 from conftest import tiny_config
-from tbd_vla import Tokenizer, bin_centres, denormalize, normalize, to_bins
+from data import reach2d as R
+from tbd_vla import TBDConfig, Tokenizer, bin_centres, denormalize, normalize, one_edit, to_bins
 
 lo, hi = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 10.0])
 
@@ -39,34 +43,57 @@ def test_exactly_N_b_centres_symmetric_about_zero():
     assert c[0].item() == -1 + 1 / 64 and c[-1].item() == 1 - 1 / 64
 
 
-def decode_text(tok, ids):
-    """The inverse of encode_text: word tokens back to words, runs of byte tokens back to UTF-8 text."""
-    out, buf = [], bytearray()
-    for i in list(ids) + [None]:
-        if i is not None and i < 256:
-            buf.append(i)
-            continue
-        if buf:
-            out += buf.decode("utf-8", errors="replace").split(" ")
-            buf = bytearray()
-        if i is not None and i != tok.PAD:
-            out.append(tok.words[i - 256])
-    return " ".join(out)
+def words_of(tok, ids):
+    """Known-word tokens back to words; a hashed (unknown) word shows as '?'."""
+    return " ".join(tok.words[i - tok.cfg.unknown_buckets] if i >= tok.cfg.unknown_buckets else "?"
+                    for i in ids if i != tok.PAD)
+
+
+def brute_one_edit(a, b):
+    """The oracle for one_edit: every string one drop, insertion, change or neighbour swap away from a."""
+    letters = set(a + b)
+    near = {a[:i] + a[i + 1:] for i in range(len(a))} | {a[:i] + x + a[i:] for i in range(len(a) + 1) for x in letters}
+    near |= {a[:i] + x + a[i + 1:] for i in range(len(a)) for x in letters} | {a[:i] + a[i + 1] + a[i] + a[i + 2:] for i in range(len(a) - 1)}
+    return b in near - {a}
+
+
+@settings(deadline=None, max_examples=200)
+@given(st.text("abc", max_size=5), st.text("abc", max_size=5))
+def test_one_edit_agrees_with_the_brute_force_rule(a, b):
+    assert one_edit(a, b) == brute_one_edit(a, b)
 
 
 @settings(deadline=None, max_examples=60)
-@given(st.text(max_size=40))
-def test_any_unicode_text_encodes_to_text_tokens_and_decodes_back(s):
+@given(st.lists(st.text(min_size=1, max_size=8), max_size=12))
+def test_any_text_is_one_token_per_word_and_never_a_bin_or_special(words):
     tok = Tokenizer(tiny_config())
-    ids = tok.encode_text(s)
-    assert all(0 <= i < tok.bin0 for i in ids)                     # only byte and word tokens
-    assert decode_text(tok, ids) == " ".join(s.split())
+    text = " ".join(words)
+    ids = tok.encode_text(text)
+    assert len(ids) == len(re.findall(r"[^\W_]+(?:'[^\W_]+)?", text.lower()))      # one token per word
+    assert all(0 <= i < tok.bin0 for i in ids)                      # bucket and word tokens only
 
 
-def test_known_words_are_one_token_and_unknown_words_are_bytes():
+def test_known_words_typos_and_case_read_as_the_word_and_others_hash_stably():
     tok = Tokenizer(tiny_config())
-    assert len(tok.encode_text("reach the red target")) == 4
-    assert tok.encode_text("reach the 红") [2:] == list("红".encode("utf-8"))
+    assert words_of(tok, tok.encode_text("Reach the RED target!")) == "reach the red target"
+    assert words_of(tok, tok.encode_text("reach teh rde targte")) == "reach the red target"     # neighbour swaps
+    assert words_of(tok, tok.encode_text("reach the redd blu target")) == "reach the red blue target"
+    assert words_of(tok, tok.encode_text("please reach the ruby target")) == "? reach the ? target"
+    ruby = tok.encode_text("ruby")[0]
+    assert ruby == zlib.crc32(b"ruby") % tok.cfg.unknown_buckets                # the same id in every process
+    assert len({tok.encode_text(w)[0] for w in ("ruby", "navy", "gold", "lime", "crimson")}) > 1
+
+
+def test_a_typo_close_to_two_known_words_is_not_guessed():
+    tok = Tokenizer(tiny_config(words=("red", "rod", "target")))
+    assert tok.encode_text("rid")[0] < tok.cfg.unknown_buckets                    # one edit from red and from rod
+
+
+def test_twelve_word_instructions_fit_the_default_prompt():
+    tok = Tokenizer(TBDConfig(words=R.VOCAB))
+    text = "hey could you please make your way over to that red marker"
+    assert len(text.split()) == 12 and len(tok.encode_text(text)) == 12 <= tok.cfg.max_text
+    tok.prompt_ids(torch.zeros(1, 4, dtype=torch.long), [text])                    # accepted
 
 
 def test_special_tokens_are_distinct_and_outside_the_bins():
@@ -84,7 +111,7 @@ def test_prompt_follows_the_paper_template():
     body = ids[G:]
     assert body[0] == tok.word_id["State:"] and body[1:5] == [tok.bin0 + b for b in (1, 2, 3, 4)]
     assert body[5:7] == [tok.word_id[","], tok.word_id["Task:"]]
-    assert decode_text(tok, body[7: 7 + cfg.max_text]) == "reach the red target"
+    assert words_of(tok, body[7: 7 + cfg.max_text]) == "reach the red target"
     assert body[7 + cfg.max_text: 9 + cfg.max_text] == [tok.goal0, tok.goal0 + 1]   # "where is the named target?"
     assert body[9 + cfg.max_text: 13 + cfg.max_text] == [tok.MASK] * 4               # its answer and offset, not yet known
     assert body[13 + cfg.max_text: 15 + cfg.max_text] == [tok.word_id[","], tok.word_id["Actions:"]]

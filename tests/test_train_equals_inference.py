@@ -39,7 +39,7 @@ def cached_block_losses(model, obs, x0, xt, masked, target=None):
     [N, K*B, N_b] (default: one-hot on x0)."""
     tok, B = model.tok, model.B
     cache = KVCache(len(model.blocks))
-    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], obs["ground.goal"])
+    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], model.goal_label(obs))
     anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
     idx = list(range(model.P)) + model.clean_idx(0)
     model.forward(torch.cat([prefix, anchor], 1), idx, cache, len(idx))        # prefill: prefix and anchor

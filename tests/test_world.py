@@ -106,7 +106,7 @@ def test_training_labels_are_the_clean_experts_next_actions():
     b = R.training_batch(np.random.default_rng(0), 8, 16, noise_frac=1.0)
     assert b["action"].shape == (8, 16, 2) and b["image"].dtype == np.uint8
     for i in range(8):
-        for t, a, expert in _replay(b, i, b["ground_goal"][i].astype(np.float64)):
+        for t, a, expert in _replay(b, i, b["goal"][i].astype(np.float64)):
             np.testing.assert_allclose(a, expert, atol=1e-5)
 
 
@@ -125,7 +125,7 @@ def test_a_training_prefix_is_given_and_the_labels_after_it_are_the_experts_corr
     assert ((d >= 1) & (d <= 8)).all() and len(set(d.tolist())) > 3
     off_expert = 0
     for i in range(32):
-        for t, a, expert in _replay(b, i, b["ground_goal"][i].astype(np.float64)):
+        for t, a, expert in _replay(b, i, b["goal"][i].astype(np.float64)):
             if t >= d[i] or noise == 0:                          # after the prefix: the expert, from where it got to
                 np.testing.assert_allclose(a, expert, atol=1e-5)
             else:
