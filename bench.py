@@ -1,7 +1,7 @@
 """Reproduce the paper's analyses on the toy world; prints markdown tables.
 
     python bench.py                         # every part (tens of minutes on 2 cores)
-    python bench.py --part=speed,growth     # only some parts: design, latency, speed, growth, training, robustness, demos
+    python bench.py --part=speed,growth     # only some parts: design, latency, speed, growth, training, robustness, demos, step_cost
     python bench.py --quick                 # tiny budgets, a few minutes; the test suite runs it smaller still
 
 Every success rate is over the same held-out episode seeds (0..episodes-1), with its 95% Wilson interval.
