@@ -3,9 +3,9 @@
 A policy reads an image, a state and an instruction, and writes a chunk of H_p future actions as discrete
 tokens in K temporal blocks of m timesteps: blocks left to right (temporal autoregression), the tokens of a
 block in parallel by masked discrete diffusion in n_d confidence-ordered steps (paper Sec. 3-4). TBDConfig()
-is the paper's model and prompt. An optional part (goal_query, goal_offset, ground_colours; the toy world
-turns it on) stands in for VLM pre-training: the prompt asks "where is the <colour> / named target?" and
-answers it before the actions.
+is the paper's model and prompt. An optional part (goal_query, goal_offset, agent_query, ground_colours; the
+toy world turns it on) stands in for VLM pre-training: the prompt asks "where is the <colour> / named target
+/ the agent?" and answers it before the actions.
 
 Dimension legend (used in every shape comment):
     N    batch;  H_p  timesteps per chunk;  H_a  timesteps executed per chunk
