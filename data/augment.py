@@ -44,17 +44,23 @@ def random_backgrounds(rng, n, base):
     return base + rng.uniform(0, BACKGROUND_MIX, (n, 1)) * (rng.uniform(0, 160, (n, 3)) - np.asarray(base))
 
 
+def degrade(image, noise, blur, quality):
+    """What a camera adds: uint8 image [H, W, 3] + noise [H, W, 3], a Gaussian blur of radius `blur`, then JPEG
+    at `quality` -> uint8 [H, W, 3]. Shared by the training augmentation and the evaluation's sensor level."""
+    from PIL import Image, ImageFilter
+    pil = Image.fromarray(np.clip(np.round(image.astype(np.float32) + noise), 0, 255).astype(np.uint8))
+    pil = pil.filter(ImageFilter.GaussianBlur(radius=blur))
+    buf = io.BytesIO()
+    pil.save(buf, format="JPEG", quality=quality)
+    return np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"), dtype=np.uint8).copy()
+
+
 def random_sensor(images, rng):
     """Noise, blur and JPEG at random strengths, image by image: uint8 [n, H, W, 3] -> the same."""
-    from PIL import Image, ImageFilter
     out = np.empty_like(images)
     for i, im in enumerate(images):
-        x = im.astype(np.float32) + rng.normal(0, rng.uniform(0, NOISE), im.shape)
-        pil = Image.fromarray(np.clip(np.round(x), 0, 255).astype(np.uint8))
-        pil = pil.filter(ImageFilter.GaussianBlur(radius=rng.uniform(0, BLUR)))
-        buf = io.BytesIO()
-        pil.save(buf, format="JPEG", quality=int(rng.integers(JPEG[0], JPEG[1] + 1)))
-        out[i] = np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
+        noise = rng.normal(0, rng.uniform(0, NOISE), im.shape)
+        out[i] = degrade(im, noise, rng.uniform(0, BLUR), int(rng.integers(JPEG[0], JPEG[1] + 1)))
     return out
 
 

@@ -12,8 +12,6 @@ identity for every type. Each type is a small, pure function of the level and th
     layout      a fourth target (one more distractor) and targets closer together
     phrasing    instructions in phrasings held out from training (data/augment.py), up to 11 words
 """
-import io
-
 import numpy as np
 
 from data import augment as A
@@ -21,7 +19,7 @@ from data import reach2d as R
 
 TYPES = ("camera", "robot_init", "language", "light", "background", "sensor", "layout", "phrasing")
 LEVELS = range(0, 6)
-# unseen recombinations of the training words (short enough for the model's 10 instruction tokens)
+# unseen recombinations of the scenes' words (each well within the model's 12 instruction words)
 UNSEEN_PHRASES = ("go to the {} dot", "touch the {} target", "reach the {} one", "move to the {} dot")
 SYNONYMS = {"red": "ruby", "green": "lime", "blue": "navy", "yellow": "gold"}   # never seen in training
 
@@ -97,14 +95,8 @@ def sensor(image, level, seed):
     """Gaussian noise (std 4 * level), blur and JPEG compression, as a camera might add them."""
     if level == 0:
         return image
-    from PIL import Image, ImageFilter
-    rng = np.random.default_rng(seed)
-    x = image.astype(np.float32) + rng.normal(0, 4 * level, image.shape)
-    pil = Image.fromarray(np.clip(np.round(x), 0, 255).astype(np.uint8))
-    pil = pil.filter(ImageFilter.GaussianBlur(radius=0.2 * level))
-    buf = io.BytesIO()
-    pil.save(buf, format="JPEG", quality=95 - 15 * level)
-    return np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"), dtype=np.uint8).copy()
+    noise = np.random.default_rng(seed).normal(0, 4 * level, image.shape)
+    return A.degrade(image, noise, 0.2 * level, 95 - 15 * level)
 
 
 class Perturbation:
