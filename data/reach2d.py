@@ -253,7 +253,8 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2], and the
     grounding answers as the image shows them (in the camera's coordinates; the world's without a view):
     ground_xy [n, C, 2] per palette colour, ground_present [n, C], ground_goal [n, 2] for the named target,
-    ground_agent [n, 2] for the agent; goal [n, 2] is the named target in the world, task the instructions. world="detour": detour scenes, each rolled out and labelled by the expert
+    ground_agent [n, 2] for the agent; goal [n, 2] is the named target in the world, task the instructions.
+    world="detour": detour scenes, each rolled out and labelled by the expert
     on its own scene's side (data/detour.py).
     """
     if world not in WORLDS:
@@ -287,9 +288,9 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     state = np.concatenate([pos, vel], axis=-1)
     targets = np.stack([s["targets"] for s in scenes])
     colours = [s["colours"] for s in scenes]
-    aug = rng.random(n) < augment_frac
+    aug = rng.random(n) < augment_frac if augment_frac > 0 else np.zeros(n, bool)
     view, background = None, BACKGROUND
-    if augment_frac > 0:                             # no extra draws otherwise: the default stream stays as it was
+    if augment_frac > 0:                             # no extra draws otherwise: the stream stays as it was
         angle, shift, zoom = augment.random_views(rng, n)
         view = (np.where(aug, angle, 0.0), np.where(aug[:, None], shift, 0.0), np.where(aug, zoom, 1.0))
         background = np.where(aug[:, None], augment.random_backgrounds(rng, n, BACKGROUND), BACKGROUND)
