@@ -502,7 +502,7 @@ def part_robustness(args):
 
 def part_demos(args):
     """Training on recorded demonstrations (train.py --dataset): success against the number of episodes."""
-    from data.episodes import build_reach2d, load_episodes
+    from data.episodes import build_reach2d
     print("\n### Recorded demonstrations: success against the number of episodes (`--dataset`)\n")
     print("| episodes | frames | training seeds | seeds 0-199 | seeds 10000-10199 |\n|---|---|---|---|---|")
     for count in args.demo_counts:
@@ -512,7 +512,9 @@ def part_demos(args):
         seeds = args.seeds if count == args.demo_counts[-1] or len(args.demo_counts) == 1 else args.seeds[:1]
         models = [train_run(args, {"dataset": path}, args.budget, s)[0] for s in seeds]
         r = [pooled([run_eval(m, args.episodes, device=args.device, seed_offset=o) for m in models]) for o in (0, 10000)]
-        print(f"| {count} | {len(load_episodes(path)['action'])} | {', '.join(map(str, seeds))} | {r[0]} | {r[1]} |", flush=True)
+        with np.load(path) as z:                               # reads one key, not the whole file
+            frames = len(z["episode_index"])
+        print(f"| {count} | {frames} | {', '.join(map(str, seeds))} | {r[0]} | {r[1]} |", flush=True)
 
 
 ARGS = None                                   # the parsed arguments (run_eval reads the world from them)

@@ -126,11 +126,10 @@ class EpisodeDataset:
                "action": self.a["action"][steps], "task": [str(t) for t in self.a["task"][idx]]}
         for key in ("ground.goal", "ground.agent", "ground.xy", "ground.present"):
             if key in self.a:
-                out[key.replace(".", "_")] = self.a[key][idx].copy()
+                out[key.replace(".", "_")] = self.a[key][idx]       # indexing by an array copies: safe to change
         aug = rng.random(n) < self.augment_frac if self.augment_frac > 0 else np.zeros(n, bool)
         if aug.any():
             shifted, moved = shift_images(out["image"][aug], rng, SHIFT_PX)
-            out["image"] = out["image"].copy()
             out["image"][aug] = A.random_sensor(shifted, rng)
             for key in ("ground_goal", "ground_agent", "ground_xy"):      # the drawn positions move with the image
                 if key in out:
