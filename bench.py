@@ -135,6 +135,38 @@ def part_design(args):
               f"{statistics.median(r['latency_ms_median'] for r in rs):.1f} |", flush=True)
 
 
+# ---- 1a. decoders side by side on the same checkpoints ----------------------------------------------------
+DECODER_ROWS = [  # (row, decoding options): the paper's rule, its ablation, and the rules that commit to one way
+    ("expectation, n_d=2 (paper)", dict(decoding="expectation", temperature=0.0, n_d=2)),
+    ("argmax, n_d=2", dict(decoding="argmax", temperature=0.0, n_d=2)),
+    ("mode-local, n_d=2", dict(decoding="mode", temperature=0.0, n_d=2)),
+    ("sampled (T=1), expectation, n_d=2", dict(decoding="expectation", temperature=1.0, n_d=2)),
+    ("sampled (T=1), the committed bin, n_d=2", dict(decoding="argmax", temperature=1.0, n_d=2)),
+    ("sampled (T=1), mode-local, n_d=2", dict(decoding="mode", temperature=1.0, n_d=2)),
+    ("sampled (T=1), mode-local, n_d=2, one token first", dict(decoding="mode", temperature=1.0, n_d=2, first_commit=1)),
+    ("sampled (T=1), mode-local, n_d=2, Gumbel order", dict(decoding="mode", temperature=1.0, n_d=2, commit_noise=1.0)),
+    ("sampled (T=0.5), mode-local, n_d=2", dict(decoding="mode", temperature=0.5, n_d=2)),
+    ("expectation, n_d=8", dict(decoding="expectation", temperature=0.0, n_d=8)),
+    ("sampled (T=1), mode-local, n_d=8", dict(decoding="mode", temperature=1.0, n_d=8)),
+]
+
+
+def part_decoders(args):
+    """Every decoding rule on the same default checkpoints (one per training seed), both held-out blocks."""
+    print(f"\n### Decoders side by side (world {args.world}; the default checkpoints of training seeds {args.seeds}, "
+          f"{args.episodes} episodes per block; pooled success [95% CI] (each seed))\n")
+    print(f"| decoder | seeds 0-{args.episodes - 1} | seeds 10000-{10000 + args.episodes - 1} | obstacle hits | "
+          "side switches | passes/chunk |")
+    print("|---|---|---|---|---|---|")
+    models = [m for m in (train_run(args, {}, args.budget, s)[0] for s in args.seeds) if m is not None]
+    for name, ev in DECODER_ROWS:
+        rs = [run_eval(m, args.episodes, device=args.device, **ev) for m in models]
+        rs2 = [run_eval(m, args.episodes, device=args.device, seed_offset=10000, **ev) for m in models]
+        total = lambda key: f"{sum(r[key] for r in rs)} / {sum(r[key] for r in rs2)}"
+        print(f"| {name} | {pooled(rs)} | {pooled(rs2)} | {total('obstacle')} | {total('side_switches')} | "
+              f"{statistics.mean(r['forward_passes_per_chunk'] for r in rs):.2f} |", flush=True)
+
+
 # ---- 1b. expectation decoding under two modes ---------------------------------------------------------
 def two_modes(p, window=3, min_mass=0.2):
     """Is a token's distribution p [N_b] bimodal: besides the argmax's mode (the mass within `window` bins of
@@ -185,6 +217,69 @@ def part_modes(args):
             cells = " / ".join(across) + f" ({np.abs((expert * normals).sum(-1)).mean():.4f})"
         print(f"| {seed} | {bimodal_first} of {firsts.shape[0]} | {bimodal} of {p0.shape[0] * p0.shape[1]} | {cells} |",
               flush=True)
+
+
+# ---- 1c. the detour world: does the policy go round where only one way exists? -------------------------
+def sideways(start, actions, goal):
+    """Signed distance [N, T] of the path start + cumsum(actions) [N, T, 2] from the straight line start-goal."""
+    d = goal - start
+    normal = np.stack([-d[:, 1], d[:, 0]], -1) / np.linalg.norm(d, axis=-1, keepdims=True)
+    return ((np.cumsum(actions, 1)) * normal[:, None]).sum(-1)
+
+
+def part_detour(args):
+    """Starts moved off the symmetric line to the coin's side (outside the band: the expert's way is unique);
+    success, obstacle hits, and the first chunk's sideways motion against the expert's; then the fit on 512
+    fresh training frames whose label swerves more than 0.05 off the straight line within 8 steps."""
+    from data import detour
+    offsets = (0.0, 0.08, 0.15)
+    print(f"\n### The detour world: going round (training seeds {args.seeds}, {args.episodes} episodes per cell)\n")
+    print("| seed | start off the line | success [95% CI] | obstacle hits | the expert's success from there | "
+          "first chunk's sideways motion after 5 / 8 steps, median (the expert's) |")
+    print("|---|---|---|---|---|---|")
+    fits = []
+    for seed in args.seeds:
+        model, _ = train_run(args, {}, args.budget, seed)
+        if model is None:
+            continue
+        for off in offsets:
+            r = run_eval(model, args.episodes, device=args.device, start_offset=off)
+            env = reach2d.Reach2D(world="detour", start_offset=off)
+            obs, scenes = [], []
+            for s in range(args.episodes):
+                obs.append(env.reset(s))
+                scenes.append(env.scene)
+            expert_ok = detour.expert_succeeds(scenes, [sc["coin"] for sc in scenes], detour.MAX_STEPS).mean()
+            with torch.no_grad():
+                plan = model.predict_action_chunk(to_batch(obs, args.device), horizon=8)["actions"].cpu().numpy()
+            start = np.stack([sc["start"] for sc in scenes])
+            goal = np.stack([sc["targets"][sc["goal"]] for sc in scenes])
+            coin = np.array([sc["coin"] for sc in scenes])
+            obstacle, p, v, moves = np.stack([sc["obstacle"] for sc in scenes]), start.copy(), np.zeros_like(start), []
+            for _ in range(8):                                       # the expert's first 8 actions from the same start
+                moves.append(reach2d.clip_speed(detour.detour_action(p, v, goal, obstacle, coin)))
+                p, v = p + moves[-1], moves[-1]
+            side = lambda acts: sideways(start, acts, goal) * coin[:, None]     # towards the expert's side: > 0
+            pol, exp = side(plan), side(np.stack(moves, 1))
+            print(f"| {seed} | {off:.2f} | {cell(r)} | {r['obstacle']} | {expert_ok:.1%} | {np.median(pol[:, 4]):.3f} / "
+                  f"{np.median(pol[:, 7]):.3f} ({np.median(exp[:, 4]):.3f} / {np.median(exp[:, 7]):.3f}) |", flush=True)
+        b = reach2d.training_batch(np.random.default_rng(12345), 512, model.cfg.H_p, world="detour")
+        start, goal = b["state"][:, :2].astype(np.float64), b["goal"].astype(np.float64)
+        label = sideways(start, b["action"][:, :8].astype(np.float64), goal)
+        pick = np.abs(label).max(1) > 0.05
+        batch = {"observation.image": torch.from_numpy(b["image"][pick]), "observation.state": torch.from_numpy(b["state"][pick]),
+                 "task": [t for t, k in zip(b["task"], pick) if k]}
+        with torch.no_grad():
+            plan = model.predict_action_chunk(batch, horizon=8)["actions"].cpu().numpy()
+        ends = label[pick, 7], sideways(start[pick], plan, goal[pick])[:, 7]
+        fits.append((seed, pick.mean(), np.median(np.abs(ends[1])), np.median(np.abs(ends[0])),
+                     np.mean(np.sign(ends[1]) == np.sign(ends[0]))))
+    print("\nThe fit on 512 fresh training frames (seed 12345 of the data stream), on those whose label swerves more "
+          "than 0.05 off the straight line to the goal within 8 steps:\n")
+    print("| seed | share of such frames | planned sideways offset after 8 steps, median abs. (the label's) | on the label's side |")
+    print("|---|---|---|---|")
+    for seed, share, plan, lab, right in fits:
+        print(f"| {seed} | {share:.0%} | {plan:.3f} ({lab:.3f}) | {right:.0%} |")
 
 
 # ---- 2. latency and real-time chunking --------------------------------------------------------------
@@ -518,7 +613,7 @@ def part_demos(args):
 
 
 ARGS = None                                   # the parsed arguments (run_eval reads the world from them)
-PARTS = {"design": part_design, "modes": part_modes, "latency": part_latency, "speed": part_speed, "growth": part_growth,
+PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, "detour": part_detour, "latency": part_latency, "speed": part_speed, "growth": part_growth,
          "training": part_training, "recipe": part_recipe, "variants": part_variants, "chain": part_chain,
          "robustness": part_robustness, "demos": part_demos, "step_cost": part_step_cost}
 

@@ -23,7 +23,7 @@ import torch
 
 from data import reach2d
 from data.perturb import TYPES, Perturbation
-from tbd_vla import TBDConfig, TBDVLA, denormalize, normalize, to_bins
+from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, denormalize, normalize, to_bins
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -79,11 +79,15 @@ class TBDPolicy:
       'rtc'   - freeze them as the chunk's first `latency` timesteps (hard in-painting), execute from there
     freeze: what stands for an executed action, 'executed' (the bins of the executed value, an expectation
     that can lie a bin away from the argmax) or 'tokens' (the previous chunk's committed tokens). The
-    first chunk of an episode is planned synchronously: nothing has been executed yet."""
+    first chunk of an episode is planned synchronously: nothing has been executed yet.
+    decode: the decoding options (n_d, decoding, temperature, ...: tbd_vla.DECODE_KEYS; default: the
+    checkpoint's). A sampling decoder draws from the policy's own generator, seeded with `seed`, so an
+    evaluation repeats exactly."""
 
-    def __init__(self, model, H_a=None, n_d=None, decoding=None, latency=0, rtc="rtc", freeze="executed"):
+    def __init__(self, model, H_a=None, latency=0, rtc="rtc", freeze="executed", seed=0, **decode):
         c = model.cfg
-        self.model, self.H_a, self.n_d, self.decoding = model, H_a or c.H_a, n_d, decoding
+        self.model, self.H_a, self.decode = model, H_a or c.H_a, decode
+        self.generator = torch.Generator(device=model.action_lo.device).manual_seed(seed)
         self.latency, self.rtc, self.freeze = latency, rtc, freeze
         self.trace = None                         # set to a list to record every denoising step
         for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")), ("freeze", freeze, ("executed", "tokens"))):
@@ -117,7 +121,7 @@ class TBDPolicy:
             start = 0 if first or self.rtc == "none" else self.latency
             frozen = self.executed_prefix() if not first and self.rtc == "rtc" and self.latency else None
             out = self.model.predict_action_chunk(obs if first else self.history[0], horizon=start + self.H_a,
-                                                  n_d=self.n_d, decoding=self.decoding, frozen=frozen)
+                                                  frozen=frozen, generator=self.generator, **self.decode)
             self.prev_tokens, self.prev_actions, self.prev_start = out["tokens"], out["actions"], start
             self.passes, self.chunks = self.passes + out["passes"], self.chunks + 1
             self.grounding_passes += out["grounding_passes"]
@@ -169,12 +173,12 @@ def chunk_side(env, actions):
     return int(np.sign(lateral)) if abs(lateral) > detour.BAND else 0
 
 
-def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="reach2d"):
+def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="reach2d", start_offset=0.0):
     """Run one episode per seed, all in one batch, and return (successes, per-episode success list).
     `outcomes` (a dict) receives how each failure ended: 'touched' (a distractor), 'obstacle' (detour
     world) or 'timeout', with the final distance to the named target; and, on the detour world, under
     'side_switches', how often a new chunk passed the obstacle on the other side than the chunk before."""
-    envs = [reach2d.Reach2D(perturb=perturb, world=world) for _ in seeds]
+    envs = [reach2d.Reach2D(perturb=perturb, world=world, start_offset=start_offset) for _ in seeds]
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
     done, success = [False] * len(envs), [False] * len(envs)
     sides, switches = [0] * len(envs), 0
@@ -202,8 +206,8 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
     return sum(success), success
 
 
-def chunk_latency_ms(model, seeds, n_d=None, decoding=None, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0,
-                     world="reach2d"):
+def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0, world="reach2d",
+                     **decode):
     """Median wall time of one predict_action_chunk call at batch 1, after warm-up (with RTC, the first
     frozen_steps timesteps are in-painted, as the policy does, so a fully frozen block costs no pass)."""
     frozen = torch.zeros(1, frozen_steps * model.cfg.D_a, dtype=torch.long, device=device) if frozen_steps else None
@@ -212,30 +216,33 @@ def chunk_latency_ms(model, seeds, n_d=None, decoding=None, horizon=None, warmup
     times = []
     for i in range(warmup + repeats):
         t0 = time.perf_counter()
-        model.predict_action_chunk(obs[i % len(obs)], horizon=horizon, n_d=n_d, decoding=decoding, frozen=frozen)
+        model.predict_action_chunk(obs[i % len(obs)], horizon=horizon, frozen=frozen, **decode)
         if device == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
     return 1000 * float(np.median(times[warmup:]))
 
 
-def run_eval(model, episodes=200, n_d=None, decoding=None, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0,
-             perturb=None, freeze="executed", world="reach2d"):
+def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0, perturb=None,
+             freeze="executed", world="reach2d", start_offset=0.0, **decode):
+    """Closed-loop success on the held-out seeds seed_offset..+episodes, with the decoding options `decode`
+    (n_d, decoding, temperature, ...; default: the checkpoint's), and how the failures ended."""
     seeds = list(range(seed_offset, seed_offset + episodes))           # held-out: below TRAIN_SEED_MIN
     if max(seeds) >= reach2d.TRAIN_SEED_MIN:
         raise ValueError(f"evaluation seeds must stay below {reach2d.TRAIN_SEED_MIN} (training seeds)")
-    policy = TBDPolicy(model, H_a=H_a, n_d=n_d, decoding=decoding, latency=latency, rtc=rtc, freeze=freeze)
+    decode = {k: v for k, v in decode.items() if v is not None}
+    policy = TBDPolicy(model, H_a=H_a, latency=latency, rtc=rtc, freeze=freeze, **decode)
     outcomes = {}
-    wins, _ = evaluate(policy, seeds, device, perturb, outcomes, world)
+    wins, _ = evaluate(policy, seeds, device, perturb, outcomes, world, start_offset)
     lo, hi = wilson_interval(wins, len(seeds))
     timeouts = outcomes.get("timeout", [])
     horizon = policy.H_a + (latency if rtc != "none" else 0)
     return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
-            "latency_ms_median": chunk_latency_ms(model, seeds, n_d, decoding, horizon, device=device,
-                                                  frozen_steps=latency if rtc == "rtc" else 0, world=world),
+            "latency_ms_median": chunk_latency_ms(model, seeds, horizon, device=device,
+                                                  frozen_steps=latency if rtc == "rtc" else 0, world=world, **decode),
             "forward_passes_per_chunk": policy.passes / max(policy.chunks, 1),       # denoising passes
             "grounding_passes_per_chunk": policy.grounding_passes / max(policy.chunks, 1),
-            "n_d": n_d or model.cfg.n_d, "decoding": decoding or model.cfg.decoding, "H_a": policy.H_a,
+            **{k: decode.get(k, getattr(model.cfg, k)) for k in DECODE_KEYS}, "H_a": policy.H_a,
             "latency": latency, "rtc": rtc, "freeze": freeze, "threads": torch.get_num_threads(), "device": device,
             "perturb": None if perturb is None else [perturb.kind, perturb.level],
             "touched": len(outcomes.get("touched", [])), "timeout": len(timeouts),        # how the failures ended
@@ -249,14 +256,14 @@ def format_result(r):
             f"denoising passes/chunk {r['forward_passes_per_chunk']:.2f} (+{r['grounding_passes_per_chunk']:.0f} grounding)")
 
 
-def write_gif(model, path, seeds, n_d=None, decoding=None, scale=6, world="reach2d"):
+def write_gif(model, path, seeds, scale=6, world="reach2d", **decode):
     """Animate rollouts: at each re-plan, one frame per denoising step shows the committed waypoints."""
     from PIL import Image, ImageDraw
     block_rgb = [(255, 120, 0), (0, 220, 220), (220, 0, 220), (160, 255, 0)]
     frames, size = [], reach2d.IMG * scale
     to_px = lambda xy: ((xy[0] + 1) / 2 * size, (1 - xy[1]) / 2 * size)
     for seed in seeds:
-        env, policy = reach2d.Reach2D(world=world), TBDPolicy(model, n_d=n_d, decoding=decoding)
+        env, policy = reach2d.Reach2D(world=world), TBDPolicy(model, **decode)
         obs, done, info = env.reset(int(seed)), False, {}
         while not done:
             policy.trace = trace = []
@@ -291,7 +298,11 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--n_d", type=int, default=None, help="denoising steps per block (default: the checkpoint's)")
     ap.add_argument("--decoding", choices=["expectation", "argmax", "mode"], default=None,
-                    help="mode: the expectation over the bins near the argmax only (mode-local)")
+                    help="mode: the expectation over the bins near the committed bin only (mode-local)")
+    ap.add_argument("--temperature", type=float, default=None, help="> 0: sample the committed bins (0: the most likely)")
+    ap.add_argument("--commit_noise", type=float, default=None, help="Gumbel noise on the commit order's confidence")
+    ap.add_argument("--first_commit", type=int, default=None, help="> 0: commit only this many tokens in a block's first step")
+    ap.add_argument("--mode_window", type=int, default=None, help="'mode': bins on either side of the committed one")
     ap.add_argument("--H_a", type=int, default=None, help="executed actions per chunk")
     ap.add_argument("--latency", type=int, default=0, help="simulated inference latency in env steps")
     ap.add_argument("--rtc", choices=["none", "naive", "rtc"], default="rtc", help="what to do with latency")
@@ -311,14 +322,16 @@ def main(argv=None):
     model.eval()
     world = args.world or ckpt.get("train_config", {}).get("world", "reach2d")
     perturb = Perturbation(args.perturb, args.level) if args.perturb else None
-    r = run_eval(model, args.episodes, args.n_d, args.decoding, args.H_a, args.latency, args.rtc, device,
-                 seed_offset=args.seed_offset, perturb=perturb, freeze=args.freeze, world=world)
+    decode = {k: getattr(args, k) for k in DECODE_KEYS}
+    r = run_eval(model, args.episodes, args.H_a, args.latency, args.rtc, device, seed_offset=args.seed_offset,
+                 perturb=perturb, freeze=args.freeze, world=world, **decode)
     print(format_result(r))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(r, f, indent=2)
     if args.gif:
-        write_gif(model.cpu(), args.gif, list(range(args.gif_episodes)), args.n_d, args.decoding, world=world)
+        write_gif(model.cpu(), args.gif, list(range(args.gif_episodes)), world=world,
+                  **{k: v for k, v in decode.items() if v is not None})
         print(f"wrote {args.gif}")
     return r
 

@@ -3,9 +3,11 @@
 A policy reads an image, a state and an instruction, and writes a chunk of H_p future actions as discrete
 tokens in K temporal blocks of m timesteps: blocks left to right (temporal autoregression), the tokens of a
 block in parallel by masked discrete diffusion in n_d confidence-ordered steps (paper Sec. 3-4). TBDConfig()
-is the paper's model and prompt. An optional part (goal_query, goal_offset, agent_query, ground_colours; the
-toy world turns it on) stands in for VLM pre-training: the prompt asks "where is the <colour> / named target
-/ the agent?" and answers it before the actions.
+is the paper's model and prompt. An optional part (goal_query, goal_offset, agent_query, obstacle_query,
+ground_colours; the toy world turns it on) stands in for VLM pre-training: the prompt asks "where is the
+<colour> / named target / the agent / the obstacle?" and answers it before the actions. The paper's decoder
+commits each token's most likely bin and decodes the expectation; the options temperature, commit_noise,
+first_commit and decoding='mode' make it sample one way and act on that way alone (two modes never averaged).
 
 Dimension legend (used in every shape comment):
     N    batch;  H_p  timesteps per chunk;  H_a  timesteps executed per chunk
@@ -27,6 +29,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 
+DECODE_KEYS = ("n_d", "decoding", "mode_window", "temperature", "commit_noise", "first_commit")  # per call, too
+
+
 @dataclass
 class TBDConfig:
     # chunking (paper Table "Shared hyperparameters": H_p=16, m=4, n_d=2)
@@ -38,7 +43,10 @@ class TBDConfig:
     n_d: int = 2               # denoising steps per block at inference
     H_a: int = 8               # executed timesteps per chunk (paper: 8-12)
     decoding: str = "expectation"  # 'expectation' (paper), 'argmax' (ablation) or 'mode' (mode-local expectation)
-    mode_window: int = 3       # 'mode': the expectation over the bins within this many of the argmax
+    mode_window: int = 3       # 'mode': the expectation over the bins within this many of the committed bin
+    temperature: float = 0.0   # 0: commit each token's most likely bin (paper); > 0: a bin sampled at this temperature
+    commit_noise: float = 0.0  # > 0: Gumbel noise of this scale on the log confidence that orders the commits (MaskGIT)
+    first_commit: int = 0      # > 0: the first step of each block commits only this many tokens (the way is picked first)
     # inputs
     image_size: int = 32       # square RGB image side
     vision_layers: int = 3     # stride-2 convs: V = (image_size / 2**vision_layers)**2 visual tokens
@@ -50,6 +58,7 @@ class TBDConfig:
     goal_query: bool = False   # "where is the named target?", answered in the prompt before the actions
     goal_offset: bool = False  # with goal_query: the prompt also states (answer - state[:2]) / 2
     agent_query: bool = False  # with goal_offset: "where is the agent?" too, and the offset is taken from that answer
+    obstacle_query: bool = False  # with goal_query: "where is the obstacle?" too (detour world); with goal_offset its offset
     # transformer
     d_model: int = 64
     n_layer: int = 3
@@ -75,6 +84,9 @@ class TBDConfig:
                   (1 <= self.n_d <= B, f"n_d={self.n_d} must lie in [1, B={B}]"),
                   (self.decoding in ("expectation", "argmax", "mode"), f"decoding={self.decoding!r} is not 'expectation', 'argmax' or 'mode'"),
                   (self.mode_window >= 0, f"mode_window={self.mode_window} must be >= 0"),
+                  (0 <= self.temperature < float("inf"), f"temperature={self.temperature} must be finite and >= 0"),
+                  (0 <= self.commit_noise < float("inf"), f"commit_noise={self.commit_noise} must be finite and >= 0"),
+                  (0 <= self.first_commit <= B, f"first_commit={self.first_commit} must lie in [0, B={B}]"),
                   (self.unknown_buckets >= 1, f"unknown_buckets={self.unknown_buckets} must be >= 1"),
                   (self.mask_rule in ("token", "block"), f"mask_rule={self.mask_rule!r} is not 'token' or 'block'"),
                   (0 <= self.target_sigma < float("inf"), f"target_sigma={self.target_sigma} must be finite and >= 0"),
@@ -83,6 +95,7 @@ class TBDConfig:
                   (self.image_size % 2 ** self.vision_layers == 0, f"image_size={self.image_size} is not divisible by 2**vision_layers"),
                   (self.goal_query or not self.goal_offset, "goal_offset=True needs goal_query=True (it is computed from its answer)"),
                   (self.goal_offset or not self.agent_query, "agent_query=True needs goal_offset=True (the offset uses its answer)"),
+                  (self.goal_query or not self.obstacle_query, "obstacle_query=True needs goal_query=True (it is one more query)"),
                   (not self.goal_offset or self.D_s >= 2 or self.agent_query, f"goal_offset needs state[:, :2] to be the agent's position, but D_s={self.D_s}")]
         problems = [msg for ok, msg in checks if not ok]
         if problems:
@@ -128,8 +141,8 @@ def prompt_layout(cfg):
     optional colour queries read only the image, the goal queries the instruction; the actions read their answer.
     One placeholder per action block tells how many action tokens follow (one per token: 25% more compute)."""
     V = (cfg.image_size // 2 ** cfg.vision_layers) ** 2
-    n_q = 2 * cfg.goal_query * (1 + cfg.agent_query)                  # queries: the target's x y (then the agent's)
-    n_ans = n_q + 2 * cfg.goal_offset                                  # their answers, then the offset dx dy
+    n_q = 2 * cfg.goal_query * (1 + cfg.agent_query + cfg.obstacle_query)  # x y of the target (the agent, the obstacle)
+    n_ans = n_q + 2 * cfg.goal_offset * (1 + cfg.obstacle_query)       # their answers, then the offsets dx dy
     spans, at = {}, 0
     for name, n in (("visual", V), ("colour_queries", 2 * len(cfg.ground_colours)), ("State:", 1), ("state", cfg.D_s),
                     (", Task:", 2), ("task", cfg.max_text), ("goal_queries", n_q), ("answer", n_ans),
@@ -232,6 +245,11 @@ def shift_blocks(x0, block_len, anchor_id):
     return torch.cat([anchor, x0[:, :-block_len]], dim=1)
 
 
+def uniform(shape, generator, device):
+    """U(0, 1) draws of `shape` from `generator` (on its own device, then moved), or from torch's global RNG."""
+    return torch.rand(*shape, generator=generator, device=generator.device if generator else device).to(device)
+
+
 def mask_tokens(x0, block_len, mask_id, rule="block", p_full=0.25, p_full_first=0.5, generator=None):
     """Forward process (paper Eq. 1): mask token i of block k with probability t. Returns xt and the mask, [N, K*B].
     'token': t_{k,i} ~ U(0,1) per token, as the paper writes it (each token masked with prob. 1/2 overall).
@@ -239,8 +257,7 @@ def mask_tokens(x0, block_len, mask_id, rule="block", p_full=0.25, p_full_first=
     further p_full_first), since inference starts every block fully masked."""
     N, KB = x0.shape
     K = KB // block_len
-    rand = lambda *s: torch.rand(*s, generator=generator,                   # on the generator's device,
-                                 device=generator.device if generator else x0.device).to(x0.device)   # then moved
+    rand = lambda *s: uniform(s, generator, x0.device)
     if rule == "token":
         t = rand(N, K, block_len)
     elif rule == "block":
@@ -286,28 +303,49 @@ def masked_cross_entropy(logits, target, masked):
 # ----------------------------------------------------------------------------------------------------
 # Decoding (paper Sec. 4.3): confidence-ordered commits and expectation decoding.
 
-def commit_count(remaining, steps_left):
-    """Tokens to commit this step: ceil(remaining / steps_left); the last step commits all."""
+def commit_count(remaining, steps_left, first=0, block_start=False):
+    """Tokens to commit this step: ceil(remaining / steps_left); the last step commits all. first > 0: the first
+    step of a block (when more steps follow) commits only that many, so the rest are decoded knowing them."""
+    if first and block_start and steps_left > 1:
+        return min(first, remaining)
     return -(-remaining // steps_left)
 
 
-def confidence_commit(probs, masked, n):
-    """Commit the n most confident masked tokens (confidence = top bin probability).
-    probs [N, B, N_b], masked [N, B] -> (commit [N, B] bool, argmax tokens [N, B])."""
-    conf, tokens = probs.max(-1)
-    conf = conf.masked_fill(~masked, -1.0)
+def gumbel(shape, generator, device):
+    """Standard Gumbel noise: -log(-log U)."""
+    return -torch.log(-torch.log(uniform(shape, generator, device).clamp(1e-12, 1 - 1e-12)))
+
+
+def confidence_commit(probs, masked, n, temperature=0.0, noise=0.0, generator=None):
+    """Commit n masked tokens, the most confident first (paper Sec. 4.3: confidence = top bin probability).
+    temperature > 0: each token's candidate is a bin sampled from probs^(1 / temperature) (Gumbel-max), and its
+    confidence is that bin's probability; noise > 0 adds Gumbel noise of that scale to the log confidence, so the
+    order is sampled too (MaskGIT). probs [N, B, N_b], masked [N, B] -> (commit [N, B] bool, candidates [N, B])."""
+    if temperature > 0:                        # sample: the way (mode) a token takes is drawn, not averaged
+        logp = probs.clamp_min(1e-30).log()
+        tokens = (logp / temperature + gumbel(probs.shape, generator, probs.device)).argmax(-1)
+        conf = probs.gather(-1, tokens[..., None])[..., 0]
+    else:
+        conf, tokens = probs.max(-1)
+    if noise > 0:
+        conf = conf.clamp_min(1e-30).log() + noise * gumbel(conf.shape, generator, probs.device)
+    conf = conf.masked_fill(~masked, -float("inf"))
     top = conf.topk(n, dim=1).indices
     commit = torch.zeros_like(masked).scatter_(1, top, True) & masked
     return commit, tokens
 
 
-def expectation_decode(probs, centres, window=None):
+def expectation_decode(probs, centres, window=None, around=None):
     """a = sum_x p(x) c(x) over the N_b bins (paper Sec. 4.3). probs [..., N_b] -> [...] in [-1, 1]. With a window,
-    only over the bins within `window` of the argmax, renormalized (mode-local: two modes are never averaged);
-    window = 0 is argmax decoding, the centre of the most likely bin."""
+    only over the bins within `window` of the bin `around` [...] (default: the argmax), renormalized (mode-local:
+    two modes are never averaged); window = 0 is that bin's centre (argmax decoding)."""
     if window is not None:
-        near = (torch.arange(probs.shape[-1], device=probs.device) - probs.argmax(-1, keepdim=True)).abs() <= window
-        probs = probs * near / (probs * near).sum(-1, keepdim=True)
+        at = probs.argmax(-1, keepdim=True) if around is None else around[..., None]
+        near = (torch.arange(probs.shape[-1], device=probs.device) - at).abs() <= window
+        local = probs * near
+        mass = local.sum(-1, keepdim=True)                           # 0 only if the window holds no mass at all:
+        probs = torch.where(mass > 0, local / mass.clamp_min(1e-30),  # then the centre of the bin itself
+                            F.one_hot(at[..., 0], probs.shape[-1]).to(probs.dtype))
     return probs @ centres
 
 
@@ -464,22 +502,27 @@ class TBDVLA(nn.Module):
             raise ValueError(f"got {len(tasks)} tasks for {image.shape[0]} images")
 
     def answer_bins(self, goal, state):
-        """Bins [N, n_ans] of the grounding answer goal [N, 2] (agent_query: [N, 4], then the agent's x y), quantized
-        as at inference, then (goal_offset) of the offset (goal - agent) / 2 from the agent to it, the agent being
-        the answer (agent_query) or state[:2]: arithmetic on the answer, like a calculator's result."""
-        goal = self.centres[to_bins(goal.to(state.device).float().clamp(-1, 1), self.cfg.N_b)]  # as decoded at inference
-        agent = goal[:, 2:4] if self.cfg.agent_query else state[:, :2].float()
-        parts = [goal] + ([(goal[:, :2] - agent) / 2] if self.cfg.goal_offset else [])
-        return to_bins(torch.cat(parts, 1).clamp(-1, 1), self.cfg.N_b)
+        """Bins [N, n_ans] of the grounding answer goal [N, n_q] (the target's x y, then the agent's with agent_query,
+        then the obstacle's with obstacle_query), quantized as at inference, then (goal_offset) the offsets
+        (target - agent) / 2 and (obstacle - agent) / 2, the agent being its answer (agent_query) or state[:2]:
+        arithmetic on the answer, like a calculator's result."""
+        c = self.cfg
+        goal = self.centres[to_bins(goal.to(state.device).float().clamp(-1, 1), c.N_b)]  # as decoded at inference
+        agent = goal[:, 2:4] if c.agent_query else state[:, :2].float()
+        offsets = [goal[:, :2]] + ([goal[:, -2:]] if c.obstacle_query else [])
+        parts = [goal] + ([(xy - agent) / 2 for xy in offsets] if c.goal_offset else [])
+        return to_bins(torch.cat(parts, 1).clamp(-1, 1), c.N_b)
 
     def goal_label(self, batch):
-        """The goal queries' label [N, 2] (agent_query: [N, 4]) from batch['ground.goal'] (and 'ground.agent')."""
+        """The goal queries' label [N, n_q] from batch['ground.goal'] (and 'ground.agent', 'ground.obstacle')."""
         c = self.cfg
-        for key, need in (("ground.goal", c.goal_query), ("ground.agent", c.agent_query)):
-            if need and key not in batch:
-                raise ValueError(f"goal_query / agent_query need the grounding label batch[{key!r}] (where the named target / "
-                                 "the agent is); without grounding labels train with goal_query=False")
-        return torch.cat([batch["ground.goal"]] + ([batch["ground.agent"]] if c.agent_query else []), 1) if c.goal_query else None
+        keys = [k for k, on in (("ground.goal", c.goal_query), ("ground.agent", c.agent_query),
+                                ("ground.obstacle", c.obstacle_query)) if on]
+        for key in keys:
+            if key not in batch:
+                raise ValueError(f"goal_query / agent_query / obstacle_query need the grounding label batch[{key!r}] (where "
+                                 "the named target / the agent / the obstacle is); without them train with goal_query=False")
+        return torch.cat([batch[k] for k in keys], 1) if keys else None
 
     def embed_prefix(self, image, state, tasks, goal=None):
         """Prefix embeddings [N, P, d]: visual tokens, then the embedded prompt. goal [N, 2] in [-1, 1]
@@ -537,17 +580,20 @@ class TBDVLA(nn.Module):
             target = torch.where(present, F.pad(xy, (0, 1)), absent)                    # [N, G, N_b + 1]
             out["ground_loss"] = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
         if c.goal_query:                                                  # "where is the named target?"
-            g = self.bin_logits(h[:, S["goal_queries"]])                   # [N, 2 or 4, N_b]
-            target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)   # [N, 2 or 4, N_b]
+            g = self.bin_logits(h[:, S["goal_queries"]])                   # [N, n_q, N_b]
+            target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)   # [N, n_q, N_b]
             out["ground_loss"] = out.get("ground_loss", 0.0) + F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
         out["loss"] = action_loss + c.ground_weight * out.get("ground_loss", 0.0)
         return out
 
     # ---- inference (paper Sec. 4.3), in the steps ground, prefill, denoise a block, append it ----------
-    def start_chunk(self, obs, horizon, n_d, decoding, frozen):
+    def start_chunk(self, obs, horizon, frozen, decode):
         """Check the arguments, embed the prefix, and set up the chunk: bins [N, K_exec*B] (-1 = still masked)
-        and the committed tokens' probabilities [N, K_exec*B, N_b]; frozen bins [N, F] are committed already."""
-        B, over = self.B, {k: v for k, v in (("n_d", n_d), ("decoding", decoding)) if v is not None}
+        and the committed tokens' probabilities [N, K_exec*B, N_b]; frozen bins [N, F] are committed already.
+        decode: overrides of the config's decoding fields (DECODE_KEYS); returns the config they make."""
+        B, over = self.B, {k: v for k, v in decode.items() if v is not None}
+        if set(over) - set(DECODE_KEYS):
+            raise ValueError(f"unknown decoding options {sorted(set(over) - set(DECODE_KEYS))}; valid: {list(DECODE_KEYS)}")
         c = replace(self.cfg, **over) if over else self.cfg                # checked as in the config
         horizon = c.H_a if horizon is None else horizon
         if not 1 <= horizon <= c.H_p:
@@ -564,26 +610,27 @@ class TBDVLA(nn.Module):
                 raise ValueError(f"frozen must be [N={N}, F] bin ids with F a multiple of D_a and <= {K_exec * B}")
             bins[:, :nf] = frozen
             probs[:, :nf] = F.one_hot(frozen, c.N_b).float()
-        return prefix, state, bins, probs, c.n_d, c.decoding
+        return prefix, state, bins, probs, c
 
     def ground(self, prefix, state, goal=None, cache=None):
-        """Optional (goal_query): one causal pass (written to the cache) answers "where is the named target?" with
-        argmax bins, or `goal` [N, 2] ([N, 4] with the agent's) does (oracle), and the answer goes into the prompt."""
+        """Optional (goal_query): one causal pass (written to the cache) answers "where is the named target?" (and the
+        agent, the obstacle) with argmax bins, or `goal` [N, n_q] does (oracle), and the answer goes into the prompt."""
         if not self.cfg.goal_query:
             return prefix, None, 0
         A, passes = self.span["answer"].start, 0
         if goal is None:
             h = self.forward(prefix[:, :A], list(range(A)), cache, A)
-            goal_bins, passes = self.bin_logits(h[:, self.span["goal_queries"]]).argmax(-1), 1   # [N, 2 or 4]
+            goal_bins, passes = self.bin_logits(h[:, self.span["goal_queries"]]).argmax(-1), 1   # [N, n_q]
         else:
             goal_bins = to_bins(goal.to(prefix.device).float().clamp(-1, 1), self.cfg.N_b)
         answers = self.embed(self.answer_bins(self.centres[goal_bins], state) + self.tok.bin0)   # [N, n_ans, d]
         return torch.cat([prefix[:, :A], answers, prefix[:, self.span["answer"].stop:]], 1), self.centres[goal_bins], passes
 
-    def denoise_block(self, k, bins, probs, n_d, hidden, log):
-        """Denoise block k from [MASK] (but frozen tokens) in n_d passes (paper Sec. 4.3); each commits the most
-        confident masked tokens, the last all. hidden(query [N, B, d]) runs a pass: block k's hidden states."""
-        blk, tok = slice(k * self.B, (k + 1) * self.B), self.tok
+    def denoise_block(self, k, bins, probs, c, hidden, log, generator=None):
+        """Denoise block k from [MASK] (but frozen tokens) in c.n_d passes (paper Sec. 4.3); each commits the most
+        confident masked tokens, the last all (c's temperature, commit_noise and first_commit may sample them).
+        hidden(query [N, B, d]) runs a pass: block k's hidden states."""
+        blk, tok, n_d = slice(k * self.B, (k + 1) * self.B), self.tok, c.n_d
         for s in range(n_d):
             masked = bins[:, blk] < 0                                       # [N, B]
             remaining = int(masked[0].sum())
@@ -591,26 +638,32 @@ class TBDVLA(nn.Module):
                 break
             lg = self.bin_logits(hidden(self.embed(torch.where(masked, tok.MASK, bins[:, blk] + tok.bin0)))).float()
             p = lg.softmax(-1)                                              # [N, B, N_b]
-            commit, best = confidence_commit(p, masked, commit_count(remaining, n_d - s))
+            n = commit_count(remaining, n_d - s, c.first_commit, block_start=s == 0)
+            commit, best = confidence_commit(p, masked, n, c.temperature, c.commit_noise, generator)
             bins[:, blk] = torch.where(commit, best, bins[:, blk])
             probs[:, blk] = torch.where(commit[..., None], p, probs[:, blk])
             log.append({"block": k, "step": s, "tokens": bins.clone(), "logits": lg})
 
-    def finish_chunk(self, bins, probs, decoding, log, goal, grounding_passes):
-        """Decode every committed token to a continuous action: expectation, argmax (window 0) or mode-local."""
-        window = {"expectation": None, "argmax": 0, "mode": self.cfg.mode_window}[decoding]
-        u = expectation_decode(probs, self.centres.float(), window).view(bins.shape[0], -1, self.cfg.D_a)   # [N, K_exec*B] -> [N, K_exec*m, D_a]
+    def finish_chunk(self, bins, probs, c, log, goal, grounding_passes):
+        """Decode every committed token to a continuous action: expectation over its distribution (paper), or
+        the committed bin's centre ('argmax', window 0), or the expectation near the committed bin ('mode'), so
+        that a sampled token's action stays in the mode it was sampled from."""
+        window = {"expectation": None, "argmax": 0, "mode": c.mode_window}[c.decoding]
+        u = expectation_decode(probs, self.centres.float(), window, bins)
+        u = u.view(bins.shape[0], -1, c.D_a)                              # [N, K_exec*B] -> [N, K_exec*m, D_a]
         return {"actions": denormalize(u, self.action_lo, self.action_hi), "tokens": bins, "passes": len(log),
                 "grounding_passes": grounding_passes, "goal": goal, "trace": log, "probs": probs}
 
     @torch.no_grad()
-    def predict_action_chunk(self, obs, horizon=None, n_d=None, decoding=None, frozen=None, goal=None):
+    def predict_action_chunk(self, obs, horizon=None, frozen=None, goal=None, generator=None, **decode):
         """Decode the first `horizon` timesteps of a chunk (paper Sec. 4.3): only the K_exec = ceil(horizon / m)
         blocks needed, left to right, on the prefix KV cache (prefix, anchor, committed blocks). What waits to be
         written rides along with the next denoising pass, so every pass denoises. `frozen` [N, F] (F a multiple
         of D_a): bin ids of the first F tokens, never re-predicted (hard in-painting for real-time chunking).
+        decode: overrides of the config's decoding fields (n_d, decoding, temperature, ...; DECODE_KEYS); a
+        sampling decoder draws from `generator` (a torch.Generator, so that runs repeat) or torch's global RNG.
         -> dict(actions [N, K_exec*m, D_a], tokens, probs (at commit), passes, grounding_passes, goal, trace)"""
-        prefix, state, bins, probs, n_d, decoding = self.start_chunk(obs, horizon, n_d, decoding, frozen)
+        prefix, state, bins, probs, c = self.start_chunk(obs, horizon, frozen, decode)
         cache, log, N = KVCache(len(self.blocks)), [], prefix.shape[0]
         prefix, goal, grounding_passes = self.ground(prefix, state, goal, cache)
         cache.append(range(len(cache.idx), self.P), prefix[:, len(cache.idx):])         # prefill: the prefix
@@ -622,7 +675,7 @@ class TBDVLA(nn.Module):
 
         K_exec = bins.shape[1] // self.B
         for k in range(K_exec):
-            self.denoise_block(k, bins, probs, n_d, lambda q: hidden(k, q), log)
+            self.denoise_block(k, bins, probs, c, lambda q: hidden(k, q), log, generator)
             if k + 1 < K_exec:                                  # append the committed block as clean slot k+1
                 cache.append(self.clean_idx(k + 1), self.embed(bins[:, k * self.B:(k + 1) * self.B] + self.tok.bin0))
-        return self.finish_chunk(bins, probs, decoding, log, goal, grounding_passes)
+        return self.finish_chunk(bins, probs, c, log, goal, grounding_passes)

@@ -71,11 +71,16 @@ model_overrides = {}
 # ------------------------------------------------------------------------------------------------------
 MODEL_KEYS = [f for f in TBDConfig.__dataclass_fields__ if f not in ("words", "ground_colours")]
 MODEL_DEFAULTS = {**{f.name: f.default for f in TBDConfig.__dataclass_fields__.values()}, **reach2d.MODEL_OPTIONS}
+# what --world=X changes in the config above, unless the command line sets it too (its model options, such as
+# the obstacle query and the decoder, are reach2d.WORLD_OPTIONS[X])
+WORLD_DEFAULTS = {"reach2d": {}, "detour": {"max_iters": 7200}}   # the detour world learns slowly (README: The detour world)
 
 
 def configure(config, argv, extra_keys=()):
-    """Apply --key=value overrides to the dict `config`; unknown keys and wrong types are errors."""
+    """Apply --key=value overrides to the dict `config`, then the world's defaults (WORLD_DEFAULTS) to the keys
+    the command line left alone; unknown keys and wrong types are errors."""
     valid = sorted(list(config) + list(extra_keys))
+    given = set()
     for arg in argv:
         if not arg.startswith("--") or "=" not in arg:
             raise SystemExit(f"bad argument {arg!r}: use --key=value. Valid keys: {', '.join(valid)}")
@@ -88,10 +93,13 @@ def configure(config, argv, extra_keys=()):
             pass                                              # a bare word is a string
         default = config[key] if key in config else MODEL_DEFAULTS[key]
         val = _coerce(key, default, val)
+        given.add(key)
         if key in config:
             config[key] = val
         else:
             config["model_overrides"] = {**config["model_overrides"], key: val}
+    if config.get("world") in WORLD_DEFAULTS:
+        config.update({k: v for k, v in WORLD_DEFAULTS[config["world"]].items() if k not in given})
 
 
 def _coerce(key, default, val):
@@ -110,7 +118,7 @@ def to_torch(b, device):
     if "prefix_steps" in b and b["prefix_steps"].any():             # training-time RTC, when switched on
         out["action.prefix_steps"] = t(b["prefix_steps"])
     for src, dst in (("ground_xy", "ground.xy"), ("ground_present", "ground.present"), ("ground_goal", "ground.goal"),
-                     ("ground_agent", "ground.agent")):
+                     ("ground_agent", "ground.agent"), ("ground_obstacle", "ground.obstacle")):
         if src in b:                                  # grounding labels are optional in a dataset file
             out[dst] = t(b[src])
     return out
@@ -205,7 +213,7 @@ def main():
             f"D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: {'yes' if has_goal else 'no'}"
             f"{f', colour labels: {len(colours)}' if colours else ''}")
     elif init_from == "scratch":
-        cfg = TBDConfig.from_dict({**reach2d.MODEL_OPTIONS, **({} if colour_queries else {"ground_colours": ()}),
+        cfg = TBDConfig.from_dict({**reach2d.WORLD_OPTIONS[world], **({} if colour_queries else {"ground_colours": ()}),
                                    **model_overrides})
         model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
         # MinMax statistics from the training data (a sample of training scenes, not the eval seeds)
@@ -318,7 +326,7 @@ def config_snapshot():
 
 
 CONFIG_KEYS = [k for k, v in list(globals().items()) if not k.startswith("_") and isinstance(v, (int, float, bool, str, dict))
-               and k not in ("MODEL_KEYS",)]
+               and k == k.lower()]                      # the config block's globals, not the module's constants
 
 if __name__ == "__main__":
     cfg_dict = {k: globals()[k] for k in CONFIG_KEYS}

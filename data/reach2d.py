@@ -39,6 +39,9 @@ WORLDS = ("reach2d", "detour")
 # the model options this world trains with: its words, and the optional grounding part of the prompt
 # (agent_query: the offset to the goal is taken from where the image shows the agent, not from the state)
 MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True, agent_query=True)
+# the detour world also asks "where is the obstacle?" (and states its offset from the agent), and decodes each
+# token's most likely bin: there it beats the paper's expectation, which averages the two ways round (README)
+WORLD_OPTIONS = {"reach2d": MODEL_OPTIONS, "detour": dict(MODEL_OPTIONS, obstacle_query=True, decoding="argmax")}
 
 
 def _seg_dist(p, a, b):
@@ -145,20 +148,26 @@ class Reach2D:
 
     `perturb` (a data.perturb.Perturbation) changes the world at evaluation time only: the scene, the
     start, the instruction, the camera and background of the renderer, or the policy's image.
-    `world="detour"` puts an obstacle on the way, with two ways around it (data/detour.py)."""
+    `world="detour"` puts an obstacle on the way, with two ways around it (data/detour.py); start_offset > 0
+    moves its start that far off the symmetric line, to the coin's side, where the expert's way is unique."""
 
-    def __init__(self, max_steps=None, perturb=None, world="reach2d"):
+    def __init__(self, max_steps=None, perturb=None, world="reach2d", start_offset=0.0):
         if world not in WORLDS:
             raise ValueError(f"world={world!r} is not one of {WORLDS}")
         if world != "reach2d" and perturb is not None:
             raise ValueError("the perturbation suite runs on the default world only")
-        self.world, self.perturb, self.scene = world, perturb, None
+        if start_offset and world != "detour":
+            raise ValueError("start_offset moves the start off the detour world's symmetric line; world must be 'detour'")
+        self.world, self.perturb, self.scene, self.start_offset = world, perturb, None, start_offset
         self.max_steps = max_steps or (detour.MAX_STEPS if world == "detour" else MAX_STEPS)
 
     def reset(self, seed):
         p = self.perturb
         if self.world == "detour":
-            self.scene = detour.sample_scene(seed)
+            self.scene = s = detour.sample_scene(seed)
+            if self.start_offset:
+                _, normal = detour.geometry(s["obstacle"], s["targets"][s["goal"]])
+                self.scene = dict(s, start=np.clip(s["start"] + s["coin"] * self.start_offset * normal, -1, 1))
         else:
             self.scene = sample_scene(seed) if p is None else p.scene(seed)
         self.seed = seed
@@ -253,7 +262,8 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2], and the
     grounding answers as the image shows them (in the camera's coordinates; the world's without a view):
     ground_xy [n, C, 2] per palette colour, ground_present [n, C], ground_goal [n, 2] for the named target,
-    ground_agent [n, 2] for the agent; goal [n, 2] is the named target in the world, task the instructions.
+    ground_agent [n, 2] for the agent (and, on the detour world, ground_obstacle [n, 2]); goal [n, 2] is the
+    named target in the world, task the instructions.
     world="detour": detour scenes, each rolled out and labelled by the expert
     on its own scene's side (data/detour.py).
     """
@@ -320,7 +330,7 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     return dict(image=image, state=state.astype(np.float32), action=np.stack(actions, 1).astype(np.float32),
                 ground_xy=np.where(present[..., None], drawn(xy), 0.0).astype(np.float32), ground_present=present,
                 ground_goal=drawn(goal), ground_agent=drawn(pos), goal=goal.astype(np.float32), task=tasks,
-                prefix_steps=prefix)
+                prefix_steps=prefix, **({} if obstacles is None else {"ground_obstacle": drawn(obstacles)}))
 
 
 from data import detour  # noqa: E402  (the detour world builds on this module, so it comes last)

@@ -30,3 +30,17 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     robust = [l for l in out.split("### Robustness")[1].split("###")[0].splitlines() if l.startswith("| ") and "level" not in l]
     assert [l.split("|")[1].strip() for l in robust] == list(TYPES)          # every perturbation type, phrasing too
     assert "\n| 4 | " in out.split("### Recorded demonstrations")[1]       # the row of the 4-episode file
+
+
+def test_bench_quick_runs_the_detour_parts(tmp_path):
+    """The decoders side by side and the going-round probes run end to end on the detour world."""
+    r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
+                        "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", "--seeds=0", "--world=detour",
+                        "--part=decoders,detour"], cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    from bench import DECODER_ROWS
+    decoders = r.stdout.split("### Decoders side by side")[1].split("###")[0]
+    assert sum(l.startswith("| ") and "[" in l for l in decoders.splitlines()) == len(DECODER_ROWS)
+    going = r.stdout.split("### The detour world: going round")[1]
+    assert all(f"| 0 | {off:.2f} |" in going for off in (0.0, 0.08, 0.15))
+    assert "on the label's side" in going and going.count("\n| 0 | ") == 4          # 3 starts + the fit row

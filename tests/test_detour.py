@@ -127,3 +127,42 @@ def test_a_chunk_is_read_as_the_side_it_passes_the_obstacle_on():
     assert chunk_side(env, np.tile(axis * 0.05, (16, 1))) == 0              # straight ahead: no side yet
     env.pos = s["obstacle"] + axis * 0.2                                     # past the obstacle: no side to pick
     assert chunk_side(env, np.diff(path[:17], axis=0)) == 0
+
+
+@pytest.mark.parametrize("augment_frac", [0.0, 1.0])
+def test_the_obstacle_answer_is_where_the_image_shows_the_obstacle(monkeypatch, augment_frac):
+    from data import augment as A
+    from test_augment import centroid
+    monkeypatch.setattr(A, "random_sensor", lambda images, rng: images)     # clean pixels, to find the disc
+    b = R.training_batch(np.random.default_rng(4), 16, 16, world="detour", augment_frac=augment_frac)
+    assert b["ground_obstacle"].shape == (16, 2) and "ground_obstacle" not in R.training_batch(np.random.default_rng(4), 2, 16)
+    checked = 0
+    for i in range(16):
+        seen = centroid(b["image"][i], D.OBS_RGB)
+        if np.abs(seen).max() > 0.75 or np.linalg.norm(b["ground_agent"][i] - seen) < D.R_OBS + R.R_AGENT + 0.05:
+            continue                                                     # cut by the border, or the agent on it
+        np.testing.assert_allclose(b["ground_obstacle"][i], seen, atol=0.05)   # within a pixel (0.0625)
+        checked += 1
+    assert checked >= 8
+
+
+def test_the_detour_prompt_asks_where_the_obstacle_is_and_states_its_offset_from_the_agent():
+    import torch
+    from conftest import make_model
+    model = make_model(agent_query=True, obstacle_query=True)
+    spans, c = model.span, model.centres
+    assert spans["goal_queries"].stop - spans["goal_queries"].start == 6      # target, agent, obstacle: x y each
+    assert spans["answer"].stop - spans["answer"].start == 10                 # their answers, then two offsets
+    answer = torch.tensor([[0.3, 0.2, -0.4, 0.6, 0.5, -0.5]])
+    bins = model.answer_bins(answer, torch.zeros(1, 4))[0]
+    agent, obstacle = c[bins[2:4]], c[bins[4:6]]
+    assert ((c[bins[6:8]] - (c[bins[:2]] - agent) / 2).abs() <= 1 / model.cfg.N_b + 1e-6).all()
+    assert ((c[bins[8:10]] - (obstacle - agent) / 2).abs() <= 1 / model.cfg.N_b + 1e-6).all()
+    batch = {"observation.image": torch.zeros(1, 32, 32, 3, dtype=torch.uint8), "observation.state": torch.zeros(1, 4),
+             "task": ["reach the red target"], "action": torch.zeros(1, 16, 2), "ground.goal": answer[:, :2],
+             "ground.agent": answer[:, 2:4]}
+    with pytest.raises(ValueError, match="ground.obstacle"):
+        model.loss(batch)
+    assert model.loss({**batch, "ground.obstacle": answer[:, 4:]})["ground_loss"] > 0
+    with pytest.raises(ValueError, match="obstacle_query"):
+        make_model(goal_query=False, goal_offset=False, obstacle_query=True)

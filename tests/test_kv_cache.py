@@ -8,10 +8,10 @@ from tbd_vla import KVCache, shift_blocks
 
 
 @torch.no_grad()
-def decode_without_cache(model, obs, horizon=None, n_d=None, decoding=None, frozen=None, goal=None):
+def decode_without_cache(model, obs, horizon=None, frozen=None, goal=None, generator=None, **decode):
     """The reference decoder: predict_action_chunk's steps without a KV cache. Every pass runs the whole
     sequence [prefix | anchor, committed blocks < k | noisy block k] from scratch (bench.py times it too)."""
-    prefix, state, bins, probs, n_d, decoding = model.start_chunk(obs, horizon, n_d, decoding, frozen)
+    prefix, state, bins, probs, c = model.start_chunk(obs, horizon, frozen, decode)
     prefix, goal, grounding_passes = model.ground(prefix, state, goal)
     log, P, B = [], model.P, model.B
 
@@ -21,8 +21,8 @@ def decode_without_cache(model, obs, horizon=None, n_d=None, decoding=None, froz
         return model.forward(torch.cat([prefix, model.embed(clean), query], 1), idx)[:, -B:]
 
     for k in range(bins.shape[1] // B):
-        model.denoise_block(k, bins, probs, n_d, lambda q: hidden(k, q), log)
-    return model.finish_chunk(bins, probs, decoding, log, goal, grounding_passes)
+        model.denoise_block(k, bins, probs, c, lambda q: hidden(k, q), log, generator)
+    return model.finish_chunk(bins, probs, c, log, goal, grounding_passes)
 
 
 @settings(deadline=None, max_examples=12)
