@@ -8,6 +8,7 @@ Every success rate is over the same held-out episode seeds (0..episodes-1), with
 Checkpoints are trained with train.py into --runs (reused when they exist) with the same budget each.
 """
 import argparse
+import ast
 import json
 import math
 import os
@@ -58,8 +59,9 @@ def train_run(args, overrides, budget, seed=0, curve=False):
 
 
 def run_eval(model, episodes, **kw):
-    """sample.run_eval on the world that bench.py was asked for (--world)."""
-    return sample.run_eval(model, episodes, world=ARGS.world, **kw)
+    """sample.run_eval on the world that bench.py was asked for (--world), with --decode's decoding options
+    (a row's own options win)."""
+    return sample.run_eval(model, episodes, world=ARGS.world, **{**ARGS.decode, **kw})
 
 
 def pooled(results):
@@ -137,6 +139,8 @@ def part_design(args):
 
 # ---- 1a. decoders side by side on the same checkpoints ----------------------------------------------------
 DECODER_ROWS = [  # (row, decoding options): the paper's rule, its ablation, and the rules that commit to one way
+    ("expectation, n_d=1 (one shot)", dict(decoding="expectation", temperature=0.0, n_d=1)),
+    ("argmax, n_d=1 (one shot)", dict(decoding="argmax", temperature=0.0, n_d=1)),
     ("expectation, n_d=2 (paper)", dict(decoding="expectation", temperature=0.0, n_d=2)),
     ("argmax, n_d=2", dict(decoding="argmax", temperature=0.0, n_d=2)),
     ("mode-local, n_d=2", dict(decoding="mode", temperature=0.0, n_d=2)),
@@ -146,7 +150,10 @@ DECODER_ROWS = [  # (row, decoding options): the paper's rule, its ablation, and
     ("sampled (T=1), mode-local, n_d=2, one token first", dict(decoding="mode", temperature=1.0, n_d=2, first_commit=1)),
     ("sampled (T=1), mode-local, n_d=2, Gumbel order", dict(decoding="mode", temperature=1.0, n_d=2, commit_noise=1.0)),
     ("sampled (T=0.5), mode-local, n_d=2", dict(decoding="mode", temperature=0.5, n_d=2)),
-    ("expectation, n_d=8", dict(decoding="expectation", temperature=0.0, n_d=8)),
+    ("expectation, n_d=4", dict(decoding="expectation", temperature=0.0, n_d=4)),
+    ("argmax, n_d=4", dict(decoding="argmax", temperature=0.0, n_d=4)),
+    ("expectation, n_d=8 (token by token)", dict(decoding="expectation", temperature=0.0, n_d=8)),
+    ("argmax, n_d=8 (token by token)", dict(decoding="argmax", temperature=0.0, n_d=8)),
     ("sampled (T=1), mode-local, n_d=8", dict(decoding="mode", temperature=1.0, n_d=8)),
 ]
 
@@ -235,8 +242,9 @@ def part_detour(args):
     offsets = (0.0, 0.08, 0.15)
     print(f"\n### The detour world: going round (training seeds {args.seeds}, {args.episodes} episodes per cell)\n")
     print("| seed | start off the line | success [95% CI] | obstacle hits | the expert's success from there | "
-          "first chunk's sideways motion after 5 / 8 steps, median (the expert's) |")
-    print("|---|---|---|---|---|---|")
+          "first chunk's sideways motion after 5 / 8 steps towards the expert's side, median (the expert's) | "
+          "the same, abs., after 8 steps |")
+    print("|---|---|---|---|---|---|---|")
     fits = []
     for seed in args.seeds:
         model, _ = train_run(args, {}, args.budget, seed)
@@ -251,7 +259,7 @@ def part_detour(args):
                 scenes.append(env.scene)
             expert_ok = detour.expert_succeeds(scenes, [sc["coin"] for sc in scenes], detour.MAX_STEPS).mean()
             with torch.no_grad():
-                plan = model.predict_action_chunk(to_batch(obs, args.device), horizon=8)["actions"].cpu().numpy()
+                plan = model.predict_action_chunk(to_batch(obs, args.device), horizon=8, **args.decode)["actions"].cpu().numpy()
             start = np.stack([sc["start"] for sc in scenes])
             goal = np.stack([sc["targets"][sc["goal"]] for sc in scenes])
             coin = np.array([sc["coin"] for sc in scenes])
@@ -262,7 +270,8 @@ def part_detour(args):
             side = lambda acts: sideways(start, acts, goal) * coin[:, None]     # towards the expert's side: > 0
             pol, exp = side(plan), side(np.stack(moves, 1))
             print(f"| {seed} | {off:.2f} | {cell(r)} | {r['obstacle']} | {expert_ok:.1%} | {np.median(pol[:, 4]):.3f} / "
-                  f"{np.median(pol[:, 7]):.3f} ({np.median(exp[:, 4]):.3f} / {np.median(exp[:, 7]):.3f}) |", flush=True)
+                  f"{np.median(pol[:, 7]):.3f} ({np.median(exp[:, 4]):.3f} / {np.median(exp[:, 7]):.3f}) | "
+                  f"{np.median(np.abs(pol[:, 7])):.3f} ({np.median(np.abs(exp[:, 7])):.3f}) |", flush=True)
         b = reach2d.training_batch(np.random.default_rng(12345), 512, model.cfg.H_p, world="detour")
         start, goal = b["state"][:, :2].astype(np.float64), b["goal"].astype(np.float64)
         label = sideways(start, b["action"][:, :8].astype(np.float64), goal)
@@ -270,16 +279,21 @@ def part_detour(args):
         batch = {"observation.image": torch.from_numpy(b["image"][pick]), "observation.state": torch.from_numpy(b["state"][pick]),
                  "task": [t for t, k in zip(b["task"], pick) if k]}
         with torch.no_grad():
-            plan = model.predict_action_chunk(batch, horizon=8)["actions"].cpu().numpy()
+            plan = model.predict_action_chunk(batch, horizon=8, **args.decode)["actions"].cpu().numpy()
         ends = label[pick, 7], sideways(start[pick], plan, goal[pick])[:, 7]
+        axis, normal = detour.geometry(b["ground_obstacle"], goal)          # no augmentation: world coordinates
+        rel = start - b["ground_obstacle"]
+        ahead = ((rel * axis).sum(-1) < 0) & (reach2d._seg_dist(b["ground_obstacle"], start, goal) < detour.R_OBS + detour.CLEAR)
+        band = ahead & (np.abs((rel * normal).sum(-1)) <= detour.BAND)      # the coin decides: labels bimodal
         fits.append((seed, pick.mean(), np.median(np.abs(ends[1])), np.median(np.abs(ends[0])),
-                     np.mean(np.sign(ends[1]) == np.sign(ends[0]))))
+                     np.mean(np.sign(ends[1]) == np.sign(ends[0])), band.mean()))
     print("\nThe fit on 512 fresh training frames (seed 12345 of the data stream), on those whose label swerves more "
           "than 0.05 off the straight line to the goal within 8 steps:\n")
-    print("| seed | share of such frames | planned sideways offset after 8 steps, median abs. (the label's) | on the label's side |")
-    print("|---|---|---|---|")
-    for seed, share, plan, lab, right in fits:
-        print(f"| {seed} | {share:.0%} | {plan:.3f} ({lab:.3f}) | {right:.0%} |")
+    print("| seed | share of such frames | planned sideways offset after 8 steps, median abs. (the label's) | on the label's "
+          "side | share of all frames in the band, obstacle ahead (the coin decides) |")
+    print("|---|---|---|---|---|")
+    for seed, share, plan, lab, right, band in fits:
+        print(f"| {seed} | {share:.0%} | {plan:.3f} ({lab:.3f}) | {right:.0%} | {band:.1%} |")
 
 
 # ---- 2. latency and real-time chunking --------------------------------------------------------------
@@ -618,6 +632,21 @@ PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, 
          "robustness": part_robustness, "demos": part_demos, "step_cost": part_step_cost}
 
 
+def parse_decode(ap, text):
+    """'key=value,...' -> {key: value} over tbd_vla.DECODE_KEYS (values are Python literals or bare words)."""
+    from tbd_vla import DECODE_KEYS
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, _, val = item.partition("=")
+        if key not in DECODE_KEYS or not val:
+            ap.error(f"--decode: {item!r} is not key=value with a key from {', '.join(DECODE_KEYS)}")
+        try:
+            out[key] = ast.literal_eval(val)
+        except (ValueError, SyntaxError):
+            out[key] = val
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--part", default=",".join(PARTS), help=f"comma-separated, from {', '.join(PARTS)}")
@@ -636,7 +665,9 @@ def main(argv=None):
     ap.add_argument("--demo_counts", default="250,500,1000,4000,2000",
                     help="demos part: episode counts; the last is trained on every --seeds, the others on the first")
     ap.add_argument("--world", choices=reach2d.WORLDS, default="reach2d", help="the world every part trains and runs on")
+    ap.add_argument("--decode", default="", help="decoding options for every evaluation, e.g. 'temperature=1.0,decoding=mode'")
     args = ap.parse_args(argv)
+    args.decode = parse_decode(ap, args.decode)
     args.device = pick_device(args.device)
     global ARGS
     ARGS = args

@@ -5,6 +5,7 @@
     python sample.py --episodes 200 --json out/eval.json --gif out/rollouts.gif
     python sample.py --perturb=camera --level=3        # robustness: a perturbation at evaluation time only
     python sample.py --ckpt=out/ckpt.pt --world=detour # another world (default: the one it was trained on)
+    python sample.py --decoding=mode --temperature=1   # sample one way per token, act on that way alone
 
 Prints the success rate with its 95% Wilson interval, the median latency per chunk (batch 1) and the
 denoising passes per chunk (counted; plus the one grounding pass); --json writes the same numbers (with

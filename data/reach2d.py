@@ -40,8 +40,8 @@ WORLDS = ("reach2d", "detour")
 # (agent_query: the offset to the goal is taken from where the image shows the agent, not from the state)
 MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True, agent_query=True)
 # the detour world also asks "where is the obstacle?" (and states its offset from the agent), and decodes each
-# token's most likely bin: there it beats the paper's expectation, which averages the two ways round (README)
-WORLD_OPTIONS = {"reach2d": MODEL_OPTIONS, "detour": dict(MODEL_OPTIONS, obstacle_query=True, decoding="argmax")}
+# token's most likely bin, one token per step: there both beat the paper's rule (README: The detour world)
+WORLD_OPTIONS = {"reach2d": MODEL_OPTIONS, "detour": dict(MODEL_OPTIONS, obstacle_query=True, decoding="argmax", n_d=8)}
 
 
 def _seg_dist(p, a, b):

@@ -166,3 +166,13 @@ def test_the_detour_prompt_asks_where_the_obstacle_is_and_states_its_offset_from
     assert model.loss({**batch, "ground.obstacle": answer[:, 4:]})["ground_loss"] > 0
     with pytest.raises(ValueError, match="obstacle_query"):
         make_model(goal_query=False, goal_offset=False, obstacle_query=True)
+
+
+def test_the_detour_world_trains_with_its_own_defaults_unless_the_command_line_says_otherwise():
+    import train
+    config = lambda *argv: train.configure(c := {k: getattr(train, k) for k in train.CONFIG_KEYS}, list(argv)) or c
+    assert config("--world=detour")["max_iters"] == train.WORLD_DEFAULTS["detour"]["max_iters"] != train.max_iters
+    assert config("--world=detour", "--max_iters=5")["max_iters"] == 5
+    assert config()["max_iters"] == train.max_iters
+    assert R.WORLD_OPTIONS["detour"]["obstacle_query"] and not R.WORLD_OPTIONS["reach2d"].get("obstacle_query")
+    assert "MODEL_DEFAULTS" not in train.CONFIG_KEYS and "WORLD_DEFAULTS" not in train.CONFIG_KEYS
