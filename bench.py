@@ -283,7 +283,7 @@ def part_detour(args):
         ends = label[pick, 7], sideways(start[pick], plan, goal[pick])[:, 7]
         axis, normal = detour.geometry(b["ground_obstacle"], goal)          # no augmentation: world coordinates
         rel = start - b["ground_obstacle"]
-        ahead = ((rel * axis).sum(-1) < 0) & (reach2d._seg_dist(b["ground_obstacle"], start, goal) < detour.R_OBS + detour.CLEAR)
+        ahead = ((rel * axis).sum(-1) < 0) & detour.blocked(start, goal, b["ground_obstacle"])
         band = ahead & (np.abs((rel * normal).sum(-1)) <= detour.BAND)      # the coin decides: labels bimodal
         fits.append((seed, pick.mean(), np.median(np.abs(ends[1])), np.median(np.abs(ends[0])),
                      np.mean(np.sign(ends[1]) == np.sign(ends[0])), band.mean()))

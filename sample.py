@@ -331,8 +331,7 @@ def main(argv=None):
         with open(args.json, "w") as f:
             json.dump(r, f, indent=2)
     if args.gif:
-        write_gif(model.cpu(), args.gif, list(range(args.gif_episodes)), world=world,
-                  **{k: v for k, v in decode.items() if v is not None})
+        write_gif(model.cpu(), args.gif, list(range(args.gif_episodes)), world=world, **decode)   # None: the checkpoint's
         print(f"wrote {args.gif}")
     return r
 

@@ -39,14 +39,18 @@ def side_of(pos, obstacle, goal, coin):
     return np.where(np.abs(lateral) > BAND, np.sign(lateral), coin)
 
 
+def blocked(pos, goal, obstacle):
+    """Does the straight line from pos to the goal still pass within R_OBS + CLEAR of the obstacle? [...]"""
+    return R._seg_dist(obstacle, pos, goal) < R_OBS + CLEAR
+
+
 def detour_action(pos, vel, goal, obstacle, coin):
     """Expert displacement [..., 2]: while the straight line to the goal still passes within R_OBS + CLEAR of
     the obstacle, head (with Reach2D's bounded-acceleration controller) for the waypoint beside it on the
     chosen side; after that, for the goal."""
     _, normal = geometry(obstacle, goal)
     side = side_of(pos, obstacle, goal, coin)
-    blocked = R._seg_dist(obstacle, pos, goal) < R_OBS + CLEAR
-    aim = np.where(blocked[..., None], obstacle + side[..., None] * normal * WAYPOINT, goal)
+    aim = np.where(blocked(pos, goal, obstacle)[..., None], obstacle + side[..., None] * normal * WAYPOINT, goal)
     return R.expert_action(pos, vel, aim)
 
 
