@@ -19,8 +19,11 @@ from data import reach2d as R
 
 R_OBS = 0.16                  # obstacle radius
 OBS_RGB = (150, 150, 150)
-WAYPOINT = R_OBS + 0.14       # the expert heads for the point this far to the side of the obstacle's centre
-CLEAR = 0.05                  # ... until the straight line to the goal passes the obstacle with this margin
+# The margins set how closely the expert shaves the obstacle: 0.14 / 0.05 left it 0.09 (1.4 pixels) at the
+# closest, less than a trained policy's drift over the first chunk, so flank hits were most of its failures.
+# 0.20 / 0.10 leave a median 0.15 (2.4 pixels, at least 0.11) at the same episode length (README: The detour world).
+WAYPOINT = R_OBS + 0.20       # the expert heads for the point this far to the side of the obstacle's centre
+CLEAR = 0.10                  # ... until the straight line to the goal passes the obstacle with this margin
 BAND = 0.03                   # within this lateral distance of the symmetric line the coin picks the side
 MAX_STEPS = 70                # a detour is longer than the straight way
 

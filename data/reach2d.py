@@ -39,9 +39,11 @@ WORLDS = ("reach2d", "detour")
 # the model options this world trains with: its words, and the optional grounding part of the prompt
 # (agent_query: the offset to the goal is taken from where the image shows the agent, not from the state)
 MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True, agent_query=True)
-# the detour world also asks "where is the obstacle?" (and states its offset from the agent), and decodes each
-# token's most likely bin, one token per step: there both beat the paper's rule (README: The detour world)
-WORLD_OPTIONS = {"reach2d": MODEL_OPTIONS, "detour": dict(MODEL_OPTIONS, obstacle_query=True, decoding="argmax", n_d=8)}
+# the detour world also asks "where is the obstacle?" (and states its offset from the agent), uses a wider and
+# deeper model, and decodes each token's most likely bin, one token per step: there each beats the Reach2D
+# choice (README: The detour world)
+WORLD_OPTIONS = {"reach2d": MODEL_OPTIONS,
+                 "detour": dict(MODEL_OPTIONS, obstacle_query=True, d_model=96, n_layer=4, decoding="argmax", n_d=8)}
 
 
 def _seg_dist(p, a, b):

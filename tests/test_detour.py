@@ -138,7 +138,12 @@ def test_the_obstacle_answer_is_where_the_image_shows_the_obstacle(monkeypatch, 
     assert b["ground_obstacle"].shape == (16, 2) and "ground_obstacle" not in R.training_batch(np.random.default_rng(4), 2, 16)
     checked = 0
     for i in range(16):
-        seen = centroid(b["image"][i], D.OBS_RGB)
+        image = b["image"][i].copy()
+        px = (np.arange(R.IMG) + 0.5) / R.IMG * 2 - 1
+        gx, gy = np.meshgrid(px, -px)
+        near_agent = np.hypot(gx - b["ground_agent"][i][0], gy - b["ground_agent"][i][1]) < R.R_AGENT + 4 / R.IMG
+        image[near_agent] = 0                                            # the agent's blended rim is grey too
+        seen = centroid(image, D.OBS_RGB)
         if np.abs(seen).max() > 0.75 or np.linalg.norm(b["ground_agent"][i] - seen) < D.R_OBS + R.R_AGENT + 0.05:
             continue                                                     # cut by the border, or the agent on it
         np.testing.assert_allclose(b["ground_obstacle"][i], seen, atol=0.05)   # within a pixel (0.0625)
