@@ -208,7 +208,7 @@ def part_modes(args):
         if model is None:
             continue
         with torch.no_grad():
-            out = model.predict_action_chunk(to_batch(obs, args.device))
+            out = model.decode_chunk(to_batch(obs, args.device))
         p0 = out["probs"][:, :model.cfg.D_a].cpu()                               # [N, D_a, N_b]: timestep 0
         bimodal = sum(two_modes(p) for p in p0.reshape(-1, p0.shape[-1]))
         first = out["trace"][0]["tokens"] >= 0                                   # committed by the first pass
@@ -259,7 +259,7 @@ def part_detour(args):
                 scenes.append(env.scene)
             expert_ok = detour.expert_succeeds(scenes, [sc["coin"] for sc in scenes], detour.MAX_STEPS).mean()
             with torch.no_grad():
-                plan = model.predict_action_chunk(to_batch(obs, args.device), horizon=8, **args.decode)["actions"].cpu().numpy()
+                plan = model.decode_chunk(to_batch(obs, args.device), horizon=8, **args.decode)["actions"].cpu().numpy()
             start = np.stack([sc["start"] for sc in scenes])
             goal = np.stack([sc["targets"][sc["goal"]] for sc in scenes])
             coin = np.array([sc["coin"] for sc in scenes])
@@ -279,7 +279,7 @@ def part_detour(args):
         batch = {"observation.image": torch.from_numpy(b["image"][pick]), "observation.state": torch.from_numpy(b["state"][pick]),
                  "task": [t for t, k in zip(b["task"], pick) if k]}
         with torch.no_grad():
-            plan = model.predict_action_chunk(batch, horizon=8, **args.decode)["actions"].cpu().numpy()
+            plan = model.decode_chunk(batch, horizon=8, **args.decode)["actions"].cpu().numpy()
         ends = label[pick, 7], sideways(start[pick], plan, goal[pick])[:, 7]
         axis, normal = detour.geometry(b["ground_obstacle"], goal)          # no augmentation: world coordinates
         rel = start - b["ground_obstacle"]
@@ -387,7 +387,7 @@ def part_speed(args):
     obs = to_batch([env.reset(0)], args.device)
     c = model.cfg
     reference = tests_module("test_kv_cache").decode_without_cache
-    cached, uncached = model.predict_action_chunk, lambda obs, **kw: reference(model, obs, **kw)
+    cached, uncached = model.decode_chunk, lambda obs, **kw: reference(model, obs, **kw)
     steps = [("baseline: all K blocks, no cache", lambda: uncached(obs, horizon=c.H_p)),
              ("+ decode as needed (ceil(H_a/m) blocks)", lambda: uncached(obs, horizon=c.H_a)),
              ("+ prefix KV cache", lambda: cached(obs, horizon=c.H_a))]
@@ -461,7 +461,7 @@ def part_growth(args):
                "observation.state": torch.zeros(1, 4), "task": ["reach the red target"]}
         with torch.no_grad():
             t_nc = median_ms(lambda: reference(model, obs), args.repeats)
-            t_c = median_ms(lambda: model.predict_action_chunk(obs), args.repeats)
+            t_c = median_ms(lambda: model.decode_chunk(obs), args.repeats)
         print(f"| {model.span['visual'].stop} | {model.P} | {t_nc:.2f} | {t_c:.2f} | {t_nc / t_c:.2f}x |", flush=True)
     # training: one doubled-layout pass against K separate passes of the inference path, same batch
     cached_block_losses = tests_module("test_train_equals_inference").cached_block_losses
@@ -571,14 +571,14 @@ def part_chain(args):
     label, x0 = b["action"], to_bins(normalize(b["action"], model.action_lo, model.action_hi), c.N_b).flatten(1)
     err = lambda a, t: (a - label[:, t]).norm(dim=-1).mean().item()          # mean distance, arena units
     with torch.no_grad():
-        own = model.predict_action_chunk(obs, horizon=c.H_p)["actions"]
+        own = model.decode_chunk(obs, horizon=c.H_p)["actions"]
         print(f"\n### The block chain, open loop ({n} unseen training-distribution frames, seed {args.seeds[0]}; mean "
               f"action error, arena units; one action bin is {(model.action_hi - model.action_lo).max().item() / c.N_b:.4f})\n")
         print("| block | timesteps | own previous blocks | true previous blocks |")
         print("|---|---|---|---|")
         for k in range(c.H_p // c.m):
             t = slice(k * c.m, (k + 1) * c.m)
-            true_ctx = model.predict_action_chunk(obs, horizon=(k + 1) * c.m, frozen=x0[:, : k * model.B] if k else None)
+            true_ctx = model.decode_chunk(obs, horizon=(k + 1) * c.m, frozen=x0[:, : k * model.B] if k else None)
             print(f"| {k} | {k * c.m}-{(k + 1) * c.m - 1} | {err(own[:, t], t):.4f} | {err(true_ctx['actions'][:, t], t):.4f} |")
         print("\nSwap the observation for another scene's, keep the frozen prefix (the true first L actions): how far "
               "do the next H_a actions move, against the move with nothing frozen?\n")
@@ -587,7 +587,7 @@ def part_chain(args):
         other = {k: (v[-1:] + v[:-1] if isinstance(v, list) else torch.roll(v, 1, 0)) for k, v in obs.items()}   # another scene each
         for L in [L for L in args.latencies if L > 0]:
             t = slice(L, L + c.H_a)
-            run = lambda o, fz: model.predict_action_chunk(o, horizon=L + c.H_a, frozen=fz)["actions"][:, t]
+            run = lambda o, fz: model.decode_chunk(o, horizon=L + c.H_a, frozen=fz)["actions"][:, t]
             a, a_sw = run(obs, x0[:, : L * c.D_a]), run(other, x0[:, : L * c.D_a])
             f, f_sw = run(obs, None), run(other, None)
             moved, free = (a - a_sw).norm(dim=-1).mean().item(), (f - f_sw).norm(dim=-1).mean().item()

@@ -24,7 +24,7 @@ import torch
 
 from data import reach2d
 from data.perturb import TYPES, Perturbation
-from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, denormalize, normalize, to_bins
+from tbd_vla import DECODE_KEYS, TBDConfig, TBDPolicy, TBDVLA, denormalize, normalize, to_bins  # noqa: F401 (TBDPolicy: re-exported)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -64,74 +64,6 @@ def load_checkpoint(path, device="cpu"):
     except RuntimeError as e:
         raise ValueError(f"checkpoint {path} does not match its model_args: {str(e)[:300]}") from None
     return model, ckpt
-
-
-# ----------------------------------------------------------------------------------------------------
-# The policy at run time: a LeRobot-style action queue, and real-time chunking around inference latency.
-
-class TBDPolicy:
-    """LeRobot-style wrapper: select_action(obs) serves actions from a queue of H_a and re-plans when the
-    queue is empty; reset() clears it between episodes.
-
-    `latency` (in environment steps) is simulated as a delayed observation: a re-plan at step t sees the
-    observation of step t - latency. rtc picks what happens to the actions executed meanwhile:
-      'none'  - ignore them and execute the new chunk from index 0
-      'naive' - execute the new chunk from index `latency`, without in-painting
-      'rtc'   - freeze them as the chunk's first `latency` timesteps (hard in-painting), execute from there
-    freeze: what stands for an executed action, 'executed' (the bins of the executed value, an expectation
-    that can lie a bin away from the argmax) or 'tokens' (the previous chunk's committed tokens). The
-    first chunk of an episode is planned synchronously: nothing has been executed yet.
-    decode: the decoding options (n_d, decoding, temperature, ...: tbd_vla.DECODE_KEYS; default: the
-    checkpoint's). A sampling decoder draws from the policy's own generator, seeded with `seed`, so an
-    evaluation repeats exactly."""
-
-    def __init__(self, model, H_a=None, latency=0, rtc="rtc", freeze="executed", seed=0, **decode):
-        c = model.cfg
-        self.model, self.H_a, self.decode = model, H_a or c.H_a, decode
-        self.generator = torch.Generator(device=model.action_lo.device).manual_seed(seed)
-        self.latency, self.rtc, self.freeze = latency, rtc, freeze
-        self.trace = None                         # set to a list to record every denoising step
-        for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")), ("freeze", freeze, ("executed", "tokens"))):
-            if v not in ok:
-                raise ValueError(f"{name}={v!r} is not one of {ok}")
-        if not 0 <= latency <= self.H_a or (rtc != "none" and self.H_a + latency > c.H_p):
-            raise ValueError(f"need 0 <= latency <= H_a and H_a + latency <= H_p; got H_a={self.H_a}, "
-                             f"latency={latency}, H_p={c.H_p}")
-        self.reset()
-
-    def reset(self):
-        self.queue, self.history, self.prev_tokens = [], [], None
-        self.passes, self.chunks, self.grounding_passes = 0, 0, 0
-
-    def executed_prefix(self):
-        """Bins [N, latency*D_a] of the last `latency` timesteps executed from the previous chunk (for 'rtc')."""
-        t0, t1, D_a = self.prev_start + self.H_a - self.latency, self.prev_start + self.H_a, self.model.cfg.D_a
-        if self.freeze == "tokens":
-            return self.prev_tokens[:, t0 * D_a: t1 * D_a]
-        executed = normalize(self.prev_actions[:, t0: t1], self.model.action_lo, self.model.action_hi)
-        return to_bins(executed, self.model.cfg.N_b).flatten(1)           # [N, latency, D_a] -> [N, latency*D_a]
-
-    def select_action(self, obs):
-        single = obs["observation.image"].ndim == 3
-        if single:
-            obs = {"observation.image": obs["observation.image"][None], "observation.state": obs["observation.state"][None],
-                   "task": [obs["task"]] if isinstance(obs["task"], str) else obs["task"]}
-        self.history = (self.history + [obs])[-(self.latency + 1):]
-        if not self.queue:
-            first = self.prev_tokens is None
-            start = 0 if first or self.rtc == "none" else self.latency
-            frozen = self.executed_prefix() if not first and self.rtc == "rtc" and self.latency else None
-            out = self.model.predict_action_chunk(obs if first else self.history[0], horizon=start + self.H_a,
-                                                  frozen=frozen, generator=self.generator, **self.decode)
-            self.prev_tokens, self.prev_actions, self.prev_start = out["tokens"], out["actions"], start
-            self.passes, self.chunks = self.passes + out["passes"], self.chunks + 1
-            self.grounding_passes += out["grounding_passes"]
-            if self.trace is not None:
-                self.trace.extend(out["trace"])
-            self.queue = list(out["actions"][:, start: start + self.H_a].unbind(1))
-        a = self.queue.pop(0)
-        return a[0] if single else a
-
 
 
 def pick_device(device):
@@ -209,7 +141,7 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
 
 def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0, world="reach2d",
                      **decode):
-    """Median wall time of one predict_action_chunk call at batch 1, after warm-up (with RTC, the first
+    """Median wall time of one decode_chunk call at batch 1, after warm-up (with RTC, the first
     frozen_steps timesteps are in-painted, as the policy does, so a fully frozen block costs no pass)."""
     frozen = torch.zeros(1, frozen_steps * model.cfg.D_a, dtype=torch.long, device=device) if frozen_steps else None
     env = reach2d.Reach2D(world=world)
@@ -217,7 +149,7 @@ def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="c
     times = []
     for i in range(warmup + repeats):
         t0 = time.perf_counter()
-        model.predict_action_chunk(obs[i % len(obs)], horizon=horizon, frozen=frozen, **decode)
+        model.decode_chunk(obs[i % len(obs)], horizon=horizon, frozen=frozen, **decode)
         if device == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)

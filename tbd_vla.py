@@ -48,7 +48,8 @@ class TBDConfig:
     commit_noise: float = 0.0  # > 0: Gumbel noise of this scale on the log confidence that orders the commits (MaskGIT)
     first_commit: int = 0      # > 0: the first step of each block commits only this many tokens (the way is picked first)
     # inputs
-    image_size: int = 32       # square RGB image side
+    image_size: int = 32       # the model's square RGB input; other sizes are resized to it (prepare_image)
+    cameras: tuple = ()        # camera names, read from observation.images.<name>; () = one, at observation.image
     vision_layers: int = 3     # stride-2 convs: V = (image_size / 2**vision_layers)**2 visual tokens
     max_text: int = 12         # instruction words, one token each (padded with PAD)
     words: tuple = ()          # word vocabulary; a typo of one is read as it, any other word hashes to a bucket
@@ -72,7 +73,7 @@ class TBDConfig:
     target_sigma: float = 2.0  # width (in bins) of the Gaussian soft target over ordered bins; 0 = one-hot (paper)
 
     def __post_init__(self):
-        self.words, self.ground_colours = tuple(self.words), tuple(self.ground_colours)
+        self.words, self.ground_colours, self.cameras = tuple(self.words), tuple(self.ground_colours), tuple(self.cameras)
         for f in fields(self):                  # a config from a file or the command line: check types
             v, want = getattr(self, f.name), type(f.default)
             setattr(self, f.name, float(v) if want is float and type(v) is int else v)
@@ -93,6 +94,8 @@ class TBDConfig:
                   (self.d_model % 8 == 0, f"d_model={self.d_model} must be divisible by 8 (the vision stem's GroupNorm)"),
                   (self.d_model % (2 * self.n_head) == 0, f"d_model={self.d_model} must be divisible by 2*n_head={2 * self.n_head}"),
                   (self.image_size % 2 ** self.vision_layers == 0, f"image_size={self.image_size} is not divisible by 2**vision_layers"),
+                  (len(set(self.cameras)) == len(self.cameras) and all(isinstance(n, str) and n for n in self.cameras),
+                   f"cameras={self.cameras} must be distinct non-empty names"),
                   (self.goal_query or not self.goal_offset, "goal_offset=True needs goal_query=True (it is computed from its answer)"),
                   (self.goal_offset or not self.agent_query, "agent_query=True needs goal_offset=True (the offset uses its answer)"),
                   (self.goal_query or not self.obstacle_query, "obstacle_query=True needs goal_query=True (it is one more query)"),
@@ -140,7 +143,7 @@ def prompt_layout(cfg):
     order of `[visual] State: {state} , Task: {instruction} , Actions: {placeholders}` (paper Sec. 4.1). The
     optional colour queries read only the image, the goal queries the instruction; the actions read their answer.
     One placeholder per action block tells how many action tokens follow (one per token: 25% more compute)."""
-    V = (cfg.image_size // 2 ** cfg.vision_layers) ** 2
+    V = max(1, len(cfg.cameras)) * (cfg.image_size // 2 ** cfg.vision_layers) ** 2   # each camera's tokens in turn
     n_q = 2 * cfg.goal_query * (1 + cfg.agent_query + cfg.obstacle_query)  # x y of the target (the agent, the obstacle)
     n_ans = n_q + 2 * cfg.goal_offset * (1 + cfg.obstacle_query)       # their answers, then the offsets dx dy
     spans, at = {}, 0
@@ -206,6 +209,40 @@ class Tokenizer:
             assert all(len(parts[k]) == s.stop - s.start for k, s in self.spans.items() if k != "visual")
             rows.append([i for k in self.spans if k != "visual" for i in parts[k]])
         return torch.tensor(rows, dtype=torch.long, device=state_bins.device)
+
+
+def image_keys(cfg):
+    """The observation keys the model reads images from: 'observation.image', or one per named camera."""
+    return [f"observation.images.{n}" for n in cfg.cameras] or ["observation.image"]
+
+
+def prepare_image(image, size, key="observation.image"):
+    """The one place images enter the model. Takes this project's uint8 [N, H, W, 3] or LeRobot's float
+    [N, 3, H, W] in [0, 1], and returns float32 [N, 3, size, size] in [0, 1]: an image of another size (or not
+    square) is resized to size x size (cell means when shrinking, bilinear when growing; the aspect ratio is not kept)."""
+    shape = list(getattr(image, "shape", []))
+    if not isinstance(image, torch.Tensor) or image.ndim != 4:
+        raise ValueError(f"{key} must be a tensor [N, H, W, 3] (uint8) or [N, 3, H, W] (float in [0, 1]), got "
+                         f"{getattr(image, 'dtype', type(image).__name__)} {shape}")
+    if image.dtype == torch.uint8:
+        if image.shape[3] != 3:
+            raise ValueError(f"{key}: a uint8 image must be channels-last RGB [N, H, W, 3], got {shape}")
+        x = image.permute(0, 3, 1, 2).to(torch.float32) / 255.0        # [N, H, W, 3] -> [N, 3, H, W]
+    elif image.is_floating_point():
+        if image.shape[1] != 3:
+            raise ValueError(f"{key}: a float image must be channels-first RGB [N, 3, H, W], got {shape}")
+        if not torch.isfinite(image).all():
+            raise ValueError(f"{key} contains NaN or inf")
+        if image.min() < 0 or image.max() > 1:
+            raise ValueError(f"{key}: a float image must lie in [0, 1], got [{image.min():.3g}, {image.max():.3g}] "
+                             "(uint8 pixels are [N, H, W, 3]; divide a float 0-255 image by 255)")
+        x = image.to(torch.float32)
+    else:
+        raise ValueError(f"{key} must be uint8 or floating point, got {image.dtype}")
+    if tuple(x.shape[2:]) != (size, size):                             # shrink: the mean of each cell; grow: bilinear
+        shrink = min(x.shape[2:]) >= size
+        x = F.interpolate(x, size=(size, size), mode="area" if shrink else "bilinear", align_corners=None if shrink else False)
+    return x
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -422,9 +459,9 @@ class VisionEncoder(nn.Module):
         g = torch.linspace(-1, 1, cfg.image_size)
         self.register_buffer("coords", torch.stack(torch.meshgrid(g, g, indexing="ij")), persistent=False)
 
-    def forward(self, image):
-        """image uint8 [N, H, W, 3] -> visual tokens [N, V, d]."""
-        x = image.permute(0, 3, 1, 2).to(self.coords.dtype) / 255.0   # [N, H, W, 3] -> [N, 3, H, W]
+    def forward(self, x):
+        """x [N, 3, S, S] in [0, 1] (from prepare_image) -> visual tokens [N, (S / 2**vision_layers)**2, d]."""
+        x = x.to(self.coords.dtype)
         x = (x - x.mean((2, 3), keepdim=True)) * 4
         x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], 1)
         return self.net(x).flatten(2).transpose(1, 2)                 # [N, d, h', w'] -> [N, V, d]
@@ -454,12 +491,14 @@ class TBDVLA(nn.Module):
         self.B, self.K = cfg.m * cfg.D_a, cfg.H_p // cfg.m
         self.span = self.tok.spans                        # named spans of the prefix (prompt_layout)
         self.P = self.span["placeholders"].stop
-        self.vision = VisionEncoder(cfg)
+        self.vision = VisionEncoder(cfg)                # shared by the cameras; each adds its own learned embedding
         self.embed = nn.Embedding(self.tok.vocab_size, cfg.d_model)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.norm = nn.RMSNorm(cfg.d_model)
         self.head = nn.Linear(cfg.d_model, self.tok.vocab_size, bias=False)
         self.apply(self._init)
+        if cfg.cameras:                                 # which camera a visual token comes from
+            self.camera = nn.Parameter(torch.randn(len(cfg.cameras), cfg.d_model) * 0.02)
         self.head.weight = self.embed.weight          # tied, as in GPT-2: reading a bin and writing it agree
         with torch.no_grad():
             self.embed.weight[self.tok.bin0: self.tok.bin0 + cfg.N_b] = bin_embedding_init(cfg.N_b, cfg.d_model)
@@ -478,9 +517,23 @@ class TBDVLA(nn.Module):
             if getattr(mod, "bias", None) is not None:
                 nn.init.zeros_(mod.bias)
 
-    def set_stats(self, state_lo, state_hi, action_lo, action_hi):
+    def set_stats(self, state_lo, state_hi=None, action_lo=None, action_hi=None):
+        """The MinMax ranges of tokenization: four vectors, or LeRobot's dataset_stats, a dict {"observation.state":
+        {"min": [D_s], "max": [D_s], ...}, "action": {"min": [D_a], "max": [D_a], ...}} (other keys are ignored)."""
+        if isinstance(state_lo, dict):
+            try:
+                (state_lo, state_hi), (action_lo, action_hi) = ((state_lo[f]["min"], state_lo[f]["max"])
+                                                                for f in ("observation.state", "action"))
+            except (KeyError, TypeError):
+                raise ValueError("dataset stats must hold {'observation.state': {'min', 'max'}, 'action': {'min', 'max'}}, "
+                                 f"got keys {sorted(state_lo)}") from None
         for name, v in zip(("state_lo", "state_hi", "action_lo", "action_hi"), (state_lo, state_hi, action_lo, action_hi)):
-            getattr(self, name).copy_(torch.as_tensor(v, dtype=torch.float32))
+            v, buf = torch.as_tensor(v, dtype=torch.float32), getattr(self, name)
+            if v.shape != buf.shape or not torch.isfinite(v).all():
+                raise ValueError(f"stats {name} must be finite, shape {list(buf.shape)}; got {v.tolist()}")
+            buf.copy_(v)
+        if (self.state_lo > self.state_hi).any() or (self.action_lo > self.action_hi).any():
+            raise ValueError("stats: a min exceeds its max")
 
     def bin_logits(self, h, ids=None):
         """Logits over the tokens `ids` (default: the N_b bins, in order) from hidden states [..., d]."""
@@ -490,16 +543,24 @@ class TBDVLA(nn.Module):
         """Layout indices of block slot k in the clean stream (noisy=True: in the noisy stream)."""
         return list(range(self.P + (self.K * noisy + k) * self.B, self.P + (self.K * noisy + k + 1) * self.B))
 
-    def _check_obs(self, image, state, tasks):
-        S = self.cfg.image_size
-        if not isinstance(image, torch.Tensor) or image.dtype != torch.uint8 or tuple(image.shape[1:]) != (S, S, 3):
-            raise ValueError(f"observation.image must be a uint8 tensor [N, {S}, {S}, 3], got "
-                             f"{getattr(image, 'dtype', type(image))} {list(getattr(image, 'shape', []))}")
-        if state.shape != (image.shape[0], self.cfg.D_s) or not torch.isfinite(state).all():
-            raise ValueError(f"observation.state must be finite, [N={image.shape[0]}, D_s={self.cfg.D_s}]; got "
-                             f"{list(state.shape)}" + ("" if torch.isfinite(state).all() else " with NaN or inf"))
-        if len(tasks) != image.shape[0]:
-            raise ValueError(f"got {len(tasks)} tasks for {image.shape[0]} images")
+    def read_obs(self, obs):
+        """Check an observation (or batch) and return (images: one [N, 3, S, S] per camera, state [N, D_s], tasks)."""
+        keys = image_keys(self.cfg)
+        missing = [k for k in keys + ["observation.state", "task"] if k not in obs]
+        if missing:
+            raise ValueError(f"the batch lacks {missing}; this model reads {keys} (cfg.cameras={self.cfg.cameras}), "
+                             f"'observation.state' and 'task'; it holds {sorted(obs)}")
+        images = [prepare_image(obs[k], self.cfg.image_size, k) for k in keys]
+        state, tasks, N = obs["observation.state"], obs["task"], images[0].shape[0]
+        tasks = [tasks] * N if isinstance(tasks, str) else list(tasks)
+        if any(x.shape[0] != N for x in images):
+            raise ValueError(f"the cameras {keys} hold different batch sizes {[x.shape[0] for x in images]}")
+        if not isinstance(state, torch.Tensor) or state.shape != (N, self.cfg.D_s) or not torch.isfinite(state).all():
+            raise ValueError(f"observation.state must be a finite tensor [N={N}, D_s={self.cfg.D_s}]; got "
+                             f"{list(getattr(state, 'shape', []))}" + ("" if torch.isfinite(torch.as_tensor(state)).all() else " with NaN or inf"))
+        if len(tasks) != N:
+            raise ValueError(f"got {len(tasks)} tasks for {N} images")
+        return images, state, tasks
 
     def answer_bins(self, goal, state):
         """Bins [N, n_ans] of the grounding answer goal [N, n_q] (the target's x y, then the agent's with agent_query,
@@ -524,14 +585,15 @@ class TBDVLA(nn.Module):
                                  "the named target / the agent / the obstacle is); without them train with goal_query=False")
         return torch.cat([batch[k] for k in keys], 1) if keys else None
 
-    def embed_prefix(self, image, state, tasks, goal=None):
-        """Prefix embeddings [N, P, d]: visual tokens, then the embedded prompt. goal [N, 2] in [-1, 1]
-        fills the grounding answer (teacher forcing); None leaves MASK there, for predict_action_chunk."""
-        self._check_obs(image, state, tasks)
+    def embed_prefix(self, obs, goal=None):
+        """Prefix embeddings [N, P, d]: each camera's visual tokens (plus its embedding), then the embedded prompt.
+        goal [N, n_q] in [-1, 1] fills the grounding answer (teacher forcing); None leaves MASK there (decode_chunk)."""
+        images, state, tasks = self.read_obs(obs)
+        visual = [self.vision(x) + (self.camera[i] if self.cfg.cameras else 0) for i, x in enumerate(images)]
         state_bins = to_bins(normalize(state.float(), self.state_lo, self.state_hi), self.cfg.N_b)
         answers = None if goal is None or not self.cfg.goal_query else self.answer_bins(goal, state)
         ids = self.tok.prompt_ids(state_bins, tasks, answers)
-        return torch.cat([self.vision(image), self.embed(ids)], 1)
+        return torch.cat(visual + [self.embed(ids)], 1)
 
     def forward(self, x, idx=None, cache=None, n_write=0):
         """Hidden states [N, T, d] of the layout tokens idx (default: all L) with embeddings x [N, T, d], at their
@@ -550,20 +612,29 @@ class TBDVLA(nn.Module):
     def loss(self, batch, generator=None):
         """Masked block-diffusion loss over the doubled layout: all K blocks in one pass (paper Sec. 4.2)."""
         c, tok, S, KB = self.cfg, self.tok, self.span, self.K * self.B
-        action = batch["action"]
+        action, pad = batch["action"], batch.get("action_is_pad")
         if action.ndim != 3 or action.shape[1:] != (c.H_p, c.D_a):
             raise ValueError(f"action must be [N, H_p={c.H_p}, D_a={c.D_a}], got {list(action.shape)}")
+        if pad is not None:                                               # LeRobot: steps past the episode's end
+            if pad.dtype != torch.bool or pad.shape != action.shape[:2]:
+                raise ValueError(f"action_is_pad must be bool [N, H_p={c.H_p}], got {pad.dtype} {list(pad.shape)}")
+            action = action.masked_fill(pad[..., None], 0.0)              # filler: never an input, never a label
         if not torch.isfinite(action).all():
             raise ValueError("action contains NaN or inf")
         goal = self.goal_label(batch)
-        prefix = self.embed_prefix(batch["observation.image"], batch["observation.state"], batch["task"], goal)
+        prefix = self.embed_prefix(batch, goal)
         u = normalize(action, self.action_lo, self.action_hi).reshape(-1, KB)   # [N, H_p, D_a] -> [N, K*B]
-        x0 = to_bins(u, c.N_b)
-        clean = shift_blocks(x0 + tok.bin0, self.B, tok.MASK)
-        noisy, masked = mask_tokens(x0 + tok.bin0, self.B, tok.MASK, c.mask_rule, c.p_full, c.p_full_first, generator)
+        x0 = to_bins(u, c.N_b) + tok.bin0
+        if pad is not None:                                               # [N, H_p] -> [N, K*B], timestep-major
+            pad = pad.to(x0.device).repeat_interleave(c.D_a, 1)
+            x0 = x0.masked_fill(pad, tok.MASK)                            # padded steps read as unknown in both streams
+        clean = shift_blocks(x0, self.B, tok.MASK)
+        noisy, masked = mask_tokens(x0, self.B, tok.MASK, c.mask_rule, c.p_full, c.p_full_first, generator)
         if "action.prefix_steps" in batch:                                # training-time RTC: a given prefix
             masked = in_paint_prefix(masked, batch["action.prefix_steps"] * c.D_a, self.B)
-            noisy = torch.where(masked, tok.MASK, x0 + tok.bin0)          # the same rule, on the new mask
+            noisy = torch.where(masked, tok.MASK, x0)                     # the same rule, on the new mask
+        if pad is not None:
+            masked = masked & ~pad                                        # and carry no loss
         x = torch.cat([prefix, self.embed(clean), self.embed(noisy)], 1)  # [N, L, d]
         h = self.forward(x)
         target = soft_bin_targets(u, c.N_b, c.target_sigma)                # [N, K*B, N_b]
@@ -598,12 +669,10 @@ class TBDVLA(nn.Module):
         horizon = c.H_a if horizon is None else horizon
         if not 1 <= horizon <= c.H_p:
             raise ValueError(f"horizon={horizon} must lie in [1, H_p={c.H_p}]")
-        image, state, tasks = obs["observation.image"], obs["observation.state"], obs["task"]
-        tasks = [tasks] * image.shape[0] if isinstance(tasks, str) else list(tasks)
-        prefix = self.embed_prefix(image, state, tasks)
-        N, K_exec = image.shape[0], -(-horizon // c.m)                      # decode only the blocks needed
-        bins = torch.full((N, K_exec * B), -1, dtype=torch.long, device=image.device)
-        probs = torch.zeros(N, K_exec * B, c.N_b, device=image.device)
+        prefix, state = self.embed_prefix(obs), obs["observation.state"]
+        N, K_exec, dev = prefix.shape[0], -(-horizon // c.m), prefix.device   # decode only the blocks needed
+        bins = torch.full((N, K_exec * B), -1, dtype=torch.long, device=dev)
+        probs = torch.zeros(N, K_exec * B, c.N_b, device=dev)
         if frozen is not None and frozen.shape[1]:                         # an empty prefix freezes nothing
             nf = frozen.shape[1]
             if frozen.shape[0] != N or nf % c.D_a or nf > K_exec * B or frozen.min() < 0 or frozen.max() >= c.N_b:
@@ -655,7 +724,7 @@ class TBDVLA(nn.Module):
                 "grounding_passes": grounding_passes, "goal": goal, "trace": log, "probs": probs}
 
     @torch.no_grad()
-    def predict_action_chunk(self, obs, horizon=None, frozen=None, goal=None, generator=None, **decode):
+    def decode_chunk(self, obs, horizon=None, frozen=None, goal=None, generator=None, **decode):
         """Decode the first `horizon` timesteps of a chunk (paper Sec. 4.3): only the K_exec = ceil(horizon / m)
         blocks needed, left to right, on the prefix KV cache (prefix, anchor, committed blocks). What waits to be
         written rides along with the next denoising pass, so every pass denoises. `frozen` [N, F] (F a multiple
@@ -679,3 +748,89 @@ class TBDVLA(nn.Module):
             if k + 1 < K_exec:                                  # append the committed block as clean slot k+1
                 cache.append(self.clean_idx(k + 1), self.embed(bins[:, k * self.B:(k + 1) * self.B] + self.tok.bin0))
         return self.finish_chunk(bins, probs, c, log, goal, grounding_passes)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The policy at run time: LeRobot's interface (forward, select_action with an action queue, reset,
+# predict_action_chunk), and real-time chunking around inference latency (paper Sec. 4.4).
+
+class TBDPolicy(nn.Module):
+    """A TBDVLA behind LeRobot's policy methods and batch keys ('observation.image' or
+    'observation.images.<name>', 'observation.state', 'task', 'action', optionally 'action_is_pad'):
+      forward(batch) -> (loss, dict of logged floats)       training
+      select_action(obs) -> [N, D_a] (or [D_a])             one action, from a queue of H_a; re-plans when empty
+      predict_action_chunk(obs) -> [N, H_a, D_a]            the next H_a actions, a tensor
+      reset()                                               clears the queue between episodes
+    The full decoder output (tokens, their probabilities, the trace of every pass) is model.decode_chunk's.
+
+    `latency` (in environment steps) is simulated as a delayed observation: a re-plan at step t sees the
+    observation of step t - latency. rtc picks what happens to the actions executed meanwhile:
+      'none'  - ignore them and execute the new chunk from index 0
+      'naive' - execute the new chunk from index `latency`, without in-painting
+      'rtc'   - freeze them as the chunk's first `latency` timesteps (hard in-painting), execute from there
+    freeze: what stands for an executed action, 'executed' (the bins of the executed value, an expectation
+    that can lie a bin away from the argmax) or 'tokens' (the previous chunk's committed tokens). The first
+    chunk of an episode is planned synchronously: nothing has been executed yet. decode: decoding options
+    (DECODE_KEYS; default: the model's). A sampling decoder draws from the policy's own generator, seeded
+    with `seed`, so an evaluation repeats exactly."""
+
+    def __init__(self, model, H_a=None, latency=0, rtc="rtc", freeze="executed", seed=0, **decode):
+        super().__init__()
+        c = model.cfg
+        self.model, self.H_a, self.decode = model, H_a or c.H_a, decode
+        self.generator = torch.Generator(device=model.action_lo.device).manual_seed(seed)
+        self.latency, self.rtc, self.freeze = latency, rtc, freeze
+        self.trace = None                         # set to a list to record every denoising step
+        for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")), ("freeze", freeze, ("executed", "tokens"))):
+            if v not in ok:
+                raise ValueError(f"{name}={v!r} is not one of {ok}")
+        if not 0 <= latency <= self.H_a or (rtc != "none" and self.H_a + latency > c.H_p):
+            raise ValueError(f"need 0 <= latency <= H_a and H_a + latency <= H_p; got H_a={self.H_a}, "
+                             f"latency={latency}, H_p={c.H_p}")
+        self.reset()
+
+    def forward(self, batch):
+        """Training: the masked block-diffusion loss of a batch (TBDVLA.loss) and its parts, for the log."""
+        out = self.model.loss(batch)
+        return out["loss"], {k: v.detach().tolist() if torch.is_tensor(v) else v for k, v in out.items()}
+
+    def reset(self):
+        self.queue, self.history, self.prev_tokens = [], [], None
+        self.passes, self.chunks, self.grounding_passes = 0, 0, 0
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs):
+        """The next H_a actions [N, H_a, D_a] from a batched observation (no queue, no latency)."""
+        out = self.model.decode_chunk(obs, horizon=self.H_a, generator=self.generator, **self.decode)
+        return out["actions"][:, :self.H_a]
+
+    def executed_prefix(self):
+        """Bins [N, latency*D_a] of the last `latency` timesteps executed from the previous chunk (for 'rtc')."""
+        t0, t1, D_a = self.prev_start + self.H_a - self.latency, self.prev_start + self.H_a, self.model.cfg.D_a
+        if self.freeze == "tokens":
+            return self.prev_tokens[:, t0 * D_a: t1 * D_a]
+        executed = normalize(self.prev_actions[:, t0: t1], self.model.action_lo, self.model.action_hi)
+        return to_bins(executed, self.model.cfg.N_b).flatten(1)           # [N, latency, D_a] -> [N, latency*D_a]
+
+    @torch.no_grad()
+    def select_action(self, obs):
+        """One action [N, D_a] for a batched observation, or [D_a] for a single one (state [D_s])."""
+        single = obs["observation.state"].ndim == 1
+        if single:
+            obs = {k: ([v] if isinstance(v, str) else v) if k == "task" else v[None] if k.startswith("observation.") else v
+                   for k, v in obs.items()}
+        self.history = (self.history + [obs])[-(self.latency + 1):]
+        if not self.queue:
+            first = self.prev_tokens is None
+            start = 0 if first or self.rtc == "none" else self.latency
+            frozen = self.executed_prefix() if not first and self.rtc == "rtc" and self.latency else None
+            out = self.model.decode_chunk(obs if first else self.history[0], horizon=start + self.H_a,
+                                          frozen=frozen, generator=self.generator, **self.decode)
+            self.prev_tokens, self.prev_actions, self.prev_start = out["tokens"], out["actions"], start
+            self.passes, self.chunks = self.passes + out["passes"], self.chunks + 1
+            self.grounding_passes += out["grounding_passes"]
+            if self.trace is not None:
+                self.trace.extend(out["trace"])
+            self.queue = list(out["actions"][:, start: start + self.H_a].unbind(1))
+        a = self.queue.pop(0)
+        return a[0] if single else a

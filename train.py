@@ -113,8 +113,11 @@ def _coerce(key, default, val):
 def to_torch(b, device):
     """numpy training batch -> the LeRobot-style batch the model reads."""
     t = lambda x: torch.from_numpy(x).to(device)
-    out = {"observation.image": t(b["image"]), "observation.state": t(b["state"]), "task": b["task"],
-           "action": t(b["action"])}
+    out = {"observation.state": t(b["state"]), "task": b["task"], "action": t(b["action"])}
+    if "images" in b:                                               # several cameras (a dataset file)
+        out.update({f"observation.images.{c}": t(x) for c, x in b["images"].items()})
+    else:
+        out["observation.image"] = t(b["image"])
     if "prefix_steps" in b and b["prefix_steps"].any():             # training-time RTC, when switched on
         out["action.prefix_steps"] = t(b["prefix_steps"])
     for src, dst in (("ground_xy", "ground.xy"), ("ground_present", "ground.present"), ("ground_goal", "ground.goal"),
@@ -205,10 +208,12 @@ def main():
         cfg = TBDConfig.from_dict({"words": words, "ground_colours": colours, "goal_query": has_goal, "goal_offset": offset,
                                    "agent_query": agent,
                                    "D_a": int(a["action"].shape[1]), "D_s": int(a["observation.state"].shape[1]),
-                                   "image_size": int(a["observation.image"].shape[1]), **model_overrides})
+                                   **{k: v for k, v in episodes.EpisodeDataset(a, 1).dims.items() if k not in ("D_a", "D_s")},
+                                   **model_overrides})
         model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
         st, act = a["observation.state"], a["action"]
-        model.set_stats(st.min(0), st.max(0), act.min(0), act.max(0))
+        stats = episodes.file_stats(a)                    # LeRobot's dataset stats if the file carries them
+        model.set_stats(stats) if stats else model.set_stats(st.min(0), st.max(0), act.min(0), act.max(0))
         log(f"dataset {dataset}: {len(act)} frames, {len(np.unique(a['episode_index']))} episodes, D_a={cfg.D_a}, "
             f"D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: {'yes' if has_goal else 'no'}"
             f"{f', colour labels: {len(colours)}' if colours else ''}")
@@ -229,7 +234,7 @@ def main():
             torch.cuda.set_rng_state(ckpt["cuda_rng"][rank], dev)
     cfg = model.cfg
     data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac) if dataset else None
-    if data is not None and data.dims != {"D_a": cfg.D_a, "D_s": cfg.D_s, "image_size": cfg.image_size}:
+    if data is not None and any(v != getattr(cfg, k) for k, v in data.dims.items()):
         raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")
     decay = [p for p in model.parameters() if p.dim() >= 2]
     no_decay = [p for p in model.parameters() if p.dim() < 2]

@@ -2,7 +2,9 @@
 
 One `.npz` file holds every frame of every episode, in episode order, with LeRobot-style keys:
 
-    observation.image  uint8   [F, H, W, 3]   H == W, a multiple of 8
+    observation.image  uint8   [F, H, W, 3]   one camera; H == W, a multiple of 8, is the model's image_size
+    observation.images.<name>                 or several cameras (LeRobot's keys), uint8 [F, H, W, 3] each, of
+                                              any size: the model resizes them to --image_size (default 32)
     observation.state  float32 [F, D_s]       1 <= D_s <= 16
     action             float32 [F, D_a]       1 <= D_a <= 8; the action taken at that frame
     task               str     [F]            the instruction (constant within an episode)
@@ -15,6 +17,8 @@ One `.npz` file holds every frame of every episode, in episode order, with LeRob
     ground.present     bool    [F, C]         whether that colour's target is in the scene
     ground.colours     str     [C]            the C colour words (they become "where is the <colour>?" queries)
     world              str     []             optional: "reach2d" lets train.py evaluate in closed loop
+    stats.<feature>.min / .max  float32 [D]   optional, for observation.state and action: the tokenizer's
+                                              MinMax ranges (LeRobot's dataset stats), instead of the file's own
 
 A training sample is one frame and the chunk of the next H_p actions of its episode; past the episode's
 end the chunk repeats the last action (the agent holds still). Without `ground.goal` the model trains
@@ -22,7 +26,8 @@ without the grounding objective (goal_query=False). Positions in the ground.* ke
 x from -1 (left edge) to 1 (right edge), y from -1 (bottom) to 1 (top); in the toy world these are also
 the world's coordinates. Training-time augmentation of recorded frames (`augment_frac`) shifts the image
 by up to SHIFT_PX pixels (the edge pixels repeat, as in DrQ), moving the ground.* positions with it, and
-adds sensor noise, blur and JPEG. The actions are not changed: a moved camera does not move the robot.
+adds sensor noise, blur and JPEG (with several cameras: the sensor effects only, to each). The actions are not
+changed: a moved camera does not move the robot.
 """
 import os
 
@@ -31,11 +36,27 @@ import numpy as np
 from data import augment as A
 from data import reach2d as R
 
-REQUIRED = {"observation.image": np.uint8, "observation.state": np.float32, "action": np.float32,
-            "episode_index": np.int64, "frame_index": np.int64}
+REQUIRED = {"observation.state": np.float32, "action": np.float32, "episode_index": np.int64, "frame_index": np.int64}
+STATS = ("observation.state", "action")
 LIMITS = {"D_s": 16, "D_a": 8}
 COLOUR_KEYS = ("ground.xy", "ground.present", "ground.colours")
 SHIFT_PX = 2
+
+
+def camera_keys(a):
+    """The image keys of a file: ['observation.image'], or its 'observation.images.<name>' keys (sorted)."""
+    many = sorted(k for k in a if k.startswith("observation.images."))
+    if ("observation.image" in a) == bool(many):
+        raise ValueError("an episode file holds either 'observation.image' (one camera) or 'observation.images.<name>' "
+                         f"keys (several), not {'both' if many else 'neither'}")
+    return many or ["observation.image"]
+
+
+def file_stats(a):
+    """LeRobot-style {feature: {'min', 'max'}} from the file's stats.* keys, or None if it has none."""
+    if not any(k.startswith("stats.") for k in a):
+        return None
+    return {f: {q: a[f"stats.{f}.{q}"] for q in ("min", "max")} for f in STATS}
 
 
 def write_episodes(path, frames):
@@ -66,12 +87,27 @@ def check(a, path="episodes"):
     if "task" not in a or a["task"].dtype.kind != "U":
         raise ValueError(f"{path}: missing key 'task' (one instruction string per frame)")
     F = len(a["action"])
-    for key in list(REQUIRED) + ["task"]:
+    try:
+        cams = camera_keys(a)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    for key in list(REQUIRED) + ["task"] + cams:
         if len(a[key]) != F:
             raise ValueError(f"{path}: {key!r} has {len(a[key])} rows but 'action' has {F}")
-    img = a["observation.image"]
-    if img.ndim != 4 or img.shape[3] != 3 or img.shape[1] != img.shape[2] or img.shape[1] % 8:
+    for key in cams:
+        img = a[key]
+        if img.dtype != np.uint8 or img.ndim != 4 or img.shape[3] != 3:
+            raise ValueError(f"{path}: {key!r} must be uint8 [F, H, W, 3], got {img.dtype} {list(img.shape)}")
+    img = a[cams[0]]
+    if cams == ["observation.image"] and (img.shape[1] != img.shape[2] or img.shape[1] % 8):
         raise ValueError(f"{path}: 'observation.image' must be [F, H, H, 3] with H a multiple of 8, got {list(img.shape)}")
+    for f in STATS:
+        for q in ("min", "max"):
+            key, D = f"stats.{f}.{q}", a[f].shape[1] if a[f].ndim == 2 else -1
+            if any(k.startswith("stats.") for k in a) and (key not in a or a[key].dtype != np.float32 or a[key].shape != (D,)
+                                                           or not np.isfinite(a[key]).all()):
+                raise ValueError(f"{path}: stats need finite float32 [{D}] arrays under every one of "
+                                 f"{[f'stats.{g}.{r}' for g in STATS for r in ('min', 'max')]}; {key!r} is not one")
     for key, name in (("observation.state", "D_s"), ("action", "D_a")):
         if a[key].ndim != 2 or not 1 <= a[key].shape[1] <= LIMITS[name]:
             raise ValueError(f"{path}: {key!r} must be [F, {name}] with 1 <= {name} <= {LIMITS[name]}, got {list(a[key].shape)}")
@@ -114,21 +150,34 @@ class EpisodeDataset:
         self.last = (first + counts - 1)[inverse]      # each frame's episode's last frame (episodes are contiguous)
 
     @property
+    def cameras(self):
+        """Camera names ((): the one camera at 'observation.image')."""
+        return tuple(k[len("observation.images."):] for k in camera_keys(self.a) if k != "observation.image")
+
+    @property
     def dims(self):
-        return {"D_a": self.a["action"].shape[1], "D_s": self.a["observation.state"].shape[1],
-                "image_size": self.a["observation.image"].shape[1]}
+        """What the model must match; image_size only for one square camera (other images are resized)."""
+        d = {"D_a": self.a["action"].shape[1], "D_s": self.a["observation.state"].shape[1], "cameras": self.cameras}
+        return {**d, "image_size": self.a["observation.image"].shape[1]} if not self.cameras else d
 
     def batch(self, rng, n):
         """The same dict as reach2d.training_batch (ground_* only when the file has them)."""
         idx = rng.integers(0, len(self.a["action"]), size=n)
         steps = np.minimum(idx[:, None] + np.arange(self.horizon)[None], self.last[idx][:, None])   # [n, H_p]
-        out = {"image": self.a["observation.image"][idx], "state": self.a["observation.state"][idx],
-               "action": self.a["action"][steps], "task": [str(t) for t in self.a["task"][idx]]}
+        out = {"state": self.a["observation.state"][idx], "action": self.a["action"][steps],
+               "task": [str(t) for t in self.a["task"][idx]]}
+        if self.cameras:                                    # several cameras: {name: [n, H, W, 3]}
+            out["images"] = {c: self.a[f"observation.images.{c}"][idx] for c in self.cameras}
+        else:
+            out["image"] = self.a["observation.image"][idx]
         for key in ("ground.goal", "ground.agent", "ground.xy", "ground.present"):
             if key in self.a:
                 out[key.replace(".", "_")] = self.a[key][idx]       # indexing by an array copies: safe to change
         aug = rng.random(n) < self.augment_frac if self.augment_frac > 0 else np.zeros(n, bool)
-        if aug.any():
+        if aug.any() and self.cameras:                      # several cameras: sensor effects only, no shift
+            for x in out["images"].values():                # (which camera would the ground.* positions follow?)
+                x[aug] = A.random_sensor(x[aug], rng)
+        elif aug.any():
             shifted, moved = shift_images(out["image"][aug], rng, SHIFT_PX)
             out["image"][aug] = A.random_sensor(shifted, rng)
             for key in ("ground_goal", "ground_agent", "ground_xy"):      # the drawn positions move with the image

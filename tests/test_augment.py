@@ -6,7 +6,7 @@ from hypothesis import given, settings, strategies as st
 
 from data import augment as A
 from data import reach2d as R
-from tbd_vla import TBDConfig, Tokenizer
+from tbd_vla import TBDConfig, Tokenizer, one_edit
 
 
 def centroid(image, rgb):
@@ -81,7 +81,10 @@ def test_rephrased_instructions_name_the_goal_colour_and_fit_the_prompt(seed):
         colours = [w for w in task.split() if w in R.COLOUR_NAMES]
         assert colours == [s["colours"][s["goal"]]], task                  # the goal's colour, named once
         assert len(ids) <= tok.cfg.max_text
-        assert sum(i < tok.cfg.unknown_buckets for i in ids) == 1, task     # the made-up word, hashed
+        made_up = [w for w in tok.words_of(task) if w not in tok.word_id]
+        typo = [k for k in R.VOCAB if len(k) >= 3 and one_edit(k, made_up[0])] if len(made_up) == 1 else []
+        assert len(made_up) == 1, task                                       # one made-up word ...
+        assert sum(i < tok.cfg.unknown_buckets for i in ids) == (len(typo) != 1), task   # hashed, unless a typo
 
 
 def test_held_out_phrasings_share_no_form_verb_or_noun_with_training():

@@ -6,12 +6,16 @@ from conftest import make_obs, tiny_config
 from tbd_vla import TBDConfig
 
 
-def test_wrong_image_size_dtype_or_channels(model, obs):
-    for image, msg in ((obs["observation.image"][:, :16], "observation.image must be"),
-                       (obs["observation.image"].float(), "uint8"),
-                       (obs["observation.image"][..., :1], "observation.image must be")):
-        with pytest.raises((ValueError, TypeError), match=msg):
-            model.predict_action_chunk({**obs, "observation.image": image})
+def test_images_in_neither_convention_or_out_of_range_are_refused_by_name(model, obs):
+    img = obs["observation.image"]                                      # uint8 [N, H, W, 3]
+    chw = img.permute(0, 3, 1, 2).float() / 255                         # float [N, 3, H, W] in [0, 1]
+    nan = chw.clone()
+    nan[0, 0, 0, 0] = float("nan")
+    for image, msg in ((img[0], "must be a tensor"), (img.float() / 255, "channels-first"), (img[..., :1], "channels-last"),
+                       (chw * 255, r"must lie in \[0, 1\]"), (nan, "NaN or inf"), (img.int(), "uint8 or floating point"),
+                       (img.numpy(), "must be a tensor")):
+        with pytest.raises(ValueError, match=msg):
+            model.decode_chunk({**obs, "observation.image": image})
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
@@ -19,7 +23,7 @@ def test_nan_or_inf_in_state_or_action(model, obs, bad):
     state = obs["observation.state"].clone()
     state[0, 1] = bad
     with pytest.raises(ValueError, match="NaN or inf"):
-        model.predict_action_chunk({**obs, "observation.state": state})
+        model.decode_chunk({**obs, "observation.state": state})
     action = torch.zeros(3, model.cfg.H_p, model.cfg.D_a)
     action[1, 2, 0] = bad
     with pytest.raises(ValueError, match="NaN or inf"):
@@ -28,18 +32,18 @@ def test_nan_or_inf_in_state_or_action(model, obs, bad):
 
 def test_wrong_state_or_action_shape(model, obs):
     with pytest.raises(ValueError, match="observation.state"):
-        model.predict_action_chunk({**obs, "observation.state": obs["observation.state"][:, :2]})
+        model.decode_chunk({**obs, "observation.state": obs["observation.state"][:, :2]})
     with pytest.raises(ValueError, match="action must be"):
         model.loss({**obs, "action": torch.zeros(3, 8, 2)})
 
 
 def test_empty_or_too_long_instruction(model, obs):
     with pytest.raises(ValueError, match="non-empty"):
-        model.predict_action_chunk({**obs, "task": ["", "a", "b"]})
+        model.decode_chunk({**obs, "task": ["", "a", "b"]})
     with pytest.raises(ValueError, match="24 words, not 1..max_text=12"):
-        model.predict_action_chunk({**obs, "task": ["reach the " + "very " * 20 + "red target"] * 3})
+        model.decode_chunk({**obs, "task": ["reach the " + "very " * 20 + "red target"] * 3})
     with pytest.raises(ValueError, match="0 words"):
-        model.predict_action_chunk({**obs, "task": ["?!", "a", "b"]})
+        model.decode_chunk({**obs, "task": ["?!", "a", "b"]})
 
 
 @pytest.mark.parametrize("kw, msg", [(dict(H_p=15), "not divisible by m"), (dict(H_a=17), "H_a=17"),
@@ -70,7 +74,7 @@ def test_unknown_config_keys_are_named():
 
 def test_a_horizon_outside_the_chunk_is_refused(model, obs):
     with pytest.raises(ValueError, match="horizon"):
-        model.predict_action_chunk(obs, horizon=17)
+        model.decode_chunk(obs, horizon=17)
 
 
 def test_the_computed_offset_needs_a_position_in_the_state():
@@ -93,12 +97,12 @@ def test_an_offset_without_the_goal_query_it_is_computed_from_is_refused():
                                      (dict(decoding="expectaton"), "expectaton")])
 def test_decoder_settings_that_would_silently_change_meaning_are_refused(model, obs, kw, msg):
     with pytest.raises(ValueError, match=msg):
-        model.predict_action_chunk(obs, **kw)
+        model.decode_chunk(obs, **kw)
 
 
 def test_an_empty_frozen_prefix_means_nothing_is_frozen(model, obs):
-    a = model.predict_action_chunk(obs, frozen=torch.zeros(3, 0, dtype=torch.long))
-    assert torch.equal(a["tokens"], model.predict_action_chunk(obs)["tokens"])
+    a = model.decode_chunk(obs, frozen=torch.zeros(3, 0, dtype=torch.long))
+    assert torch.equal(a["tokens"], model.decode_chunk(obs)["tokens"])
 
 
 def test_a_width_the_vision_stem_cannot_normalize_is_refused_in_the_config():
@@ -112,6 +116,6 @@ def test_a_bfloat16_model_decodes(obs):
     float32 commit distributions meet float32 bin centres."""
     from conftest import make_model
     model = make_model().to(torch.bfloat16)
-    out = model.predict_action_chunk(obs, horizon=8)
+    out = model.decode_chunk(obs, horizon=8)
     assert out["actions"].shape == (3, 8, 2) and torch.isfinite(out["actions"].float()).all()
 

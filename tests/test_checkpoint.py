@@ -18,7 +18,7 @@ def test_round_trip_gives_the_same_policy(tmp_path, obs):
     loaded, ckpt = load_checkpoint(path)
     assert ckpt["iter_num"] == 7 and ckpt["format_version"] == FORMAT_VERSION
     assert loaded.cfg == model.cfg
-    a, b = model.predict_action_chunk(obs), loaded.eval().predict_action_chunk(obs)
+    a, b = model.decode_chunk(obs), loaded.eval().decode_chunk(obs)
     assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
 
 

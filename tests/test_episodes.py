@@ -37,7 +37,7 @@ def test_training_on_a_file_with_three_action_dims_works_end_to_end(tmp_path):
     model, _ = load_checkpoint(str(out / "ckpt.pt"))
     assert (model.cfg.D_a, model.cfg.D_s, model.cfg.image_size, model.cfg.goal_query) == (3, 3, 16, False)
     a = load_episodes(path)
-    chunk = model.eval().predict_action_chunk({"observation.image": torch.from_numpy(a["observation.image"][:1]),
+    chunk = model.eval().decode_chunk({"observation.image": torch.from_numpy(a["observation.image"][:1]),
                                                "observation.state": torch.from_numpy(a["observation.state"][:1]),
                                                "task": "pick the cube"})
     assert chunk["actions"].shape == (1, 4, 3) and chunk["grounding_passes"] == 0
@@ -101,3 +101,44 @@ def test_colour_labels_need_all_three_keys(tmp_path):
     del a["ground.present"]
     with pytest.raises(ValueError, match="colour labels need all of"):
         E.check(a)
+
+
+def two_camera_file(tmp_path, with_stats=True):
+    """The gripper world filmed by two cameras of other sizes (LeRobot's keys), with LeRobot-style stats."""
+    frames = gripper_world()
+    rng, F = np.random.default_rng(1), len(frames["action"])
+    frames.pop("observation.image")
+    frames["observation.images.top"] = rng.integers(0, 256, (F, 24, 40, 3), dtype=np.uint8)
+    frames["observation.images.wrist"] = rng.integers(0, 256, (F, 48, 48, 3), dtype=np.uint8)
+    if with_stats:
+        frames.update({"stats.observation.state.min": np.full(3, -5, np.float32), "stats.observation.state.max": np.full(3, 5, np.float32),
+                       "stats.action.min": np.full(3, -2, np.float32), "stats.action.max": np.full(3, 2, np.float32)})
+    write_episodes(tmp_path / "cams.npz", frames)
+    return tmp_path / "cams.npz", frames
+
+
+def test_a_file_with_two_cameras_and_stats_trains_a_two_camera_model(tmp_path):
+    path, frames = two_camera_file(tmp_path)
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "train.py", f"--dataset={path}", f"--out_dir={out}", "--max_iters=2",
+                        "--batch_size=4", "--d_model=32", "--n_layer=1", "--H_p=8", "--H_a=4", "--image_size=16"],
+                       cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    model, _ = load_checkpoint(str(out / "ckpt.pt"))
+    assert model.cfg.cameras == ("top", "wrist") and model.cfg.image_size == 16
+    assert model.action_lo.tolist() == [-2] * 3 and model.state_hi.tolist() == [5] * 3      # the file's stats
+    b = EpisodeDataset(load_episodes(path), 8).batch(np.random.default_rng(0), 2)
+    assert set(b["images"]) == {"top", "wrist"} and b["images"]["top"].shape == (2, 24, 40, 3)
+
+
+@pytest.mark.parametrize("break_it, msg", [
+    (lambda f: f.update({"observation.image": f["observation.images.top"]}), "not both"),
+    (lambda f: f.pop("stats.action.max"), "'stats.action.max' is not one"),
+    (lambda f: f.update({"stats.action.min": np.zeros(2, np.float32)}), "'stats.action.min' is not one"),
+    (lambda f: f.update({"observation.images.top": f["observation.images.top"][..., :1]}), "'observation.images.top' must be uint8"),
+])
+def test_a_malformed_camera_or_stats_key_is_named(tmp_path, break_it, msg):
+    _, frames = two_camera_file(tmp_path)
+    break_it(frames)
+    with pytest.raises(ValueError, match=msg):
+        write_episodes(tmp_path / "bad.npz", frames)

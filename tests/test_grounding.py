@@ -23,20 +23,20 @@ def test_the_goal_queries_never_see_their_answers_but_the_actions_do(model, obs)
 
 @torch.no_grad()
 def test_the_decoder_acts_on_the_argmax_answer_of_one_grounding_pass(model, obs):
-    out = model.predict_action_chunk(obs, horizon=8)
+    out = model.decode_chunk(obs, horizon=8)
     assert out["grounding_passes"] == 1
     x0, xt = setup(model, obs)
     _, pre = layout_logits(model, obs, x0, xt)
     answer = pre[:, model.span["goal_queries"]].argmax(-1)    # [N, 2] bins of the goal queries
     assert torch.equal(out["goal"], model.centres[answer])
-    oracle = model.predict_action_chunk(obs, horizon=8, goal=out["goal"])
+    oracle = model.decode_chunk(obs, horizon=8, goal=out["goal"])
     assert oracle["grounding_passes"] == 0 and torch.equal(oracle["tokens"], out["tokens"])
 
 
 @torch.no_grad()
 def test_a_different_answer_changes_the_actions(model, obs):
-    a = model.predict_action_chunk(obs, horizon=8, goal=torch.full((3, 2), -0.8))
-    b = model.predict_action_chunk(obs, horizon=8, goal=torch.full((3, 2), 0.8))
+    a = model.decode_chunk(obs, horizon=8, goal=torch.full((3, 2), -0.8))
+    b = model.decode_chunk(obs, horizon=8, goal=torch.full((3, 2), 0.8))
     assert not torch.allclose(a["trace"][0]["logits"], b["trace"][0]["logits"], atol=1e-5)
 
 
@@ -64,7 +64,7 @@ def test_with_agent_query_the_offset_comes_from_the_agents_answer_not_the_state(
 def test_agent_query_asks_four_values_and_needs_its_label(obs):
     model = make_model(agent_query=True)
     assert model.span["goal_queries"].stop - model.span["goal_queries"].start == 4
-    assert model.predict_action_chunk(obs)["goal"].shape == (3, 4)
+    assert model.decode_chunk(obs)["goal"].shape == (3, 4)
     batch = {**obs, "action": torch.zeros(3, model.cfg.H_p, model.cfg.D_a), "ground.goal": torch.zeros(3, 2)}
     with pytest.raises(ValueError, match="ground.agent"):
         model.loss(batch)
@@ -89,7 +89,7 @@ def test_the_default_config_is_the_papers_prompt_and_trains_on_plain_lerobot_bat
     obs = make_obs(c)
     out = plain.loss({**obs, "action": torch.zeros(3, c.H_p, c.D_a)})    # no grounding labels needed
     assert "ground_loss" not in out and torch.isfinite(out["loss"])
-    assert plain.predict_action_chunk(obs)["grounding_passes"] == 0
+    assert plain.decode_chunk(obs)["grounding_passes"] == 0
 
 
 def test_bin_embeddings_are_tied_to_the_output_head_and_start_ordered():

@@ -9,7 +9,7 @@ from tbd_vla import KVCache, shift_blocks
 
 @torch.no_grad()
 def decode_without_cache(model, obs, horizon=None, frozen=None, goal=None, generator=None, **decode):
-    """The reference decoder: predict_action_chunk's steps without a KV cache. Every pass runs the whole
+    """The reference decoder: decode_chunk's steps without a KV cache. Every pass runs the whole
     sequence [prefix | anchor, committed blocks < k | noisy block k] from scratch (bench.py times it too)."""
     prefix, state, bins, probs, c = model.start_chunk(obs, horizon, frozen, decode)
     prefix, goal, grounding_passes = model.ground(prefix, state, goal)
@@ -33,7 +33,7 @@ def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, fro
     obs = make_obs(model.cfg, n=2, seed=seed)
     frozen_steps = min(frozen_steps, horizon)
     frozen = torch.randint(0, model.cfg.N_b, (2, frozen_steps * model.cfg.D_a)) if frozen_steps else None
-    a = model.predict_action_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen)
+    a = model.decode_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen)
     b = decode_without_cache(model, obs, horizon=horizon, n_d=n_d, frozen=frozen)
     assert torch.equal(a["tokens"], b["tokens"])
     assert a["passes"] == b["passes"]
@@ -55,7 +55,7 @@ def test_query_passes_never_write_the_cache(model, obs):
         return out
 
     model.forward = spy
-    model.predict_action_chunk(obs, horizon=12, n_d=2)           # 3 blocks, 2 passes each
+    model.decode_chunk(obs, horizon=12, n_d=2)           # 3 blocks, 2 passes each
     P, B = model.P, model.B
     A = model.span["answer"].start
     assert [k for k, _ in lens] == [A, P + B, P + B, P + 2 * B, P + 2 * B, P + 3 * B, P + 3 * B]
@@ -64,7 +64,7 @@ def test_query_passes_never_write_the_cache(model, obs):
 
 def test_the_cache_refuses_indices_that_do_not_match_its_keys(model, obs):
     cache = KVCache(len(model.blocks))
-    model.forward(model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"])[:, :5],
+    model.forward(model.embed_prefix(obs)[:, :5],
                   list(range(5)), cache, n_write=5)
     assert cache.idx == list(range(5))
     with pytest.raises(AssertionError, match="KV cache"):

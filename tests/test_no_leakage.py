@@ -9,7 +9,7 @@ def layout_logits(model, obs, x0, xt, goal=None):
     goal answers teacher-forced to `goal` (default: the centre of the arena)."""
     tok, P, KB = model.tok, model.P, model.K * model.B
     goal = torch.zeros(x0.shape[0], 2) if goal is None else goal
-    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], goal)
+    prefix = model.embed_prefix(obs, goal)
     clean = shift_blocks(x0 + tok.bin0, model.B, tok.MASK)
     x = torch.cat([prefix, model.embed(clean), model.embed(xt)], 1)
     h = model.forward(x)

@@ -14,7 +14,7 @@ from tbd_vla import in_paint_prefix, normalize, to_bins
 def test_frozen_tokens_come_back_exactly_and_are_never_repredicted(model, obs):
     D_a = model.cfg.D_a
     frozen = torch.randint(0, model.cfg.N_b, (3, 3 * D_a))
-    out = model.predict_action_chunk(obs, horizon=12, frozen=frozen)
+    out = model.decode_chunk(obs, horizon=12, frozen=frozen)
     assert torch.equal(out["tokens"][:, :3 * D_a], frozen)
     centres = model.centres[frozen].view(3, 3, D_a)
     expect = (centres + 1) / 2 * (model.action_hi - model.action_lo) + model.action_lo
@@ -26,19 +26,19 @@ def test_a_fully_frozen_block_costs_no_pass(model, obs):
     m, D_a, n_d = model.cfg.m, model.cfg.D_a, model.cfg.n_d
     for frozen_steps, free_blocks in ((m, 2), (m + 1, 2), (2 * m, 1)):
         frozen = torch.randint(0, model.cfg.N_b, (3, frozen_steps * D_a))
-        out = model.predict_action_chunk(obs, horizon=12, frozen=frozen)
+        out = model.decode_chunk(obs, horizon=12, frozen=frozen)
         assert out["passes"] == (3 - frozen_steps // m) * n_d, (frozen_steps, out["passes"])
 
 
 @torch.no_grad()
 def test_in_painted_context_changes_the_free_tokens(model, obs):
-    a = model.predict_action_chunk(obs, horizon=8, frozen=torch.zeros(3, 8, dtype=torch.long))
-    b = model.predict_action_chunk(obs, horizon=8, frozen=torch.full((3, 8), model.cfg.N_b - 1))
+    a = model.decode_chunk(obs, horizon=8, frozen=torch.zeros(3, 8, dtype=torch.long))
+    b = model.decode_chunk(obs, horizon=8, frozen=torch.full((3, 8), model.cfg.N_b - 1))
     assert not torch.equal(a["tokens"][:, 8:], b["tokens"][:, 8:])
 
 
 class Recorder:
-    """Wraps a model and records each predict_action_chunk call."""
+    """Wraps a model and records each decode_chunk call."""
 
     def __init__(self, model):
         self.model, self.cfg, self.calls = model, model.cfg, []
@@ -46,8 +46,8 @@ class Recorder:
     def __getattr__(self, name):                      # action_lo, action_hi, ...: the wrapped model's
         return getattr(self.model, name)
 
-    def predict_action_chunk(self, obs, **kw):
-        out = self.model.predict_action_chunk(obs, **kw)
+    def decode_chunk(self, obs, **kw):
+        out = self.model.decode_chunk(obs, **kw)
         self.calls.append({"obs": obs, "out": out, **kw})
         return out
 

@@ -9,7 +9,7 @@ from tbd_vla import bin_centres, commit_count, confidence_commit, expectation_de
 
 
 def test_sampling_with_a_fixed_generator_repeats_exactly(model, obs):
-    run = lambda seed: model.predict_action_chunk(obs, horizon=16, temperature=1.0, commit_noise=1.0,
+    run = lambda seed: model.decode_chunk(obs, horizon=16, temperature=1.0, commit_noise=1.0,
                                                   generator=torch.Generator().manual_seed(seed))
     a, b, other = run(5), run(5), run(6)
     assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
@@ -17,8 +17,8 @@ def test_sampling_with_a_fixed_generator_repeats_exactly(model, obs):
 
 
 def test_a_temperature_near_zero_gives_the_argmax_decoder(model, obs):
-    greedy = model.predict_action_chunk(obs, horizon=16)
-    cold = model.predict_action_chunk(obs, horizon=16, temperature=1e-6, generator=torch.Generator().manual_seed(0))
+    greedy = model.decode_chunk(obs, horizon=16)
+    cold = model.decode_chunk(obs, horizon=16, temperature=1e-6, generator=torch.Generator().manual_seed(0))
     assert torch.equal(greedy["tokens"], cold["tokens"])
 
 
@@ -59,18 +59,18 @@ def test_a_window_without_mass_decodes_to_the_committed_bins_centre():
 def test_a_sampled_chunks_actions_lie_in_the_bins_it_committed(model, obs, decoding, window):
     """The action of each token is read near the token the decoder committed: a decoder that drew the action's
     bin independently of the commit (or averaged over both modes) fails this on an untrained, spread model."""
-    out = model.predict_action_chunk(obs, horizon=16, temperature=1.0, decoding=decoding,
+    out = model.decode_chunk(obs, horizon=16, temperature=1.0, decoding=decoding,
                                      generator=torch.Generator().manual_seed(0))
     c, lo, hi = model.centres, model.action_lo, model.action_hi
     u = 2 * (out["actions"] - lo) / (hi - lo) - 1                       # back to [-1, 1]
     tokens = out["tokens"].view(u.shape)                               # [N, K_exec*B] -> [N, K_exec*m, D_a]
     N_b = model.cfg.N_b
     assert ((u - c[tokens]).abs() <= window * 2 / N_b + 1e-5).all()
-    assert not torch.equal(tokens, model.predict_action_chunk(obs, horizon=16)["tokens"].view(u.shape))  # it sampled
+    assert not torch.equal(tokens, model.decode_chunk(obs, horizon=16)["tokens"].view(u.shape))  # it sampled
 
 
 def test_first_commit_commits_that_many_tokens_first_in_every_block(model, obs):
-    out = model.predict_action_chunk(obs, horizon=16, n_d=2, first_commit=1)
+    out = model.decode_chunk(obs, horizon=16, n_d=2, first_commit=1)
     committed = [int((t["tokens"][0] >= 0).sum()) for t in out["trace"]]
     B = model.B
     assert committed == [1, B, B + 1, 2 * B, 2 * B + 1, 3 * B, 3 * B + 1, 4 * B]
@@ -79,8 +79,8 @@ def test_first_commit_commits_that_many_tokens_first_in_every_block(model, obs):
 
 def test_without_noise_or_temperature_the_decoder_is_the_papers(model, obs):
     """The new options default off: the same tokens as the confidence-ordered argmax decoder, whatever the generator."""
-    a = model.predict_action_chunk(obs, horizon=16)
-    b = model.predict_action_chunk(obs, horizon=16, temperature=0.0, commit_noise=0.0, generator=torch.Generator().manual_seed(3))
+    a = model.decode_chunk(obs, horizon=16)
+    b = model.decode_chunk(obs, horizon=16, temperature=0.0, commit_noise=0.0, generator=torch.Generator().manual_seed(3))
     assert torch.equal(a["tokens"], b["tokens"])
 
 
@@ -96,8 +96,8 @@ def test_commit_noise_changes_the_order_not_the_candidates():
 
 def test_unknown_decoding_options_are_refused_by_name(model, obs):
     with pytest.raises(ValueError, match="temprature"):
-        model.predict_action_chunk(obs, temprature=1.0)
+        model.decode_chunk(obs, temprature=1.0)
     with pytest.raises(ValueError, match="temperature"):
-        model.predict_action_chunk(obs, temperature=-1.0)
+        model.decode_chunk(obs, temperature=-1.0)
     with pytest.raises(ValueError, match="first_commit"):
-        model.predict_action_chunk(obs, first_commit=99)
+        model.decode_chunk(obs, first_commit=99)

@@ -61,7 +61,7 @@ def test_with_sigma_zero_the_loss_is_the_one_hot_cross_entropy():
     u = normalize(batch["action"], model.action_lo, model.action_hi).reshape(3, -1)
     x0 = to_bins(u, 16)
     _, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, generator=torch.Generator().manual_seed(1))
-    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], batch["ground.goal"])
+    prefix = model.embed_prefix(obs, batch["ground.goal"])
     x = torch.cat([prefix, model.embed(shift_blocks(x0 + model.tok.bin0, model.B, model.tok.MASK)),
                    model.embed(torch.where(masked, model.tok.MASK, x0 + model.tok.bin0))], 1)
     logits = model.bin_logits(model.forward(x)[:, model.P + x0.shape[1]:])

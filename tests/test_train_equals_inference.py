@@ -7,7 +7,7 @@ from test_no_leakage import layout_logits
 
 @torch.no_grad()
 def test_layout_logits_equal_the_cached_block_by_block_decoder(model, obs):
-    """For every pass of predict_action_chunk (n_d = 1 and 2), the doubled layout fed the same context
+    """For every pass of decode_chunk (n_d = 1 and 2), the doubled layout fed the same context
     (committed blocks in the clean stream, the pass's query in noisy slot k) gives the same logits: with
     the answer the decoder grounded itself, and with a raw teacher-forced goal that is no bin centre (the
     training path must quantize it as inference does before it computes the offset)."""
@@ -20,7 +20,7 @@ def test_layout_logits_equal_the_cached_block_by_block_decoder(model, obs):
         raise AssertionError("no raw goal found whose offset bins depend on the quantization")
     for goal in (None, raw):
         for n_d in (1, 2):
-            out = model.predict_action_chunk(obs, horizon=model.cfg.H_p, n_d=n_d, goal=goal)
+            out = model.decode_chunk(obs, horizon=model.cfg.H_p, n_d=n_d, goal=goal)
             trace = out["trace"]
             x0 = out["tokens"]                                         # all K blocks decoded
             for p, lg in enumerate(t["logits"] for t in trace):
@@ -39,7 +39,7 @@ def cached_block_losses(model, obs, x0, xt, masked, target=None):
     [N, K*B, N_b] (default: one-hot on x0)."""
     tok, B = model.tok, model.B
     cache = KVCache(len(model.blocks))
-    prefix = model.embed_prefix(obs["observation.image"], obs["observation.state"], obs["task"], model.goal_label(obs))
+    prefix = model.embed_prefix(obs, model.goal_label(obs))
     anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
     idx = list(range(model.P)) + model.clean_idx(0)
     model.forward(torch.cat([prefix, anchor], 1), idx, cache, len(idx))        # prefill: prefix and anchor
