@@ -1,4 +1,4 @@
-"""Run a trained TBD-VLA policy: checkpoints, the LeRobot-style policy wrapper, closed-loop evaluation.
+"""Run a trained TBD-VLA policy: checkpoints and closed-loop evaluation (the policy, TBDPolicy, is in tbd_vla.py).
 
     python sample.py                                   # 200 episodes, paper defaults (n_d=2, expectation)
     python sample.py --latency=4 --rtc=rtc             # simulated inference latency with real-time chunking
@@ -11,7 +11,7 @@ Prints the success rate with its 95% Wilson interval, the median latency per chu
 denoising passes per chunk (counted; plus the one grounding pass); --json writes the same numbers (with
 how the failures ended and, on the detour world, the side switches), --gif an animation of rollouts that
 shows each chunk being decoded block by block. Also here, for train.py, bench.py and your own loop:
-save_checkpoint / load_checkpoint, and TBDPolicy (select_action, reset).
+save_checkpoint / load_checkpoint (and TBDPolicy, imported from tbd_vla).
 """
 import argparse
 import json
