@@ -1,7 +1,7 @@
 """Reproduce the paper's analyses on the toy world; prints markdown tables.
 
     python bench.py                         # every part (tens of minutes on 2 cores)
-    python bench.py --part=speed,growth     # only some parts: design, latency, speed, growth, training, robustness, demos, step_cost
+    python bench.py --part=speed,growth     # only some parts: design, latency, speed, growth, training, robustness, demos, step_cost, step_profile
     python bench.py --quick                 # tiny budgets, a few minutes; the test suite runs it smaller still
 
 Every success rate is over the same held-out episode seeds (0..episodes-1), with its 95% Wilson interval.
@@ -446,6 +446,117 @@ def part_step_cost(args):
         print(f"| {name} | {model.P} | {1000 * statistics.median(times):.1f} | {statistics.median(times) / first:.2f}x |")
 
 
+def default_training_setup(device, seed=0):
+    """train.py's default model, optimizer and batch source (fresh Reach2D scenes with its data settings)."""
+    import train
+    from train import to_torch
+    torch.manual_seed(seed)
+    model = TBDVLA(TBDConfig.from_dict(reach2d.WORLD_OPTIONS["reach2d"])).to(device).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=train.learning_rate, betas=(0.9, 0.95), weight_decay=train.weight_decay)
+    rng = np.random.default_rng(seed)
+    kw = dict(noise_frac=train.noise_frac, noise_std=train.noise_std, random_vel_frac=train.random_vel_frac,
+              augment_frac=train.augment_frac, rephrase_frac=train.rephrase_frac, filler_frac=train.filler_frac)
+    return model, opt, lambda: to_torch(reach2d.training_batch(rng, train.batch_size, model.cfg.H_p, **kw), device)
+
+
+def timed_step(model, opt, next_batch, loss_fn=None, autocast=None):
+    """One training step as train.py runs it, by phase: data, forward (the loss), backward, clip + AdamW (ms)."""
+    t = [time.perf_counter()]
+    batch = next_batch()
+    t.append(time.perf_counter())
+    with autocast or torch.autocast("cpu", enabled=False):
+        out = (loss_fn or model.loss)(batch)
+    t.append(time.perf_counter())
+    opt.zero_grad(set_to_none=True)
+    out["loss"].backward()
+    t.append(time.perf_counter())
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+    t.append(time.perf_counter())
+    return 1000 * np.diff(t)
+
+
+OP_GROUPS = [("attention (SDPA, forward and backward)", ("scaled_dot_product", "flash_attention")),
+             ("matrix multiplies (linear, bmm)", ("mm", "linear", "matmul")),
+             ("GELU", ("gelu",)), ("convolution and GroupNorm (vision stem)", ("conv", "group_norm")),
+             ("RMSNorm", ("rms_norm",)), ("AdamW and clipping", ("optimizer", "_foreach", "lerp", "addcdiv", "sqrt", "norm")),
+             ("element-wise (mul, add, div, sum, pow, fill)", ("mul", "add", "div", "sub", "neg", "sum", "pow", "fill", "where", "exp")),
+             ("copies (copy_, cat, clone, dtype casts)", ("copy", "cat", "clone", "contiguous")),
+             ("softmax, cross-entropy, log", ("softmax", "nll", "cross_entropy", "log")), ("embedding", ("embedding",))]
+
+
+def op_group(name):
+    """The kind of a profiler op (first matching group of OP_GROUPS, by substring); views and allocations: 'other'."""
+    base = name.split("::")[-1].lower()
+    return next((group for group, keys in OP_GROUPS if any(k in base for k in keys)), "other (views, allocation, autograd)")
+
+
+def part_step_profile(args):
+    """Where one default training step's time goes: phases (data, forward, backward, optimizer), the forward pass
+    by mechanism (module timers), and all ops of forward + backward by kind (torch.profiler, self time)."""
+    import tbd_vla
+    model, opt, next_batch = default_training_setup(args.device)
+    n = 6 if args.quick else args.repeats
+    for _ in range(5):                                                   # warm-up
+        timed_step(model, opt, next_batch)
+    phases = np.array([timed_step(model, opt, next_batch) for _ in range(n)])
+    # the forward pass by mechanism: wall time inside each module (and the soft targets and the head)
+    spent, starts = {}, {}
+
+    def timer(name, mod):
+        mod.register_forward_pre_hook(lambda *_: starts.__setitem__(name, time.perf_counter()))
+        mod.register_forward_hook(lambda *_: spent.__setitem__(name, spent.get(name, 0) + time.perf_counter() - starts[name]))
+    timer("vision stem (conv, GroupNorm)", model.vision)
+    timer("token embedding", model.embed)
+    for blk in model.blocks:
+        timer("attention (qkv, RoPE, SDPA, proj)", blk.attn)
+        timer("MLP (GELU)", blk.mlp)
+    wrap = lambda name, fn: lambda *a, **k: (starts.__setitem__(name, time.perf_counter()), fn(*a, **k),
+                                              spent.__setitem__(name, spent.get(name, 0) + time.perf_counter() - starts[name]))[1]
+    soft, logits = tbd_vla.soft_bin_targets, model.bin_logits
+    tbd_vla.soft_bin_targets, model.bin_logits = wrap("soft targets", soft), wrap("head (bin logits)", logits)
+    fwd = []
+    for _ in range(n):
+        batch = next_batch()
+        t0 = time.perf_counter()
+        model.loss(batch)["loss"].backward()
+        fwd.append(time.perf_counter() - t0)
+        opt.zero_grad(set_to_none=True)
+    tbd_vla.soft_bin_targets, model.bin_logits = soft, logits
+    del model.bin_logits
+    model.vision._forward_pre_hooks.clear(), model.vision._forward_hooks.clear()
+    for m in [model.embed] + [b.attn for b in model.blocks] + [b.mlp for b in model.blocks]:
+        m._forward_pre_hooks.clear(), m._forward_hooks.clear()
+    print(f"\n### One training step, by phase (default recipe, batch 32, median of {n} steps, "
+          f"{torch.get_num_threads()} threads, {args.device})\n")
+    med = np.median(phases, 0)
+    print("| phase | ms | share |\n|---|---|---|")
+    for name, v in zip(("data (training_batch: render, augment, labels)", "forward (the loss)", "backward", "clip + AdamW"), med):
+        print(f"| {name} | {v:.1f} | {v / med.sum():.0%} |")
+    print(f"| **total** | **{med.sum():.1f}** | |")
+    fwd_ms = 1000 * sum(spent.values()) / n
+    print(f"\nInside the forward pass (module timers, ms per step, over {n} steps; the rest of the "
+          f"{med[1]:.1f} ms is masking, tokenizing the prompt and the loss arithmetic):\n")
+    print("| part | ms | share of forward |\n|---|---|---|")
+    for name, v in sorted(spent.items(), key=lambda kv: -kv[1]):
+        print(f"| {name} | {1000 * v / n:.1f} | {1000 * v / n / med[1]:.0%} |")
+    print(f"| (timed parts together) | {fwd_ms:.1f} | {fwd_ms / med[1]:.0%} |")
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(5):
+            timed_step(model, opt, next_batch)
+    groups = {}
+    for e in prof.key_averages():
+        if e.key.startswith(("aten::", "Optimizer", "autograd::")):
+            g = op_group(e.key)
+            groups[g] = [groups.get(g, [0, 0])[0] + e.self_cpu_time_total, groups.get(g, [0, 0])[1] + e.count]
+    total = sum(v[0] for v in groups.values())
+    print(f"\nAll ops of 5 steps (model and optimizer; data excluded) by kind, torch.profiler self CPU time:\n")
+    print("| kind | ms per step | share | calls per step |\n|---|---|---|---|")
+    for g, (us, calls) in sorted(groups.items(), key=lambda kv: -kv[1][0]):
+        print(f"| {g} | {us / 5000:.1f} | {us / total:.0%} | {calls // 5} |")
+
+
 # ---- 4. cost growth ---------------------------------------------------------------------------------
 def part_growth(args):
     print(f"\n### Cost growth: latency per chunk against prefix length (untrained weights, batch 1, median of "
@@ -629,7 +740,8 @@ def part_demos(args):
 ARGS = None                                   # the parsed arguments (run_eval reads the world from them)
 PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, "detour": part_detour, "latency": part_latency, "speed": part_speed, "growth": part_growth,
          "training": part_training, "recipe": part_recipe, "variants": part_variants, "chain": part_chain,
-         "robustness": part_robustness, "demos": part_demos, "step_cost": part_step_cost}
+         "robustness": part_robustness, "demos": part_demos, "step_cost": part_step_cost,
+         "step_profile": part_step_profile}
 
 
 def parse_decode(ap, text):

@@ -44,3 +44,18 @@ def test_bench_quick_runs_the_detour_parts(tmp_path):
     going = r.stdout.split("### The detour world: going round")[1]
     assert all(f"| 0 | {off:.2f} |" in going for off in (0.0, 0.08, 0.15))
     assert "on the label's side" in going and going.count("\n| 0 | ") == 4          # 3 starts + the fit row
+
+
+def test_the_step_profile_splits_a_step_into_phases_mechanisms_and_op_kinds():
+    r = subprocess.run([sys.executable, "bench.py", "--quick", "--part=step_profile"], cwd=ROOT, env=ROOT_ENV,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    phases = r.stdout.split("### One training step, by phase")[1].split("Inside the forward")[0]
+    rows = {l.split("|")[1].strip(): l.split("|")[2].strip() for l in phases.splitlines() if l.startswith("| ") and "---" not in l}
+    parts = [float(v) for k, v in rows.items() if k not in ("phase", "**total**")]
+    assert len(parts) == 4 and abs(sum(parts) - float(rows["**total**"].strip("*"))) < 0.5    # phases add up
+    inside = r.stdout.split("Inside the forward")[1].split("All ops")[0]
+    assert all(k in inside for k in ("attention (qkv, RoPE, SDPA, proj)", "MLP (GELU)", "vision stem", "soft targets"))
+    kinds = r.stdout.split("All ops")[1]
+    shares = [int(l.split("|")[3].strip().rstrip("%")) for l in kinds.splitlines() if l.startswith("| ") and "%" in l]
+    assert "attention (SDPA" in kinds and "matrix multiplies" in kinds and 95 <= sum(shares) <= 105
