@@ -158,6 +158,11 @@ DECODER_ROWS = [  # (row, decoding options): the paper's rule, its ablation, and
 ]
 
 
+def wanted(args, row):
+    """--rows: keep a row whose name contains any of the comma-separated strings ('' keeps every row)."""
+    return not args.rows or any(k in row for k in args.rows.split(","))
+
+
 def part_decoders(args):
     """Every decoding rule on the same default checkpoints (one per training seed), both held-out blocks."""
     print(f"\n### Decoders side by side (world {args.world}; the default checkpoints of training seeds {args.seeds}, "
@@ -166,7 +171,7 @@ def part_decoders(args):
           "side switches | passes/chunk |")
     print("|---|---|---|---|---|---|")
     models = [m for m in (train_run(args, {}, args.budget, s)[0] for s in args.seeds) if m is not None]
-    for name, ev in DECODER_ROWS:
+    for name, ev in filter(lambda r: wanted(args, r[0]), DECODER_ROWS):
         rs = [run_eval(m, args.episodes, device=args.device, **ev) for m in models]
         rs2 = [run_eval(m, args.episodes, device=args.device, seed_offset=10000, **ev) for m in models]
         total = lambda key: f"{sum(r[key] for r in rs)} / {sum(r[key] for r in rs2)}"
@@ -315,7 +320,7 @@ def part_latency(args):
     print("|---|" + "---|" * len(args.latencies))
     results, switches = {}, {}
     for row, over, ev in LATENCY_ROWS:
-        if args.rows and args.rows not in row and (row, over, ev) not in LATENCY_ROWS[:3]:
+        if not wanted(args, row) and (row, over, ev) not in LATENCY_ROWS[:3]:
             continue                                          # --rows picks rows (the three baselines always run)
         trained = [(s, train_run(args, over, args.budget, s)[0]) for s in args.seeds]
         models = [m for _, m in trained if m is not None]
@@ -557,6 +562,71 @@ def part_step_profile(args):
         print(f"| {g} | {us / 5000:.1f} | {us / total:.0%} | {calls // 5} |")
 
 
+def load_module_from(path, name):
+    """Import a file as a module of its own (an older tbd_vla.py, to time side by side with this one)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def part_step_speed(args):
+    """One default training step in several ways, side by side in one process, in turn step by step (so the
+    machine's drift hits them alike), on the same prepared batches (data excluded, timed apart):
+    --before=<an older tbd_vla.py> (today's step), this tbd_vla.py eagerly, with 1 thread, with bf16 autocast,
+    and with the vision stem and the transformer compiled (torch.compile; its compile time apart)."""
+    import contextlib
+    model, opt, next_batch = default_training_setup(args.device)
+    n = 4 if args.quick else args.repeats
+    data_ms = median_ms(next_batch, n, warmup=2)
+    batches = [next_batch() for _ in range(4)]
+    threads = torch.get_num_threads()
+    rows = []                                                        # (name, model, optimizer, step kwargs, context)
+    if args.before:
+        old = load_module_from(args.before, "tbd_vla_before")
+        torch.manual_seed(0)
+        m0 = old.TBDVLA(old.TBDConfig.from_dict(reach2d.WORLD_OPTIONS["reach2d"])).to(args.device).train()
+        m0.load_state_dict(model.state_dict())
+        rows.append((f"before ({os.path.relpath(args.before)}), eager", m0, torch.optim.AdamW(m0.parameters()), {}, contextlib.nullcontext))
+    rows.append(("this tbd_vla.py, eager", model, opt, {}, contextlib.nullcontext))
+
+    @contextlib.contextmanager
+    def one_thread():
+        torch.set_num_threads(1)
+        yield
+        torch.set_num_threads(threads)
+    if threads > 1:
+        rows.append(("this tbd_vla.py, eager, 1 thread", model, opt, {}, one_thread))
+    rows.append(("this tbd_vla.py, bf16 autocast", model, opt, {"autocast": torch.autocast("cpu", dtype=torch.bfloat16)}, contextlib.nullcontext))
+    eager = model.forward, model.vision.forward
+    compiled = torch.compile(model.forward), torch.compile(model.vision.forward)
+
+    @contextlib.contextmanager
+    def use_compiled():
+        model.forward, model.vision.forward = compiled
+        yield
+        del model.forward, model.vision.forward                      # back to the class's methods
+    if not args.quick:
+        t0 = time.perf_counter()
+        with use_compiled():
+            for i in range(3):
+                timed_step(model, opt, lambda: batches[i % 4])
+        compile_s = time.perf_counter() - t0
+        rows.append((f"this tbd_vla.py, vision stem and transformer compiled ({compile_s:.0f} s to compile)", model, opt, {}, use_compiled))
+    times = [[] for _ in rows]
+    for i in range(n + 3):
+        for (name, m, o, kw, ctx), t in zip(rows, times):
+            with ctx():
+                t.append(timed_step(m, o, lambda: batches[i % 4], **kw)[1:].sum())
+    print(f"\n### One default training step, side by side (batch 32, median of {n} steps after 3 warm-up, run in turn; "
+          f"{threads} threads unless said, {args.device}; data apart: {data_ms:.1f} ms per batch)\n")
+    print("| step (model only: forward, backward, clip + AdamW) | ms | speed-up over the first row |\n|---|---|---|")
+    first = statistics.median(times[0][3:])
+    for (name, *_), t in zip(rows, times):
+        print(f"| {name} | {statistics.median(t[3:]):.1f} | {first / statistics.median(t[3:]):.2f}x |")
+
+
 # ---- 4. cost growth ---------------------------------------------------------------------------------
 def part_growth(args):
     print(f"\n### Cost growth: latency per chunk against prefix length (untrained weights, batch 1, median of "
@@ -741,7 +811,7 @@ ARGS = None                                   # the parsed arguments (run_eval r
 PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, "detour": part_detour, "latency": part_latency, "speed": part_speed, "growth": part_growth,
          "training": part_training, "recipe": part_recipe, "variants": part_variants, "chain": part_chain,
          "robustness": part_robustness, "demos": part_demos, "step_cost": part_step_cost,
-         "step_profile": part_step_profile}
+         "step_profile": part_step_profile, "step_speed": part_step_speed}
 
 
 def parse_decode(ap, text):
@@ -766,9 +836,11 @@ def main(argv=None):
     ap.add_argument("--runs", default="runs", help="folder of the checkpoints bench trains and reuses")
     ap.add_argument("--retrain", action="store_true", help="train again even when a checkpoint exists")
     ap.add_argument("--reuse_only", action="store_true", help="train nothing: rows without checkpoints say so")
-    ap.add_argument("--rows", default="", help="latency part: only the rows whose name contains this (and the baselines)")
+    ap.add_argument("--rows", default="", help="decoders and latency parts: only the rows whose name contains one of these "
+                    "comma-separated strings (latency: and the baselines)")
     ap.add_argument("--episodes", type=int, default=None)
     ap.add_argument("--plot", default="docs/latency.png", help="where to draw success against latency ('' = no plot)")
+    ap.add_argument("--before", default="", help="step_speed part: an older tbd_vla.py to time side by side")
     ap.add_argument("--compile", action="store_true", help="add a torch.compile row to the speed breakdown")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--train_args", default="", help="extra train.py flags for every run, e.g. '--max_iters=500'")

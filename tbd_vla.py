@@ -423,7 +423,7 @@ class Attention(nn.Module):
         keys and values are appended to `cache` (a dict), so query-only passes never write it."""
         N, T, d = x.shape
         q, k, v = self.qkv(x).view(N, T, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)  # 3 x [N, h, T, hd]
-        q, k = rope(q, rot), rope(k, rot)
+        q, k = rope(q.contiguous(), rot), rope(k.contiguous(), rot)       # on the strided views of qkv the muls cost more
         past = cache is not None and "k" in cache                     # keys of the cached tokens come first
         k_all, v_all = (torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 2)) if past else (k, v)
         if cache is not None and n_write:

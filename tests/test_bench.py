@@ -59,3 +59,13 @@ def test_the_step_profile_splits_a_step_into_phases_mechanisms_and_op_kinds():
     kinds = r.stdout.split("All ops")[1]
     shares = [int(l.split("|")[3].strip().rstrip("%")) for l in kinds.splitlines() if l.startswith("| ") and "%" in l]
     assert "attention (SDPA" in kinds and "matrix multiplies" in kinds and 95 <= sum(shares) <= 105
+
+
+def test_the_step_speed_part_times_an_older_model_file_beside_this_one():
+    r = subprocess.run([sys.executable, "bench.py", "--quick", "--part=step_speed", f"--before={ROOT}/tbd_vla.py"],
+                       cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    table = r.stdout.split("side by side")[1]
+    rows = [l for l in table.splitlines() if l.startswith("| ") and "x |" in l]
+    assert rows[0].startswith("| before (") and rows[0].endswith("| 1.00x |") and "bf16 autocast" in table
+    assert all(float(l.split("|")[2]) > 0 for l in rows)
