@@ -506,32 +506,38 @@ def part_step_profile(args):
         timed_step(model, opt, next_batch)
     phases = np.array([timed_step(model, opt, next_batch) for _ in range(n)])
     # the forward pass by mechanism: wall time inside each module (and the soft targets and the head)
-    spent, starts = {}, {}
+    spent, starts, handles = {}, {}, []
+
+    def start(name):
+        starts[name] = time.perf_counter()
+
+    def stop(name):
+        spent[name] = spent.get(name, 0) + time.perf_counter() - starts[name]
 
     def timer(name, mod):
-        mod.register_forward_pre_hook(lambda *_: starts.__setitem__(name, time.perf_counter()))
-        mod.register_forward_hook(lambda *_: spent.__setitem__(name, spent.get(name, 0) + time.perf_counter() - starts[name]))
+        handles.extend([mod.register_forward_pre_hook(lambda *_: start(name)), mod.register_forward_hook(lambda *_: stop(name))])
+
+    def timed(name, fn):
+        def run(*a, **k):
+            start(name)
+            out = fn(*a, **k)
+            stop(name)
+            return out
+        return run
     timer("vision stem (conv, GroupNorm)", model.vision)
     timer("token embedding", model.embed)
     for blk in model.blocks:
         timer("attention (qkv, RoPE, SDPA, proj)", blk.attn)
         timer("MLP (GELU)", blk.mlp)
-    wrap = lambda name, fn: lambda *a, **k: (starts.__setitem__(name, time.perf_counter()), fn(*a, **k),
-                                              spent.__setitem__(name, spent.get(name, 0) + time.perf_counter() - starts[name]))[1]
-    soft, logits = tbd_vla.soft_bin_targets, model.bin_logits
-    tbd_vla.soft_bin_targets, model.bin_logits = wrap("soft targets", soft), wrap("head (bin logits)", logits)
-    fwd = []
-    for _ in range(n):
-        batch = next_batch()
-        t0 = time.perf_counter()
-        model.loss(batch)["loss"].backward()
-        fwd.append(time.perf_counter() - t0)
+    soft = tbd_vla.soft_bin_targets
+    tbd_vla.soft_bin_targets, model.bin_logits = timed("soft targets", soft), timed("head (bin logits)", model.bin_logits)
+    for _ in range(n):                                                   # a training step; only the forward is timed
+        model.loss(next_batch())["loss"].backward()
         opt.zero_grad(set_to_none=True)
-    tbd_vla.soft_bin_targets, model.bin_logits = soft, logits
-    del model.bin_logits
-    model.vision._forward_pre_hooks.clear(), model.vision._forward_hooks.clear()
-    for m in [model.embed] + [b.attn for b in model.blocks] + [b.mlp for b in model.blocks]:
-        m._forward_pre_hooks.clear(), m._forward_hooks.clear()
+    tbd_vla.soft_bin_targets = soft
+    del model.bin_logits                                                 # back to the class's method
+    for h in handles:
+        h.remove()
     print(f"\n### One training step, by phase (default recipe, batch 32, median of {n} steps, "
           f"{torch.get_num_threads()} threads, {args.device})\n")
     med = np.median(phases, 0)

@@ -555,9 +555,10 @@ class TBDVLA(nn.Module):
         tasks = [tasks] * N if isinstance(tasks, str) else list(tasks)
         if any(x.shape[0] != N for x in images):
             raise ValueError(f"the cameras {keys} hold different batch sizes {[x.shape[0] for x in images]}")
-        if not isinstance(state, torch.Tensor) or state.shape != (N, self.cfg.D_s) or not torch.isfinite(state).all():
+        finite = isinstance(state, torch.Tensor) and bool(torch.isfinite(state).all())
+        if not finite or state.shape != (N, self.cfg.D_s):
             raise ValueError(f"observation.state must be a finite tensor [N={N}, D_s={self.cfg.D_s}]; got "
-                             f"{list(getattr(state, 'shape', []))}" + ("" if torch.isfinite(torch.as_tensor(state)).all() else " with NaN or inf"))
+                             f"{list(getattr(state, 'shape', []))}" + ("" if finite else " with NaN or inf, or not a tensor"))
         if len(tasks) != N:
             raise ValueError(f"got {len(tasks)} tasks for {N} images")
         return images, state, tasks

@@ -208,7 +208,7 @@ def main():
         cfg = TBDConfig.from_dict({"words": words, "ground_colours": colours, "goal_query": has_goal, "goal_offset": offset,
                                    "agent_query": agent,
                                    "D_a": int(a["action"].shape[1]), "D_s": int(a["observation.state"].shape[1]),
-                                   **{k: v for k, v in episodes.EpisodeDataset(a, 1).dims.items() if k not in ("D_a", "D_s")},
+                                   **{k: v for k, v in episodes.file_dims(a).items() if k not in ("D_a", "D_s")},
                                    **model_overrides})
         model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
         st, act = a["observation.state"], a["action"]

@@ -52,9 +52,21 @@ def camera_keys(a):
     return many or ["observation.image"]
 
 
+def file_dims(a):
+    """What a model trained on the file must match: D_a, D_s, the camera names ((): the one at 'observation.image')
+    and, for that one square camera only, image_size (other images are resized at the model's input)."""
+    cameras = tuple(k[len("observation.images."):] for k in camera_keys(a) if k != "observation.image")
+    d = {"D_a": a["action"].shape[1], "D_s": a["observation.state"].shape[1], "cameras": cameras}
+    return d if cameras else {**d, "image_size": a["observation.image"].shape[1]}
+
+
+def has_stats(a):
+    return any(k.startswith("stats.") for k in a)
+
+
 def file_stats(a):
     """LeRobot-style {feature: {'min', 'max'}} from the file's stats.* keys, or None if it has none."""
-    if not any(k.startswith("stats.") for k in a):
+    if not has_stats(a):
         return None
     return {f: {q: a[f"stats.{f}.{q}"] for q in ("min", "max")} for f in STATS}
 
@@ -101,11 +113,10 @@ def check(a, path="episodes"):
     img = a[cams[0]]
     if cams == ["observation.image"] and (img.shape[1] != img.shape[2] or img.shape[1] % 8):
         raise ValueError(f"{path}: 'observation.image' must be [F, H, H, 3] with H a multiple of 8, got {list(img.shape)}")
-    for f in STATS:
+    for f in STATS if has_stats(a) else ():
         for q in ("min", "max"):
             key, D = f"stats.{f}.{q}", a[f].shape[1] if a[f].ndim == 2 else -1
-            if any(k.startswith("stats.") for k in a) and (key not in a or a[key].dtype != np.float32 or a[key].shape != (D,)
-                                                           or not np.isfinite(a[key]).all()):
+            if key not in a or a[key].dtype != np.float32 or a[key].shape != (D,) or not np.isfinite(a[key]).all():
                 raise ValueError(f"{path}: stats need finite float32 [{D}] arrays under every one of "
                                  f"{[f'stats.{g}.{r}' for g in STATS for r in ('min', 'max')]}; {key!r} is not one")
     for key, name in (("observation.state", "D_s"), ("action", "D_a")):
@@ -148,17 +159,11 @@ class EpisodeDataset:
         _, first, inverse, counts = np.unique(arrays["episode_index"], return_index=True, return_inverse=True,
                                               return_counts=True)
         self.last = (first + counts - 1)[inverse]      # each frame's episode's last frame (episodes are contiguous)
-
-    @property
-    def cameras(self):
-        """Camera names ((): the one camera at 'observation.image')."""
-        return tuple(k[len("observation.images."):] for k in camera_keys(self.a) if k != "observation.image")
+        self.cameras = file_dims(arrays)["cameras"]    # (): the one camera at 'observation.image'
 
     @property
     def dims(self):
-        """What the model must match; image_size only for one square camera (other images are resized)."""
-        d = {"D_a": self.a["action"].shape[1], "D_s": self.a["observation.state"].shape[1], "cameras": self.cameras}
-        return {**d, "image_size": self.a["observation.image"].shape[1]} if not self.cameras else d
+        return file_dims(self.a)
 
     def batch(self, rng, n):
         """The same dict as reach2d.training_batch (ground_* only when the file has them)."""
