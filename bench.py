@@ -2,7 +2,7 @@
 
     python bench.py                         # every part (tens of minutes on 2 cores)
     python bench.py --part=speed,growth     # only some parts: design, latency, speed, growth, training, robustness, demos, step_cost, step_profile
-    python bench.py --quick                 # tiny budgets, a few minutes; the test suite runs it smaller still
+    python bench.py --quick                 # a smoke run of every part (tiny models, 2 steps, 3 episodes)
 
 Every success rate is over the same held-out episode seeds (0..episodes-1), with its 95% Wilson interval.
 Checkpoints are trained with train.py into --runs (reused when they exist) with the same budget each.
@@ -23,7 +23,7 @@ import torch
 import sample
 from data import reach2d
 from sample import load_checkpoint, pick_device, to_batch, wilson_interval
-from tbd_vla import TBDConfig, TBDVLA, denormalize, expectation_decode
+from tbd_vla import KVCache, TBDConfig, TBDVLA, denormalize, expectation_decode, goal_label, masked_cross_entropy
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 
@@ -61,6 +61,7 @@ def train_run(args, overrides, budget, seed=0, curve=False):
 def run_eval(model, episodes, **kw):
     """sample.run_eval on the world that bench.py was asked for (--world), with --decode's decoding options
     (a row's own options win)."""
+    kw.setdefault("latency_repeats", ARGS.repeats // 2)         # --quick: a smoke figure, not a timing
     return sample.run_eval(model, episodes, world=ARGS.world, **{**ARGS.decode, **kw})
 
 
@@ -79,6 +80,11 @@ def time_to(curve, target, steps=False):
     if hit is None:
         return "not reached"
     return str(hit["iter"]) if steps else f"{hit['train_seconds']:.0f} s (step {hit['iter']})"
+
+
+def block_headers(args):
+    """The two held-out blocks' column headers, for the episode count in use."""
+    return f"seeds 0-{args.episodes - 1} | seeds 10000-{10000 + args.episodes - 1}"
 
 
 def cell(r):
@@ -379,20 +385,13 @@ def plot_latency(results, path, size=(420, 300)):
 
 
 
-def tests_module(name):
-    """A module of tests/: the reference implementations the speed tables compare against live there."""
-    if os.path.join(ROOT, "tests") not in sys.path:
-        sys.path.insert(0, os.path.join(ROOT, "tests"))
-    return __import__(name)
-
 # ---- 3. speed breakdown -----------------------------------------------------------------------------
 def part_speed(args):
     model, _ = train_run(args, {}, args.budget)
     env = reach2d.Reach2D()
     obs = to_batch([env.reset(0)], args.device)
     c = model.cfg
-    reference = tests_module("test_kv_cache").decode_without_cache
-    cached, uncached = model.decode_chunk, lambda obs, **kw: reference(model, obs, **kw)
+    cached, uncached = model.decode_chunk, lambda obs, **kw: model.decode_chunk(obs, use_cache=False, **kw)
     steps = [("baseline: all K blocks, no cache", lambda: uncached(obs, horizon=c.H_p)),
              ("+ decode as needed (ceil(H_a/m) blocks)", lambda: uncached(obs, horizon=c.H_a)),
              ("+ prefix KV cache", lambda: cached(obs, horizon=c.H_a))]
@@ -633,13 +632,31 @@ def part_step_speed(args):
         print(f"| {name} | {statistics.median(t[3:]):.1f} | {first / statistics.median(t[3:]):.2f}x |")
 
 
+def cached_block_losses(model, obs, x0, xt, masked, target=None):
+    """The loss computed the inference way: prefill, then for each block a query pass on the KV cache
+    followed by writing the clean block. K separate passes instead of one. target: the soft targets
+    [N, K*B, N_b] (default: one-hot on x0)."""
+    tok, B = model.tok, model.B
+    cache = KVCache(len(model.blocks))
+    prefix = model.embed_prefix(obs, goal_label(model, obs))
+    anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
+    idx = list(range(model.P)) + model.slot(0)
+    model.forward(torch.cat([prefix, anchor], 1), idx, cache, len(idx))        # prefill: prefix and anchor
+    logits = []
+    for k in range(model.K):
+        h = model.forward(model.embed(xt[:, k * B: (k + 1) * B]), model.slot(k, noisy=True), cache)   # query only
+        logits.append(model.bin_logits(h))
+        if k + 1 < model.K:                                        # block k enters the cache at slot k+1
+            model.forward(model.embed(x0[:, k * B: (k + 1) * B] + tok.bin0), model.slot(k + 1), cache, B)
+    return masked_cross_entropy(torch.cat(logits, 1), x0 if target is None else target, masked)
+
+
 # ---- 4. cost growth ---------------------------------------------------------------------------------
 def part_growth(args):
     print(f"\n### Cost growth: latency per chunk against prefix length (untrained weights, batch 1, median of "
           f"{args.repeats})\n")
     print("| visual tokens V | prefix P | no cache (ms) | KV cache (ms) | cache speed-up |")
     print("|---|---|---|---|---|")
-    reference = tests_module("test_kv_cache").decode_without_cache
     for size in args.image_sizes:
         torch.manual_seed(0)
         cfg = TBDConfig(image_size=size, **reach2d.MODEL_OPTIONS)
@@ -647,11 +664,10 @@ def part_growth(args):
         obs = {"observation.image": torch.randint(0, 256, (1, size, size, 3), dtype=torch.uint8),
                "observation.state": torch.zeros(1, 4), "task": ["reach the red target"]}
         with torch.no_grad():
-            t_nc = median_ms(lambda: reference(model, obs), args.repeats)
+            t_nc = median_ms(lambda: model.decode_chunk(obs, use_cache=False), args.repeats)
             t_c = median_ms(lambda: model.decode_chunk(obs), args.repeats)
-        print(f"| {model.span['visual'].stop} | {model.P} | {t_nc:.2f} | {t_c:.2f} | {t_nc / t_c:.2f}x |", flush=True)
+        print(f"| {model.spans['visual'].stop} | {model.P} | {t_nc:.2f} | {t_c:.2f} | {t_nc / t_c:.2f}x |", flush=True)
     # training: one doubled-layout pass against K separate passes of the inference path, same batch
-    cached_block_losses = tests_module("test_train_equals_inference").cached_block_losses
     from tbd_vla import mask_tokens, normalize, soft_bin_targets, to_bins
     from train import to_torch
     torch.manual_seed(0)
@@ -710,7 +726,7 @@ def part_training(args):
 def part_recipe(args):
     """Soft ordinal targets: sigma in bins (0 = one-hot) over seeds, on both held-out blocks."""
     print(f"\n### Soft targets: target_sigma over training seeds {args.seeds} (pooled success [95% CI] (each seed))\n")
-    print("| target_sigma | seeds 0-199 | seeds 10000-10199 | first step at >= 90% / 95% / 98% (each seed) |")
+    print(f"| target_sigma | {block_headers(args)} | first step at >= 90% / 95% / 98% (each seed) |")
     print("|---|---|---|---|")
     default = TBDConfig.__dataclass_fields__["target_sigma"].default
     for sigma in args.sigmas:
@@ -733,7 +749,7 @@ VARIANTS = [("default", {}, {}), ("--n_layer=4", {"n_layer": 4}, {}), ("--d_mode
 def part_variants(args):
     """The changes a reader will try first, each at the default budget."""
     print(f"\n### The recipe under changes (default budget; seeds {args.variant_seeds}; pooled success [95% CI] (each seed))\n")
-    print("| change | seeds 0-199 | seeds 10000-10199 |")
+    print(f"| change | {block_headers(args)} |")
     print("|---|---|---|")
     for name, over, ev in VARIANTS:
         models = [m for m in (train_run(args, over, args.budget, seed)[0] for seed in args.variant_seeds) if m]
@@ -800,7 +816,7 @@ def part_demos(args):
     """Training on recorded demonstrations (train.py --dataset): success against the number of episodes."""
     from data.episodes import build_reach2d
     print("\n### Recorded demonstrations: success against the number of episodes (`--dataset`)\n")
-    print("| episodes | frames | training seeds | seeds 0-199 | seeds 10000-10199 |\n|---|---|---|---|---|")
+    print(f"| episodes | frames | training seeds | {block_headers(args)} |\n|---|---|---|---|---|")
     for count in args.demo_counts:
         path = os.path.join(args.runs, f"demos{count}.npz")
         if not os.path.exists(path):
@@ -814,6 +830,7 @@ def part_demos(args):
 
 
 ARGS = None                                   # the parsed arguments (run_eval reads the world from them)
+DETOUR_ONLY = ("detour",)              # parts that need the obstacle
 PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, "detour": part_detour, "latency": part_latency, "speed": part_speed, "growth": part_growth,
          "training": part_training, "recipe": part_recipe, "variants": part_variants, "chain": part_chain,
          "robustness": part_robustness, "demos": part_demos, "step_cost": part_step_cost,
@@ -838,7 +855,7 @@ def parse_decode(ap, text):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--part", default=",".join(PARTS), help=f"comma-separated, from {', '.join(PARTS)}")
-    ap.add_argument("--quick", action="store_true", help="tiny budgets (minutes, not tens of minutes)")
+    ap.add_argument("--quick", action="store_true", help="a smoke run of every part: tiny models, 2 training steps, 3 episodes")
     ap.add_argument("--runs", default="runs", help="folder of the checkpoints bench trains and reuses")
     ap.add_argument("--retrain", action="store_true", help="train again even when a checkpoint exists")
     ap.add_argument("--reuse_only", action="store_true", help="train nothing: rows without checkpoints say so")
@@ -850,10 +867,10 @@ def main(argv=None):
     ap.add_argument("--compile", action="store_true", help="add a torch.compile row to the speed breakdown")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--train_args", default="", help="extra train.py flags for every run, e.g. '--max_iters=500'")
-    ap.add_argument("--seeds", default="0,1,2", help="training seeds for the training, recipe and latency parts")
+    ap.add_argument("--seeds", default=None, help="(default 0,1,2; --quick: 0) training seeds for the design, decoders, modes, detour, latency, training, recipe and demos parts")
     ap.add_argument("--variant_seeds", default="0", help="training seeds for the variants part")
-    ap.add_argument("--demo_counts", default="250,500,1000,4000,2000",
-                    help="demos part: episode counts; the last is trained on every --seeds, the others on the first")
+    ap.add_argument("--demo_counts", default=None,
+                    help="(default 500,1000,4000,8000,2000; --quick: 4) demos part: episode counts; the last is trained on every --seeds, the others on the first")
     ap.add_argument("--world", choices=reach2d.WORLDS, default="reach2d", help="the world every part trains and runs on")
     ap.add_argument("--decode", default="", help="decoding options for every evaluation, e.g. 'temperature=1.0,decoding=mode'")
     args = ap.parse_args(argv)
@@ -864,14 +881,16 @@ def main(argv=None):
     unknown = set(args.part.split(",")) - set(PARTS)
     if unknown:
         ap.error(f"unknown part(s) {sorted(unknown)}; choose from {', '.join(PARTS)}")
-    if args.quick:
-        args.episodes = args.episodes or 50
-        args.budget = ["--max_iters=300", "--batch_size=16", "--d_model=32", "--n_layer=2"]
-        args.repeats, args.image_sizes, args.latencies, args.eval_interval = 20, [32, 64], [0, 4], 150
-        args.levels, args.sigmas, args.chain_frames = [0, 1, 5], [0.0, 1.0], 8
+    if args.quick:                            # a smoke run of every part: tiny models, a few steps, a few episodes
+        args.episodes = args.episodes or 3
+        args.budget = ["--max_iters=2", "--batch_size=4", "--stats_samples=32", "--d_model=32", "--n_layer=2"]
+        args.repeats, args.image_sizes, args.latencies, args.eval_interval = 3, [32], [0, 4], 1
+        args.levels, args.sigmas, args.chain_frames = [0, 5], [0.0, 1.0], 8
+        args.seeds, args.demo_counts = args.seeds or "0", args.demo_counts or "4"
     else:
         args.episodes = args.episodes or 200
         args.budget = []
+        args.seeds, args.demo_counts = args.seeds or "0,1,2", args.demo_counts or "500,1000,4000,8000,2000"
         args.repeats, args.image_sizes, args.latencies, args.eval_interval = 100, [32, 64, 96, 128], [0, 1, 2, 4, 6, 8], 500
         args.levels, args.sigmas, args.chain_frames = [0, 1, 2, 3, 4, 5], [0.0, 0.5, 1.0, 2.0], 512
     args.budget = args.budget + args.train_args.split()
@@ -879,7 +898,12 @@ def main(argv=None):
                                                         (args.seeds, args.variant_seeds, args.demo_counts))
     print(f"bench: {torch.get_num_threads()} threads, device {args.device}, {args.episodes} episodes per cell")
     for p in args.part.split(","):
+        if p in DETOUR_ONLY and args.world != "detour":
+            print(f"\n(part {p}: detour world only; run it with --world=detour)")
+            continue
+        t0 = time.time()
         PARTS[p](args)
+        print(f"  part {p}: {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":

@@ -157,9 +157,10 @@ def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="c
 
 
 def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0, perturb=None,
-             freeze="executed", world="reach2d", start_offset=0.0, **decode):
+             freeze="executed", world="reach2d", start_offset=0.0, latency_repeats=50, **decode):
     """Closed-loop success on the held-out seeds seed_offset..+episodes, with the decoding options `decode`
-    (n_d, decoding, temperature, ...; default: the checkpoint's), and how the failures ended."""
+    (n_d, decoding, temperature, ...; default: the checkpoint's), and how the failures ended; the latency
+    per chunk is the median of latency_repeats calls."""
     seeds = list(range(seed_offset, seed_offset + episodes))           # held-out: below TRAIN_SEED_MIN
     if max(seeds) >= reach2d.TRAIN_SEED_MIN:
         raise ValueError(f"evaluation seeds must stay below {reach2d.TRAIN_SEED_MIN} (training seeds)")
@@ -171,7 +172,7 @@ def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", 
     timeouts = outcomes.get("timeout", [])
     horizon = policy.H_a + (latency if rtc != "none" else 0)
     return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
-            "latency_ms_median": chunk_latency_ms(model, seeds, horizon, device=device,
+            "latency_ms_median": chunk_latency_ms(model, seeds, horizon, device=device, repeats=latency_repeats,
                                                   frozen_steps=latency if rtc == "rtc" else 0, world=world, **decode),
             "forward_passes_per_chunk": policy.passes / max(policy.chunks, 1),       # denoising passes
             "grounding_passes_per_chunk": policy.grounding_passes / max(policy.chunks, 1),

@@ -177,6 +177,107 @@ def gather(obj, world):
     return out
 
 
+def is_master():
+    return not dist.is_initialized() or dist.get_rank() == 0
+
+
+def build_model(dev, a):
+    """(model, checkpoint or None, iter_num): resumed from out_dir, or new, its dims, vocabulary and MinMax
+    statistics from the dataset file `a`, or from a sample of the world's training scenes."""
+    ckpt_path = os.path.join(out_dir, "ckpt.pt")
+    if init_from == "resume":
+        if not os.path.exists(ckpt_path):
+            raise SystemExit(f"--init_from=resume: no checkpoint at {ckpt_path} (set --out_dir to the run's folder)")
+        model, ckpt = load_checkpoint(ckpt_path, dev)
+        if not isinstance(ckpt.get("numpy_rng"), list) or "optimizer" not in ckpt:
+            raise SystemExit(f"{ckpt_path} holds no training state to resume from (was it written by train.py?)")
+        return model, ckpt, ckpt["iter_num"]
+    if init_from != "scratch":
+        raise SystemExit(f"init_from must be 'scratch' or 'resume', got {init_from!r}")
+    if dataset:
+        words = sorted({w for t in np.unique(a["task"]) for w in Tokenizer.words_of(str(t))})
+        has_goal, colours = "ground.goal" in a, tuple(str(c) for c in a.get("ground.colours", ()))
+        agent = has_goal and "ground.agent" in a
+        offset = has_goal and (agent or a["observation.state"].shape[1] >= 2)
+        dims = {k: v for k, v in episodes.file_dims(a).items() if k not in ("D_a", "D_s")}
+        cfg = TBDConfig.from_dict({"words": words, "ground_colours": colours, "goal_query": has_goal,
+                                   "goal_offset": offset, "agent_query": agent, "D_a": int(a["action"].shape[1]),
+                                   "D_s": int(a["observation.state"].shape[1]), **dims, **model_overrides})
+        model = TBDVLA(cfg).to(dev)
+        st, act = a["observation.state"], a["action"]
+        stats = episodes.file_stats(a)                    # LeRobot's dataset stats if the file carries them
+        model.set_stats(stats) if stats else model.set_stats(st.min(0), st.max(0), act.min(0), act.max(0))
+        if is_master():
+            print(f"dataset {dataset}: {len(act)} frames, {len(np.unique(a['episode_index']))} episodes, "
+                  f"D_a={cfg.D_a}, D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: "
+                  f"{'yes' if has_goal else 'no'}{f', colour labels: {len(colours)}' if colours else ''}")
+        return model, None, 0
+    cfg = TBDConfig.from_dict({**reach2d.WORLD_OPTIONS[world], **({} if colour_queries else {"ground_colours": ()}),
+                               **model_overrides})
+    model = TBDVLA(cfg).to(dev)
+    # MinMax statistics from the training data (a sample of training scenes, not the eval seeds)
+    s = reach2d.training_batch(np.random.default_rng(seed + 1), stats_samples, cfg.H_p, noise_frac, noise_std,
+                               world=world)
+    act = s["action"].reshape(-1, cfg.D_a)
+    model.set_stats(s["state"].min(0), s["state"].max(0), act.min(0), act.max(0))
+    return model, None, 0
+
+
+def save(model, opt, it, rng, dev, world_size):
+    """The checkpoint: the model's arguments and weights, and all training state (optimizer, every rank's
+    RNGs), so that --init_from=resume continues the run as if it had never stopped. Written atomically."""
+    rngs = gather(rng.bit_generator.state, world_size), gather(torch.get_rng_state(), world_size)
+    cuda_rng = gather(torch.cuda.get_rng_state(dev).cpu(), world_size) if dev.startswith("cuda") else []
+    if is_master():
+            save_checkpoint(os.path.join(out_dir, "ckpt.pt"), model, optimizer=opt.state_dict(), iter_num=it,
+                        numpy_rng=rngs[0], torch_rng=rngs[1], cuda_rng=cuda_rng, world_size=world_size,
+                        train_config=config_snapshot())
+
+
+def evaluate(model, it, train_seconds, dev):
+    """Closed-loop success on the held-out episodes; prints an EVAL line (bench.py's training curve)."""
+    model.eval()
+    r = run_eval(model, eval_episodes, device=dev, world=world)
+    model.train()
+    keys = ["success_rate", "episodes", "touched", "timeout", "timeout_near"] + ["obstacle"] * (world == "detour")
+    print("EVAL " + json.dumps({"iter": it, "train_seconds": train_seconds, **{k: r[k] for k in keys}}), flush=True)
+    return r
+
+
+def final_evaluation(model, it, train_seconds, dev):
+    """Success on the held-out seeds 0.., then on the second held-out block eval_block2.. (the defaults
+    were tuned on the first block: the second checks them)."""
+    t1 = time.time()
+    result = evaluate(model, it, train_seconds, dev)
+    print(f"eval ({time.time() - t1:.0f}s): {format_result(result)}")
+    if eval_block2 >= 0:
+        r2 = run_eval(model.eval(), eval_episodes, device=dev, seed_offset=eval_block2, world=world)
+        lo, hi = r2["ci95"]
+        print(f"eval, held-out block 2 (seeds {eval_block2}-{eval_block2 + eval_episodes - 1}): success "
+              f"{r2['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%})")
+        result["block2"] = r2
+    return result
+
+
+def make_optimizer(model, ckpt):
+    """AdamW with weight decay on the matrices only (paper: 0.01), resumed from the checkpoint if any."""
+    decay = [p for p in model.parameters() if p.dim() >= 2]
+    no_decay = [p for p in model.parameters() if p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=learning_rate, betas=(0.9, 0.95))
+    if ckpt is not None:
+        opt.load_state_dict(ckpt["optimizer"])
+    return opt
+
+
+def get_batch(data, rng, n, cfg, dev):
+    b = data.batch(rng, n) if data else reach2d.training_batch(
+        rng, n, cfg.H_p, noise_frac, noise_std, random_vel_frac, labels=labels, augment_frac=augment_frac,
+        rephrase_frac=rephrase_frac, filler_frac=filler_frac, prefix_frac=prefix_frac, prefix_max=prefix_max,
+        prefix_noise=prefix_noise, world=world)
+    return to_torch(b, dev)
+
+
 def main():
     if world not in reach2d.WORLDS:
         raise SystemExit(f"--world={world!r} is not one of {reach2d.WORLDS}")
@@ -185,108 +286,40 @@ def main():
     log = print if master else (lambda *a, **k: None)
     torch.manual_seed(seed)                                   # the same initial weights on every rank
     rng = rank_rng(seed, rank, world_size)
-    ckpt_path = os.path.join(out_dir, "ckpt.pt")
     a = episodes.load_episodes(dataset) if dataset else None        # a dataset file, read once
-    if init_from == "resume":
-        if not os.path.exists(ckpt_path):
-            raise SystemExit(f"--init_from=resume: no checkpoint at {ckpt_path} (set --out_dir to the run's folder)")
-        model, ckpt = load_checkpoint(ckpt_path, dev)
-        iter_num = ckpt["iter_num"]
-        if not isinstance(ckpt.get("numpy_rng"), list) or "optimizer" not in ckpt:
-            raise SystemExit(f"{ckpt_path} holds no training state to resume from (was it written by train.py?)")
-        if len(ckpt["numpy_rng"]) != world_size:
-            raise SystemExit(f"{ckpt_path} was written by {len(ckpt['numpy_rng'])} processes; resume it with as many, "
-                             f"not {world_size}")
-        rng.bit_generator.state = ckpt["numpy_rng"][rank]
-        log(f"resumed from {ckpt_path} at iter {iter_num}")
-    elif init_from == "scratch" and dataset:
-        # a dataset file: dimensions, vocabulary and statistics come from the data given
-        words = sorted({w for t in np.unique(a["task"]) for w in Tokenizer.words_of(str(t))})
-        has_goal, colours = "ground.goal" in a, tuple(str(c) for c in a.get("ground.colours", ()))
-        agent = has_goal and "ground.agent" in a
-        offset = has_goal and (agent or a["observation.state"].shape[1] >= 2)
-        cfg = TBDConfig.from_dict({"words": words, "ground_colours": colours, "goal_query": has_goal, "goal_offset": offset,
-                                   "agent_query": agent,
-                                   "D_a": int(a["action"].shape[1]), "D_s": int(a["observation.state"].shape[1]),
-                                   **{k: v for k, v in episodes.file_dims(a).items() if k not in ("D_a", "D_s")},
-                                   **model_overrides})
-        model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
-        st, act = a["observation.state"], a["action"]
-        stats = episodes.file_stats(a)                    # LeRobot's dataset stats if the file carries them
-        model.set_stats(stats) if stats else model.set_stats(st.min(0), st.max(0), act.min(0), act.max(0))
-        log(f"dataset {dataset}: {len(act)} frames, {len(np.unique(a['episode_index']))} episodes, D_a={cfg.D_a}, "
-            f"D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: {'yes' if has_goal else 'no'}"
-            f"{f', colour labels: {len(colours)}' if colours else ''}")
-    elif init_from == "scratch":
-        cfg = TBDConfig.from_dict({**reach2d.WORLD_OPTIONS[world], **({} if colour_queries else {"ground_colours": ()}),
-                                   **model_overrides})
-        model, ckpt, iter_num = TBDVLA(cfg).to(dev), None, 0
-        # MinMax statistics from the training data (a sample of training scenes, not the eval seeds)
-        s = reach2d.training_batch(np.random.default_rng(seed + 1), stats_samples, cfg.H_p, noise_frac, noise_std, world=world)
-        act = s["action"].reshape(-1, cfg.D_a)
-        model.set_stats(s["state"].min(0), s["state"].max(0), act.min(0), act.max(0))
-    else:
-        raise SystemExit(f"init_from must be 'scratch' or 'resume', got {init_from!r}")
+    model, ckpt, iter_num = build_model(dev, a)
     torch.manual_seed(seed + rank)                            # different masks per rank from here on
     if ckpt is not None:
+        if len(ckpt["numpy_rng"]) != world_size:
+            raise SystemExit(f"{os.path.join(out_dir, 'ckpt.pt')} was written by {len(ckpt['numpy_rng'])} processes; resume it with as "
+                             f"many, not {world_size}")
+        rng.bit_generator.state = ckpt["numpy_rng"][rank]
         torch.set_rng_state(ckpt["torch_rng"][rank])
         if dev.startswith("cuda") and ckpt.get("cuda_rng"):          # the masks are drawn on the device
             torch.cuda.set_rng_state(ckpt["cuda_rng"][rank], dev)
+        log(f"resumed from {os.path.join(out_dir, 'ckpt.pt')} at iter {iter_num}")
     cfg = model.cfg
     data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac) if dataset else None
     if data is not None and any(v != getattr(cfg, k) for k, v in data.dims.items()):
         raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")
-    decay = [p for p in model.parameters() if p.dim() >= 2]
-    no_decay = [p for p in model.parameters() if p.dim() < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-                            lr=learning_rate, betas=(0.9, 0.95))
-    if ckpt is not None:
-        opt.load_state_dict(ckpt["optimizer"])
-    n_params = sum(p.numel() for p in model.parameters())
-    log(f"TBD-VLA: {n_params / 1e3:.0f}k parameters, prefix P={model.P}, sequence L={model.mask.shape[0]}, "
-        f"K={model.K} blocks of m={cfg.m} timesteps (B={model.B} tokens), N_b={cfg.N_b}, device={dev}, "
-        f"threads={torch.get_num_threads()}" + (f", {world_size} processes" if world_size > 1 else ""))
-    loss_module = LossModule(model)
+    opt = make_optimizer(model, ckpt)
+    log(f"TBD-VLA: {sum(p.numel() for p in model.parameters()) / 1e3:.0f}k parameters, prefix P={model.P}, "
+        f"sequence L={model.attn_mask.shape[0]}, K={model.K} blocks of m={cfg.m} timesteps (B={model.B} tokens), "
+        f"N_b={cfg.N_b}, device={dev}, threads={torch.get_num_threads()}"
+        + (f", {world_size} processes" if world_size > 1 else ""))
+    loss_fn = LossModule(model)
     if world_size > 1:
-        loss_module = DDP(loss_module, device_ids=[dev] if dev.startswith("cuda") else None)
-    loss_fn = torch.compile(loss_module) if compile else loss_module   # the uncompiled model is what is saved
+        loss_fn = DDP(loss_fn, device_ids=[dev] if dev.startswith("cuda") else None)
+    loss_fn = torch.compile(loss_fn) if compile else loss_fn       # the uncompiled model is what is saved
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if dev.startswith("cuda") else nullcontext()
-
-    def save(it):
-        rngs = gather(rng.bit_generator.state, world_size), gather(torch.get_rng_state(), world_size)
-        cuda_rng = gather(torch.cuda.get_rng_state(dev).cpu(), world_size) if dev.startswith("cuda") else []
-        if master:
-            save_checkpoint(ckpt_path, model, optimizer=opt.state_dict(), iter_num=it, numpy_rng=rngs[0],
-                            torch_rng=rngs[1], cuda_rng=cuda_rng, world_size=world_size, train_config=config_snapshot())
-
     closed_loop = master and eval_episodes > 0 and (not dataset or str(a.get("world", "")) == "reach2d")
-    t0, t_last, start_iter, eval_time = time.time(), time.time(), iter_num, 0.0
-
-    def evaluate_now(it):
-        """Closed-loop success on the held-out episodes; logs an EVAL line for bench.py's training curve."""
-        nonlocal eval_time
-        t1 = time.time()
-        model.eval()
-        r = run_eval(model, eval_episodes, device=dev, world=world)
-        model.train()
-        log("EVAL " + json.dumps({"iter": it, "train_seconds": t1 - t0 - eval_time,   # evaluations excluded
-                                  "success_rate": r["success_rate"], "episodes": r["episodes"], "touched": r["touched"],
-                                  "timeout": r["timeout"], "timeout_near": r["timeout_near"],
-                                  **({"obstacle": r["obstacle"]} if world == "detour" else {})}), flush=True)
-        eval_time += time.time() - t1
-        return r, time.time() - t1
+    t0, t_last, start_iter, eval_time = time.time(), time.time(), iter_num, 0.0   # eval_time: not training
 
     model.train()
     while iter_num < max_iters:
         for g in opt.param_groups:
             g["lr"] = lr_at(iter_num)
-        n = batch_size // world_size
-        b = data.batch(rng, n) if data else reach2d.training_batch(rng, n, cfg.H_p, noise_frac, noise_std, random_vel_frac,
-                                                                    labels=labels, augment_frac=augment_frac,
-                                                                    rephrase_frac=rephrase_frac, filler_frac=filler_frac,
-                                                                    prefix_frac=prefix_frac, prefix_max=prefix_max,
-                                                                    prefix_noise=prefix_noise, world=world)
-        batch = to_torch(b, dev)
+        batch = get_batch(data, rng, batch_size // world_size, cfg, dev)
         with autocast:
             out = loss_fn(batch)
         opt.zero_grad(set_to_none=True)
@@ -299,26 +332,19 @@ def main():
             eta = el / max(1, iter_num - start_iter) * (max_iters - iter_num)
             g = f" ground {out['ground_loss'].item():.3f}" if "ground_loss" in out else ""
             blocks = " ".join(f"{v:.2f}" for v in out["block_loss"].tolist())
-            log(f"step {iter_num:5d}/{max_iters} | loss {out['loss'].item():.3f} (action {out['action_loss'].item():.3f}{g};"
-                f" per block {blocks})"
-                f" | lr {lr_at(iter_num - 1):.2e} | {1000 * (time.time() - t_last) / log_interval:.0f} ms/step"
-                f" | elapsed {el:.0f}s | ETA {eta:.0f}s", flush=True)
+            log(f"step {iter_num:5d}/{max_iters} | loss {out['loss'].item():.3f} (action "
+                f"{out['action_loss'].item():.3f}{g}; per block {blocks}) | lr {lr_at(iter_num - 1):.2e} | "
+                f"{1000 * (time.time() - t_last) / log_interval:.0f} ms/step | elapsed {el:.0f}s | ETA {eta:.0f}s",
+                flush=True)
             t_last = time.time()
         if iter_num % ckpt_interval == 0 or iter_num == max_iters:
-            save(iter_num)
+            save(model, opt, iter_num, rng, dev, world_size)
         if closed_loop and eval_interval and iter_num % eval_interval == 0 and iter_num < max_iters:
-            evaluate_now(iter_num)
-    log(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {ckpt_path}")
-    result = None
-    if closed_loop:                                           # only the toy world can be evaluated
-        result, took = evaluate_now(iter_num)
-        log(f"eval ({took:.0f}s): {format_result(result)}")
-        if eval_block2 >= 0:                                  # the defaults were tuned on seeds 0..: check others
-            r2 = run_eval(model.eval(), eval_episodes, device=dev, seed_offset=eval_block2, world=world)
-            lo, hi = r2["ci95"]
-            log(f"eval, held-out block 2 (seeds {eval_block2}-{eval_block2 + eval_episodes - 1}): success "
-                f"{r2['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%})")
-            result["block2"] = r2
+            t1 = time.time()
+            evaluate(model, iter_num, t1 - t0 - eval_time, dev)
+            eval_time += time.time() - t1
+    log(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {os.path.join(out_dir, 'ckpt.pt')}")
+    result = final_evaluation(model, iter_num, time.time() - t0 - eval_time, dev) if closed_loop else None
     if world_size > 1:
         dist.barrier()
         dist.destroy_process_group()

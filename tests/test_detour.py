@@ -91,7 +91,7 @@ def test_touching_the_obstacle_fails_the_episode():
         done = terminated or truncated
     assert info["hit_obstacle"] and not info["is_success"] and not info["touched_distractor"]
     assert not truncated and env.t < env.max_steps                      # it ended the episode, there and then
-    assert R._seg_dist(env.scene["obstacle"], prev, env.pos) < D.R_OBS <= np.linalg.norm(prev - env.scene["obstacle"])
+    assert R.seg_dist(env.scene["obstacle"], prev, env.pos) < D.R_OBS <= np.linalg.norm(prev - env.scene["obstacle"])
 
 
 def test_training_labels_are_the_clean_experts_way_around_on_the_scenes_side():
@@ -154,12 +154,13 @@ def test_the_obstacle_answer_is_where_the_image_shows_the_obstacle(monkeypatch, 
 def test_the_detour_prompt_asks_where_the_obstacle_is_and_states_its_offset_from_the_agent():
     import torch
     from conftest import make_model
+    from tbd_vla import answer_bins
     model = make_model(agent_query=True, obstacle_query=True)
-    spans, c = model.span, model.centres
+    spans, c = model.spans, model.centres
     assert spans["goal_queries"].stop - spans["goal_queries"].start == 6      # target, agent, obstacle: x y each
     assert spans["answer"].stop - spans["answer"].start == 10                 # their answers, then two offsets
     answer = torch.tensor([[0.3, 0.2, -0.4, 0.6, 0.5, -0.5]])
-    bins = model.answer_bins(answer, torch.zeros(1, 4))[0]
+    bins = answer_bins(model, answer, torch.zeros(1, 4))[0]
     agent, obstacle = c[bins[2:4]], c[bins[4:6]]
     assert ((c[bins[6:8]] - (c[bins[:2]] - agent) / 2).abs() <= 1 / model.cfg.N_b + 1e-6).all()
     assert ((c[bins[8:10]] - (obstacle - agent) / 2).abs() <= 1 / model.cfg.N_b + 1e-6).all()

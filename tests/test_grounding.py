@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from conftest import make_model, make_obs
-from tbd_vla import TBDConfig, TBDVLA, bin_embedding_init
+from tbd_vla import TBDConfig, TBDVLA, answer_bins, bin_embedding_init
 from test_no_leakage import layout_logits, setup
 
 
@@ -15,7 +15,7 @@ def test_the_goal_queries_never_see_their_answers_but_the_actions_do(model, obs)
     goal_a, goal_b = torch.zeros(3, 2), torch.full((3, 2), 0.7)
     acts_a, pre_a = layout_logits(model, obs, x0, xt, goal=goal_a)
     acts_b, pre_b = layout_logits(model, obs, x0, xt, goal=goal_b)
-    A = model.span["answer"].start
+    A = model.spans["answer"].start
     assert torch.equal(pre_a[:, :A], pre_b[:, :A])               # queries (and all before) are blind to it
     for k in range(model.K):                                      # every action block reads it
         assert not torch.allclose(acts_a[:, k], acts_b[:, k], atol=1e-6), k
@@ -27,7 +27,7 @@ def test_the_decoder_acts_on_the_argmax_answer_of_one_grounding_pass(model, obs)
     assert out["grounding_passes"] == 1
     x0, xt = setup(model, obs)
     _, pre = layout_logits(model, obs, x0, xt)
-    answer = pre[:, model.span["goal_queries"]].argmax(-1)    # [N, 2] bins of the goal queries
+    answer = pre[:, model.spans["goal_queries"]].argmax(-1)    # [N, 2] bins of the goal queries
     assert torch.equal(out["goal"], model.centres[answer])
     oracle = model.decode_chunk(obs, horizon=8, goal=out["goal"])
     assert oracle["grounding_passes"] == 0 and torch.equal(oracle["tokens"], out["tokens"])
@@ -51,19 +51,19 @@ def test_with_agent_query_the_offset_comes_from_the_agents_answer_not_the_state(
     model = make_model(agent_query=True)
     state = torch.tensor([[0.5, -0.5, 0.0, 0.0]])
     answer = torch.tensor([[0.3, 0.2, -0.4, 0.6]])                # target x y, then agent x y, as drawn
-    bins = model.answer_bins(answer, state)[0]
+    bins = answer_bins(model, answer, state)[0]
     c = model.centres
-    assert bins.shape == (6,) and torch.equal(bins[:4], model.answer_bins(answer, state * 0)[0][:4])
+    assert bins.shape == (6,) and torch.equal(bins[:4], answer_bins(model, answer, state * 0)[0][:4])
     offset = c[bins[4:]]
     expected = (c[bins[:2]] - c[bins[2:4]]) / 2                    # (target - agent) / 2, both as decoded
     assert (offset - expected).abs().max() <= 1 / model.cfg.N_b + 1e-6
-    moved = model.answer_bins(answer, torch.tensor([[-0.9, 0.9, 0.0, 0.0]]))[0]
+    moved = answer_bins(model, answer, torch.tensor([[-0.9, 0.9, 0.0, 0.0]]))[0]
     assert torch.equal(moved, bins)                               # the state plays no part in the answer
 
 
 def test_agent_query_asks_four_values_and_needs_its_label(obs):
     model = make_model(agent_query=True)
-    assert model.span["goal_queries"].stop - model.span["goal_queries"].start == 4
+    assert model.spans["goal_queries"].stop - model.spans["goal_queries"].start == 4
     assert model.decode_chunk(obs)["goal"].shape == (3, 4)
     batch = {**obs, "action": torch.zeros(3, model.cfg.H_p, model.cfg.D_a), "ground.goal": torch.zeros(3, 2)}
     with pytest.raises(ValueError, match="ground.agent"):
@@ -79,7 +79,7 @@ def test_the_default_config_is_the_papers_prompt_and_trains_on_plain_lerobot_bat
     torch.manual_seed(0)
     plain = TBDVLA(TBDConfig(d_model=32, n_layer=1, n_head=2, N_b=16, words=("reach", "the", "red", "blue", "target")))
     c, tok = plain.cfg, plain.tok
-    assert [k for k, s in plain.span.items() if s.stop > s.start] == ["visual", "State:", "state", ", Task:", "task",
+    assert [k for k, s in plain.spans.items() if s.stop > s.start] == ["visual", "State:", "state", ", Task:", "task",
                                                                        ", Actions:", "placeholders"]
     ids = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["go"])[0].tolist()
     go = zlib.crc32(b"go") % c.unknown_buckets                              # an unknown word: one hashed token

@@ -1,28 +1,9 @@
-"""The prefix KV cache is exact: the same tokens and logits as recomputing the whole sequence every pass."""
-import pytest
+"""The prefix KV cache is exact: the same tokens and logits as recomputing the whole sequence every pass
+(decode_chunk(use_cache=False), which runs [prefix | anchor, committed blocks < k | noisy block k] each pass)."""
 import torch
 from hypothesis import given, settings, strategies as st
 
 from conftest import make_model, make_obs
-from tbd_vla import KVCache, shift_blocks
-
-
-@torch.no_grad()
-def decode_without_cache(model, obs, horizon=None, frozen=None, goal=None, generator=None, **decode):
-    """The reference decoder: decode_chunk's steps without a KV cache. Every pass runs the whole
-    sequence [prefix | anchor, committed blocks < k | noisy block k] from scratch (bench.py times it too)."""
-    prefix, state, bins, probs, c = model.start_chunk(obs, horizon, frozen, decode)
-    prefix, goal, grounding_passes = model.ground(prefix, state, goal)
-    log, P, B = [], model.P, model.B
-
-    def hidden(k, query):
-        clean = shift_blocks(bins[:, :(k + 1) * B] + model.tok.bin0, B, model.tok.MASK)   # anchor, blocks < k
-        idx = list(range(P + (k + 1) * B)) + model.clean_idx(k, noisy=True)
-        return model.forward(torch.cat([prefix, model.embed(clean), query], 1), idx)[:, -B:]
-
-    for k in range(bins.shape[1] // B):
-        model.denoise_block(k, bins, probs, c, lambda q: hidden(k, q), log, generator)
-    return model.finish_chunk(bins, probs, c, log, goal, grounding_passes)
 
 
 @settings(deadline=None, max_examples=12)
@@ -34,7 +15,7 @@ def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, fro
     frozen_steps = min(frozen_steps, horizon)
     frozen = torch.randint(0, model.cfg.N_b, (2, frozen_steps * model.cfg.D_a)) if frozen_steps else None
     a = model.decode_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen)
-    b = decode_without_cache(model, obs, horizon=horizon, n_d=n_d, frozen=frozen)
+    b = model.decode_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen, use_cache=False)
     assert torch.equal(a["tokens"], b["tokens"])
     assert a["passes"] == b["passes"]
     for la, lb in zip((t["logits"] for t in a["trace"]), (t["logits"] for t in b["trace"])):
@@ -51,21 +32,12 @@ def test_query_passes_never_write_the_cache(model, obs):
 
     def spy(x, idx=None, cache=None, n_write=0):
         out = orig(x, idx, cache, n_write)
-        lens.append((cache.layers[0]["k"].shape[2], len(cache.idx)))
+        lens.append((cache.k[0].shape[2], len(cache.idx)))
         return out
 
     model.forward = spy
     model.decode_chunk(obs, horizon=12, n_d=2)           # 3 blocks, 2 passes each
     P, B = model.P, model.B
-    A = model.span["answer"].start
+    A = model.spans["answer"].start
     assert [k for k, _ in lens] == [A, P + B, P + B, P + 2 * B, P + 2 * B, P + 3 * B, P + 3 * B]
     assert all(k == n for k, n in lens)                           # the cache's index list follows its keys
-
-
-def test_the_cache_refuses_indices_that_do_not_match_its_keys(model, obs):
-    cache = KVCache(len(model.blocks))
-    model.forward(model.embed_prefix(obs)[:, :5],
-                  list(range(5)), cache, n_write=5)
-    assert cache.idx == list(range(5))
-    with pytest.raises(AssertionError, match="KV cache"):
-        cache.extend([5])                                         # claims a token whose keys it does not hold

@@ -6,7 +6,6 @@ import torch.nn.functional as F
 from hypothesis import given, settings, strategies as st
 
 from conftest import make_model, make_obs
-from test_kv_cache import decode_without_cache
 from tbd_vla import TBDPolicy, prepare_image, prompt_layout
 
 CAMS = ("top", "wrist")
@@ -47,9 +46,9 @@ def test_an_image_of_another_size_is_resized_at_the_input(factor, seed):
 
 def test_two_cameras_double_the_visual_span_and_the_layout_follows():
     one, two = make_model(), make_model(cameras=CAMS)
-    V = one.span["visual"].stop
-    assert two.span["visual"] == slice(0, 2 * V) and two.P == one.P + V
-    assert two.mask.shape == (two.P + 2 * two.K * two.B,) * 2
+    V = one.spans["visual"].stop
+    assert two.spans["visual"] == slice(0, 2 * V) and two.P == one.P + V
+    assert two.attn_mask.shape == (two.P + 2 * two.K * two.B,) * 2
     assert prompt_layout(two.cfg)["placeholders"].stop == two.P
     assert two.camera.shape == (2, two.cfg.d_model) and not hasattr(one, "camera")
 
@@ -61,7 +60,7 @@ def test_the_cache_is_exact_with_one_or_two_cameras(cameras):
     obs = {k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}
     if not cameras:
         obs["observation.image"] = obs.pop("observation.images.x")
-    a, b = model.decode_chunk(obs, horizon=12, n_d=2), decode_without_cache(model, obs, horizon=12, n_d=2)
+    a, b = model.decode_chunk(obs, horizon=12, n_d=2), model.decode_chunk(obs, horizon=12, n_d=2, use_cache=False)
     assert torch.equal(a["tokens"], b["tokens"])
     for la, lb in zip((t["logits"] for t in a["trace"]), (t["logits"] for t in b["trace"])):
         torch.testing.assert_close(la, lb, atol=1e-5, rtol=1e-5)
@@ -74,7 +73,7 @@ def test_each_camera_is_told_apart_by_its_embedding():
     swapped = {**batch, "observation.images.top": batch["observation.images.wrist"],
                "observation.images.wrist": batch["observation.images.top"]}
     a, b = model.embed_prefix(batch), model.embed_prefix(swapped)
-    V = model.span["visual"].stop // 2
+    V = model.spans["visual"].stop // 2
     torch.testing.assert_close(a[:, :V] - model.camera[0], b[:, V:2 * V] - model.camera[1])   # same encoder
     assert not torch.allclose(a[:, :2 * V], b[:, :2 * V])
 

@@ -1,7 +1,7 @@
 """No information leaks across the doubled layout, checked by behaviour on an untrained model."""
 import torch
 
-from tbd_vla import shift_blocks
+from tbd_vla import temporal_shift
 
 
 def layout_logits(model, obs, x0, xt, goal=None):
@@ -10,7 +10,7 @@ def layout_logits(model, obs, x0, xt, goal=None):
     tok, P, KB = model.tok, model.P, model.K * model.B
     goal = torch.zeros(x0.shape[0], 2) if goal is None else goal
     prefix = model.embed_prefix(obs, goal)
-    clean = shift_blocks(x0 + tok.bin0, model.B, tok.MASK)
+    clean = temporal_shift(x0 + tok.bin0, model.B, tok.MASK)
     x = torch.cat([prefix, model.embed(clean), model.embed(xt)], 1)
     h = model.forward(x)
     return model.bin_logits(h[:, P + KB:]).view(x0.shape[0], model.K, model.B, -1), model.bin_logits(h[:, :P])

@@ -1,7 +1,8 @@
 """The central test: one pass over the doubled layout gives what K separate inference passes give."""
 import torch
 
-from tbd_vla import KVCache, masked_cross_entropy, mask_tokens, normalize, soft_bin_targets, to_bins
+from bench import cached_block_losses
+from tbd_vla import mask_tokens, normalize, soft_bin_targets, to_bins
 from test_no_leakage import layout_logits
 
 
@@ -31,25 +32,6 @@ def test_layout_logits_equal_the_cached_block_by_block_decoder(model, obs):
                 xt[:, blk] = torch.where(before[:, blk] < 0, model.tok.MASK, before[:, blk] + model.tok.bin0)
                 train_logits, _ = layout_logits(model, obs, x0, xt, goal=out["goal"] if goal is None else raw)
                 torch.testing.assert_close(train_logits[:, k], lg, atol=1e-4, rtol=1e-4)
-
-
-def cached_block_losses(model, obs, x0, xt, masked, target=None):
-    """The loss computed the inference way: prefill, then for each block a query pass on the KV cache
-    followed by writing the clean block. K separate passes instead of one. target: the soft targets
-    [N, K*B, N_b] (default: one-hot on x0)."""
-    tok, B = model.tok, model.B
-    cache = KVCache(len(model.blocks))
-    prefix = model.embed_prefix(obs, model.goal_label(obs))
-    anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
-    idx = list(range(model.P)) + model.clean_idx(0)
-    model.forward(torch.cat([prefix, anchor], 1), idx, cache, len(idx))        # prefill: prefix and anchor
-    logits = []
-    for k in range(model.K):
-        h = model.forward(model.embed(xt[:, k * B: (k + 1) * B]), model.clean_idx(k, noisy=True), cache)   # query only
-        logits.append(model.bin_logits(h))
-        if k + 1 < model.K:                                        # block k enters the cache at slot k+1
-            model.forward(model.embed(x0[:, k * B: (k + 1) * B] + tok.bin0), model.clean_idx(k + 1), cache, B)
-    return masked_cross_entropy(torch.cat(logits, 1), x0 if target is None else target, masked)
 
 
 @torch.no_grad()
