@@ -15,10 +15,9 @@ Rejection sampling keeps a scene only if the expert succeeds on both sides, so i
 """
 import numpy as np
 
-from data import reach2d as R
+from data import world as W
+from data.world import OBS_RGB, R_OBS  # noqa: F401  (the obstacle's look, drawn by world.render)
 
-R_OBS = 0.16                  # obstacle radius
-OBS_RGB = (150, 150, 150)
 # The margins set how closely the expert shaves the obstacle: 0.14 / 0.05 left it 0.09 (1.4 pixels) at the
 # closest, less than a trained policy's drift over the first chunk, so flank hits were most of its failures.
 # 0.20 / 0.10 leave a median 0.15 (2.4 pixels, at least 0.11) at the same episode length (README: The detour world).
@@ -44,7 +43,7 @@ def side_of(pos, obstacle, goal, coin):
 
 def blocked(pos, goal, obstacle):
     """Does the straight line from pos to the goal still pass within R_OBS + CLEAR of the obstacle? [...]"""
-    return R._seg_dist(obstacle, pos, goal) < R_OBS + CLEAR
+    return W.seg_dist(obstacle, pos, goal) < R_OBS + CLEAR
 
 
 def detour_action(pos, vel, goal, obstacle, coin):
@@ -54,7 +53,7 @@ def detour_action(pos, vel, goal, obstacle, coin):
     _, normal = geometry(obstacle, goal)
     side = side_of(pos, obstacle, goal, coin)
     aim = np.where(blocked(pos, goal, obstacle)[..., None], obstacle + side[..., None] * normal * WAYPOINT, goal)
-    return R.expert_action(pos, vel, aim)
+    return W.expert_action(pos, vel, aim)
 
 
 def simulate(scenes, coins, policy=None, max_steps=MAX_STEPS):
@@ -73,17 +72,17 @@ def simulate(scenes, coins, policy=None, max_steps=MAX_STEPS):
         steps[live] = t + 1
         if not live.any():
             break
-        a = R.clip_speed(detour_action(pos, vel, goal, obs, coins) if policy is None else policy(pos, vel))
+        a = W.clip_speed(detour_action(pos, vel, goal, obs, coins) if policy is None else policy(pos, vel))
         new = np.clip(pos + a, -1, 1)
-        outcome[live & (R._seg_dist(obs, pos, new) < R_OBS)] = "obstacle"
+        outcome[live & (W.seg_dist(obs, pos, new) < R_OBS)] = "obstacle"
         pos, vel = np.where(live[:, None], new, pos), np.where(live[:, None], a, vel)
         path.append(pos)
         live = outcome == "timeout"
         d = np.linalg.norm(targets - pos[:, None], axis=-1)
-        outcome[live & ((d < R.R_TARGET) & others).any(1)] = "distractor"
-        at_rest = (d[np.arange(M), gi] < R.R_TARGET) & (np.linalg.norm(vel, axis=-1) < R.V_STOP)
+        outcome[live & ((d < W.R_TARGET) & others).any(1)] = "distractor"
+        at_rest = (d[np.arange(M), gi] < W.R_TARGET) & (np.linalg.norm(vel, axis=-1) < W.V_STOP)
         rest = np.where(at_rest, rest + 1, 0)
-        outcome[(outcome == "timeout") & (rest >= R.HOLD)] = "success"
+        outcome[(outcome == "timeout") & (rest >= W.HOLD)] = "success"
     return np.stack(path, 1), list(outcome), steps
 
 
@@ -100,17 +99,17 @@ def expert_succeeds(scenes, coins, max_steps=MAX_STEPS - 10):
 
 def _candidate(rng, n_targets):
     """A Reach2D scene with an obstacle half way to the goal, or None if it fails the geometric checks."""
-    s = R.sample_scene(int(rng.integers(2**31 - 1)), n_targets)
+    s = W.sample_scene(int(rng.integers(2**31 - 1)), n_targets)
     start, goal = s["start"], s["targets"][s["goal"]]
     if np.linalg.norm(goal - start) < 0.9:
         return None
     obstacle = start + rng.uniform(0.45, 0.55) * (goal - start)
-    if np.linalg.norm(s["targets"] - obstacle, axis=-1).min() < R_OBS + R.R_TARGET + 0.1:
+    if np.linalg.norm(s["targets"] - obstacle, axis=-1).min() < R_OBS + W.R_TARGET + 0.1:
         return None
     return dict(s, obstacle=obstacle, coin=float(rng.choice([-1.0, 1.0])))
 
 
-def sample_scenes(seeds, n_targets=R.N_TARGETS):
+def sample_scenes(seeds, n_targets=W.N_TARGETS):
     """sample_scene for many seeds at once, with the expert check vectorized: the same scenes, faster."""
     rngs, out, todo = [np.random.default_rng(int(s)) for s in seeds], [None] * len(seeds), list(range(len(seeds)))
     for _ in range(1000):
@@ -129,7 +128,7 @@ def sample_scenes(seeds, n_targets=R.N_TARGETS):
     raise RuntimeError(f"could not place detour scenes for seeds {[seeds[i] for i in todo]}")
 
 
-def sample_scene(seed, n_targets=R.N_TARGETS):
+def sample_scene(seed, n_targets=W.N_TARGETS):
     """A Reach2D scene plus `obstacle` [2] (on the start-goal segment, about half way) and `coin` (+1 / -1,
     the side the expert takes from the start). Kept only if the expert succeeds on both sides."""
     return sample_scenes([seed], n_targets)[0]
