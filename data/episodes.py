@@ -84,8 +84,17 @@ def load_episodes(path):
     """Read and check a file; returns the dict of arrays. Errors name the key (and the episode)."""
     if not os.path.exists(path):
         raise ValueError(f"no episode file at {path}")
-    with np.load(path, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
+    with open(path, "rb") as f:
+        if f.read(2) != b"PK":                # every .npz is a zip archive
+            raise ValueError(f"{path} is not a readable .npz episode file (not a zip archive)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except ValueError as e:                   # an array of Python objects: allow_pickle=False refuses it
+        raise ValueError(f"{path}: holds pickled (object) arrays; store strings as numpy str arrays ({e})") from None
+    except Exception as e:                    # not a zip, or cut short
+        raise ValueError(f"{path} is not a readable .npz episode file (not an .npz, or truncated): "
+                         f"{type(e).__name__}: {e}") from None
     check(arrays, path)
     return arrays
 
@@ -96,6 +105,8 @@ def check(a, path="episodes"):
             raise ValueError(f"{path}: missing key {key!r} (required: {sorted(REQUIRED) + ['task']})")
         if a[key].dtype != dtype:
             raise ValueError(f"{path}: {key!r} must be {np.dtype(dtype).name}, got {a[key].dtype}")
+    if len(a["action"]) == 0:
+        raise ValueError(f"{path}: holds no frames (zero episodes); write at least one episode")
     if "task" not in a or a["task"].dtype.kind != "U":
         raise ValueError(f"{path}: missing key 'task' (one instruction string per frame)")
     F = len(a["action"])

@@ -1,4 +1,4 @@
-"""Evaluation-time perturbations of Reach2D, in the spirit of LIBERO-Plus: 7 types x 5 levels of severity.
+"""Evaluation-time perturbations of Reach2D, in the spirit of LIBERO-Plus: 8 types x 5 levels of severity.
 
 The policy is trained on the clean world; these change only what it meets at evaluation. Level 0 is the
 identity for every type. Each type is a small, pure function of the level and the episode seed:

@@ -1,10 +1,9 @@
 """Checkpoints: plain types, atomic writes, weights_only loading, and clear errors for bad files."""
-import pickle
 
 import pytest
 import torch
 
-from conftest import make_model, make_obs
+from conftest import make_model
 from sample import FORMAT_VERSION, load_checkpoint, save_checkpoint
 from tbd_vla import TBDConfig, TBDVLA
 

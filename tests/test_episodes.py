@@ -84,6 +84,25 @@ def test_a_missing_file_is_named(tmp_path):
         load_episodes(tmp_path / "nope.npz")
 
 
+def test_an_empty_truncated_or_foreign_file_is_refused_with_a_message_that_names_it(tmp_path):
+    frames = gripper_world()
+    empty = {k: v[:0] for k, v in frames.items()}
+    np.savez(tmp_path / "empty.npz", **empty)
+    with pytest.raises(ValueError, match="empty.npz: holds no frames"):
+        load_episodes(tmp_path / "empty.npz")
+    write_episodes(tmp_path / "good.npz", frames)
+    data = open(tmp_path / "good.npz", "rb").read()
+    open(tmp_path / "cut.npz", "wb").write(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="cut.npz is not a readable .npz episode file"):
+        load_episodes(tmp_path / "cut.npz")
+    open(tmp_path / "notes.npz", "w").write("not an archive")
+    with pytest.raises(ValueError, match="notes.npz is not a readable .npz episode file"):
+        load_episodes(tmp_path / "notes.npz")
+    np.savez(tmp_path / "objects.npz", **{**frames, "task": np.array(list(frames["task"]), dtype=object)})
+    with pytest.raises(ValueError, match="objects.npz: holds pickled"):
+        load_episodes(tmp_path / "objects.npz")
+
+
 def test_a_shifted_frame_moves_its_drawn_positions_by_as_much_as_the_pixels_moved():
     from test_augment import centroid
     sc = R.sample_scene(3)
