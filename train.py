@@ -73,7 +73,7 @@ MODEL_KEYS = [f for f in TBDConfig.__dataclass_fields__ if f not in ("words", "g
 MODEL_DEFAULTS = {**{f.name: f.default for f in TBDConfig.__dataclass_fields__.values()}, **reach2d.MODEL_OPTIONS}
 # what --world=X changes in the config above, unless the command line sets it too (its model options, such as
 # the obstacle query and the decoder, are reach2d.WORLD_OPTIONS[X])
-WORLD_DEFAULTS = {"reach2d": {}, "detour": {"max_iters": 9000, "decay_iters": 2000}}   # the detour world learns slowly
+WORLD_DEFAULTS = {"reach2d": {}, "detour": {"max_iters": 7200}}   # the detour world learns slowly (docs/results.md)
 
 
 def configure(config, argv, extra_keys=()):
