@@ -1,0 +1,60 @@
+"""The repository's shape, as the design card states it: tbd_vla.py can be copied alone, data/ has no
+import circle, bench.py does not lean on the tests, and the README's line counts are the files'."""
+import ast
+import glob
+import os
+import re
+import subprocess
+import sys
+
+from conftest import ROOT
+
+
+def imports(path):
+    """The top-level module names a file imports (absolute imports; `from data import x` gives data.x)."""
+    names = set()
+    for node in ast.walk(ast.parse(open(path, encoding="utf-8").read())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+    return names
+
+
+def test_tbd_vla_imports_only_torch_and_the_standard_library():
+    roots = {n.split(".")[0] for n in imports(f"{ROOT}/tbd_vla.py")}
+    assert roots - {"torch"} <= set(sys.stdlib_module_names), roots
+
+
+def test_tbd_vla_has_no_line_over_110_characters():
+    long = [i + 1 for i, line in enumerate(open(f"{ROOT}/tbd_vla.py", encoding="utf-8")) if len(line.rstrip("\n")) > 110]
+    assert not long, f"lines over 110 characters: {long}"
+
+
+def test_the_data_modules_import_each_other_without_a_circle():
+    mods = {os.path.basename(p)[:-3]: p for p in glob.glob(f"{ROOT}/data/*.py") if not p.endswith("__init__.py")}
+    graph = {m: {n.split(".", 1)[1] for n in imports(p) if n.startswith("data.")} & set(mods) for m, p in mods.items()}
+    assert graph["reach2d"] and graph["detour"], graph           # the check sees the imports it should
+
+    def visit(m, path):
+        assert m not in path, f"import circle: {' -> '.join(path + [m])}"
+        for n in graph[m]:
+            visit(n, path + [m])
+    for m in graph:
+        visit(m, [])
+
+
+def test_bench_imports_nothing_from_the_tests():
+    text = open(f"{ROOT}/bench.py", encoding="utf-8").read()
+    assert not re.search(r"\btests\b.*sys\.path|import (test_|conftest)|from (test_|conftest)", text)
+    assert not any(n.startswith(("test_", "conftest", "tests")) for n in imports(f"{ROOT}/bench.py"))
+
+
+def test_the_readme_line_counts_are_the_files():
+    text = open(f"{ROOT}/README.md", encoding="utf-8").read()
+    block = re.search(r"`(wc -l [^`]+)` gives\n\n```\n(.*?)```", text, re.S)
+    assert block, "the README gives its line counts as the output of a wc -l command"
+    cmd, pasted = block.groups()
+    out = subprocess.run(cmd, shell=True, cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    squash = lambda s: [line.split() for line in s.strip().splitlines()]
+    assert squash(pasted) == squash(out), f"re-paste the output of `{cmd}`:\n{out}"
