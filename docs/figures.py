@@ -1,12 +1,14 @@
-"""Draw the pictures of docs/ that need no trained model: the attention mask of the doubled layout.
+"""Draw the pictures of docs/: the attention mask of the doubled layout, and the training curve.
 
     python docs/figures.py            # writes docs/mask.png (the default config's layout)
     python docs/figures.py --P=6 --K=3 --B=2 --out=/tmp/mask.png   # a small layout, easier to read
+    python docs/figures.py --curve=runs/s0.log,runs/s1.log,runs/s2.log   # docs/training_curve.png
 
-The training curve (success against seconds) is drawn by `bench.py --part=training`, the rollout GIFs by
-`sample.py --gif`.
+A curve is read from the EVAL lines of `python train.py --eval_interval=500` logs (success on the held-out
+seeds against seconds of training, evaluations excluded). The rollout GIFs come from `sample.py --gif`.
 """
 import argparse
+import json
 import os
 import sys
 
@@ -52,16 +54,54 @@ def draw_mask(P, K, B, path, cell=None):
     return L
 
 
+def draw_curve(logs, path, W=640, H=400):
+    """Success against training seconds, one line per log (its EVAL lines), with a 98% guide line."""
+    runs = []
+    for log in logs:
+        evals = [json.loads(line[5:]) for line in open(log) if line.startswith("EVAL ")]
+        if not evals:
+            raise SystemExit(f"{log} has no EVAL lines (train with --eval_interval=500)")
+        runs.append([(0.0, 0.0)] + [(e["train_seconds"], e["success_rate"]) for e in evals])
+    x_max = max(t for run in runs for t, _ in run) * 1.05
+    img = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(img)
+    x0, y0, x1, y1 = 60, 30, W - 20, H - 50
+    px = lambda t: x0 + (x1 - x0) * t / x_max
+    py = lambda s: y1 - (y1 - y0) * s
+    d.rectangle([x0, y0, x1, y1], outline="black")
+    for s in (0.0, 0.25, 0.5, 0.75, 1.0):
+        d.text((x0 - 40, py(s) - 6), f"{s:.0%}", fill="black")
+    for t in range(0, int(x_max) + 1, 60):
+        d.text((px(t) - 10, y1 + 6), f"{t}s", fill="black")
+    d.line([(x0, py(0.98)), (x1, py(0.98))], fill=(180, 180, 180))
+    d.text((x1 - 30, py(0.98) - 14), "98%", fill=(120, 120, 120))
+    colours = [(70, 110, 170), (200, 110, 50), (60, 150, 90), (150, 60, 150)]
+    for i, (log, run) in enumerate(zip(logs, runs)):
+        rgb = colours[i % len(colours)]
+        d.line([(px(t), py(s)) for t, s in run], fill=rgb, width=2)
+        d.text((x0 + 10, y0 + 10 + 14 * i), os.path.splitext(os.path.basename(log))[0], fill=rgb)
+    d.text((x0, 8), "success on held-out seeds 0-199 against seconds of training (evaluations excluded)", fill="black")
+    img.save(path)
+
+
 def main(argv=None):
     cfg = TBDConfig()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--P", type=int, default=prompt_layout(cfg)["placeholders"].stop)
     ap.add_argument("--K", type=int, default=cfg.H_p // cfg.m)
     ap.add_argument("--B", type=int, default=cfg.m * cfg.D_a)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "mask.png"))
+    ap.add_argument("--out", default=None, help="default: docs/mask.png, or docs/training_curve.png with --curve")
+    ap.add_argument("--curve", default="", help="comma-separated train.py logs: draw the training curve instead")
     a = ap.parse_args(argv)
-    L = draw_mask(a.P, a.K, a.B, a.out)
-    print(f"wrote {a.out} (L = {L})")
+    here = os.path.dirname(os.path.abspath(__file__))
+    if a.curve:
+        out = a.out or os.path.join(here, "training_curve.png")
+        draw_curve(a.curve.split(","), out)
+        print(f"wrote {out}")
+        return
+    out = a.out or os.path.join(here, "mask.png")
+    L = draw_mask(a.P, a.K, a.B, out)
+    print(f"wrote {out} (L = {L})")
 
 
 if __name__ == "__main__":

@@ -85,3 +85,20 @@ def test_mask_grid_draws_one_row_per_query():
     assert len(g) == 2 + 2 * 2 * 2
     assert g[0] == "p  #........."
     assert g[-1] == "n1 ######..##"
+
+
+def test_the_mask_picture_fills_exactly_the_cells_that_may_attend(tmp_path):
+    """docs/figures.py draws docs/mask.png from block_diffusion_mask itself: a cell is coloured iff the
+    query (row) may attend to the key (column)."""
+    import os
+    import sys
+    from PIL import Image
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs"))
+    import figures
+    P, K, B = 3, 3, 2
+    figures.draw_mask(P, K, B, tmp_path / "m.png", cell=6)
+    img, mask = Image.open(tmp_path / "m.png").convert("RGB"), block_diffusion_mask(P, K, B)
+    for q in range(mask.shape[0]):
+        for k in range(mask.shape[1]):
+            pixel = img.getpixel((70 + k * 6 + 3, 70 + q * 6 + 3))       # the centre of cell (q, k)
+            assert (pixel != (255, 255, 255)) == bool(mask[q, k]), (q, k, pixel)
