@@ -811,7 +811,7 @@ def ground(model, prefix, state, goal=None, cache=None):
 
 
 # ----------------------------------------------------------------------------------------------------
-# The policy at run time: LeRobot's interface, and real-time chunking around latency (paper Sec. 4.4).
+# The policy at run time: LeRobot's interface, and real-time chunking around latency (paper Sec. 4.3).
 
 class TBDPolicy(nn.Module):
     """A TBDVLA behind LeRobot's policy methods and batch keys ('observation.image' or
