@@ -121,7 +121,7 @@ DESIGN_ROWS = [  # (row name, the decoder it stands for, block size m (one train
 def part_design(args):
     print(f"\n### Design choices (world {args.world}; training seeds {args.seeds}, {args.episodes} episodes each; "
           f"success pooled over the seeds [95% CI] (each seed))\n")
-    print(f"| configuration | stands for | success, seeds 0-{args.episodes - 1} | success, seeds 10000-{10000 + args.episodes - 1} | "
+    print(f"| configuration | stands for | {block_headers(args)} | "
           "obstacle hits | distractor hits | passes/chunk (counted) | ceil(H_a/m)*n_d | latency/chunk (ms, median over seeds) |")
     print("|---|---|---|---|---|---|---|---|---|")
     models, have = {}, {}
@@ -173,7 +173,7 @@ def part_decoders(args):
     """Every decoding rule on the same default checkpoints (one per training seed), both held-out blocks."""
     print(f"\n### Decoders side by side (world {args.world}; the default checkpoints of training seeds {args.seeds}, "
           f"{args.episodes} episodes per block; pooled success [95% CI] (each seed))\n")
-    print(f"| decoder | seeds 0-{args.episodes - 1} | seeds 10000-{10000 + args.episodes - 1} | obstacle hits | "
+    print(f"| decoder | {block_headers(args)} | obstacle hits | "
           "side switches | passes/chunk |")
     print("|---|---|---|---|---|---|")
     models = [m for m in (train_run(args, {}, args.budget, s)[0] for s in args.seeds) if m is not None]
@@ -647,7 +647,7 @@ def cached_block_losses(model, obs, x0, xt, masked, target=None):
         h = model.forward(model.embed(xt[:, k * B: (k + 1) * B]), model.slot(k, noisy=True), cache)   # query only
         logits.append(model.bin_logits(h))
         if k + 1 < model.K:                                        # block k enters the cache at slot k+1
-            model.forward(model.embed(x0[:, k * B: (k + 1) * B] + tok.bin0), model.slot(k + 1), cache, B)
+            model.forward(model.embed(tok.bin_token(x0[:, k * B: (k + 1) * B])), model.slot(k + 1), cache, B)
     return masked_cross_entropy(torch.cat(logits, 1), x0 if target is None else target, masked)
 
 

@@ -181,16 +181,20 @@ def is_master():
     return not dist.is_initialized() or dist.get_rank() == 0
 
 
+def ckpt_path():
+    """The run's checkpoint: out_dir/ckpt.pt (out_dir is a config global, set before main runs)."""
+    return os.path.join(out_dir, "ckpt.pt")
+
+
 def build_model(dev, a):
     """(model, checkpoint or None, iter_num): resumed from out_dir, or new, its dims, vocabulary and MinMax
     statistics from the dataset file `a`, or from a sample of the world's training scenes."""
-    ckpt_path = os.path.join(out_dir, "ckpt.pt")
     if init_from == "resume":
-        if not os.path.exists(ckpt_path):
-            raise SystemExit(f"--init_from=resume: no checkpoint at {ckpt_path} (set --out_dir to the run's folder)")
-        model, ckpt = load_checkpoint(ckpt_path, dev)
+        if not os.path.exists(ckpt_path()):
+            raise SystemExit(f"--init_from=resume: no checkpoint at {ckpt_path()} (set --out_dir to the run's folder)")
+        model, ckpt = load_checkpoint(ckpt_path(), dev)
         if not isinstance(ckpt.get("numpy_rng"), list) or "optimizer" not in ckpt:
-            raise SystemExit(f"{ckpt_path} holds no training state to resume from (was it written by train.py?)")
+            raise SystemExit(f"{ckpt_path()} holds no training state to resume from (was it written by train.py?)")
         return model, ckpt, ckpt["iter_num"]
     if init_from != "scratch":
         raise SystemExit(f"init_from must be 'scratch' or 'resume', got {init_from!r}")
@@ -229,9 +233,8 @@ def save(model, opt, it, rng, dev, world_size):
     rngs = gather(rng.bit_generator.state, world_size), gather(torch.get_rng_state(), world_size)
     cuda_rng = gather(torch.cuda.get_rng_state(dev).cpu(), world_size) if dev.startswith("cuda") else []
     if is_master():
-            save_checkpoint(os.path.join(out_dir, "ckpt.pt"), model, optimizer=opt.state_dict(), iter_num=it,
-                        numpy_rng=rngs[0], torch_rng=rngs[1], cuda_rng=cuda_rng, world_size=world_size,
-                        train_config=config_snapshot())
+        save_checkpoint(ckpt_path(), model, optimizer=opt.state_dict(), iter_num=it, numpy_rng=rngs[0],
+                        torch_rng=rngs[1], cuda_rng=cuda_rng, world_size=world_size, train_config=config_snapshot())
 
 
 def evaluate(model, it, train_seconds, dev):
@@ -291,13 +294,13 @@ def main():
     torch.manual_seed(seed + rank)                            # different masks per rank from here on
     if ckpt is not None:
         if len(ckpt["numpy_rng"]) != world_size:
-            raise SystemExit(f"{os.path.join(out_dir, 'ckpt.pt')} was written by {len(ckpt['numpy_rng'])} processes; resume it with as "
-                             f"many, not {world_size}")
+            raise SystemExit(f"{ckpt_path()} was written by {len(ckpt['numpy_rng'])} processes; resume it with "
+                             f"as many, not {world_size}")
         rng.bit_generator.state = ckpt["numpy_rng"][rank]
         torch.set_rng_state(ckpt["torch_rng"][rank])
         if dev.startswith("cuda") and ckpt.get("cuda_rng"):          # the masks are drawn on the device
             torch.cuda.set_rng_state(ckpt["cuda_rng"][rank], dev)
-        log(f"resumed from {os.path.join(out_dir, 'ckpt.pt')} at iter {iter_num}")
+        log(f"resumed from {ckpt_path()} at iter {iter_num}")
     cfg = model.cfg
     data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac) if dataset else None
     if data is not None and any(v != getattr(cfg, k) for k, v in data.dims.items()):
@@ -343,7 +346,7 @@ def main():
             t1 = time.time()
             evaluate(model, iter_num, t1 - t0 - eval_time, dev)
             eval_time += time.time() - t1
-    log(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {os.path.join(out_dir, 'ckpt.pt')}")
+    log(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {ckpt_path()}")
     result = final_evaluation(model, iter_num, time.time() - t0 - eval_time, dev) if closed_loop else None
     if world_size > 1:
         dist.barrier()

@@ -170,11 +170,8 @@ class EpisodeDataset:
         _, first, inverse, counts = np.unique(arrays["episode_index"], return_index=True, return_inverse=True,
                                               return_counts=True)
         self.last = (first + counts - 1)[inverse]      # each frame's episode's last frame (episodes are contiguous)
-        self.cameras = file_dims(arrays)["cameras"]    # (): the one camera at 'observation.image'
-
-    @property
-    def dims(self):
-        return file_dims(self.a)
+        self.dims = file_dims(arrays)                  # what a model trained on it must match
+        self.cameras = self.dims["cameras"]            # (): the one camera at 'observation.image'
 
     def batch(self, rng, n):
         """The same dict as reach2d.training_batch (ground_* only when the file has them)."""
