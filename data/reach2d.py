@@ -28,10 +28,11 @@ WORLDS = ("reach2d", "detour")
 # (agent_query: the offset to the goal is taken from where the image shows the agent, not from the state)
 MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True, agent_query=True)
 # the detour world also asks "where is the obstacle?" (and states its offset from the agent), uses a wider and
-# deeper model, and decodes each token's most likely bin, one token per step: there each beats the Reach2D
-# choice (README: The detour world)
+# deeper model, decodes each token's most likely bin, one token per step, and executes one block (H_a = m = 4)
+# before it re-plans: there each beats the Reach2D choice (docs/results.md, the detour world)
 WORLD_OPTIONS = {"reach2d": MODEL_OPTIONS,
-                 "detour": dict(MODEL_OPTIONS, obstacle_query=True, d_model=96, n_layer=4, decoding="argmax", n_d=8)}
+                 "detour": dict(MODEL_OPTIONS, obstacle_query=True, d_model=96, n_layer=4, decoding="argmax", n_d=8,
+                                H_a=4)}
 
 
 class Reach2D:
