@@ -320,7 +320,8 @@ LATENCY_ROWS = [  # (row, train overrides, policy settings)
 
 
 def part_latency(args):
-    print(f"\n### Latency and real-time chunking (delay L in environment steps; training seeds {args.seeds}, "
+    print(f"\n### Latency and real-time chunking (delay L in environment steps, H_a = {args.latency_H_a}; "
+          f"training seeds {args.seeds}, "
           f"{args.episodes} episodes each; pooled success [95% CI] (each seed))\n")
     print("| method | " + " | ".join(f"lat={L}" for L in args.latencies) + " |")
     print("|---|" + "---|" * len(args.latencies))
@@ -335,7 +336,7 @@ def part_latency(args):
             label += f" (seeds {[s for s, m in trained if m is not None]})"
         cells = []
         for L in args.latencies:
-            rs = [run_eval(m, args.episodes, latency=L, device=args.device, **ev) for m in models]
+            rs = [run_eval(m, args.episodes, latency=L, device=args.device, H_a=args.latency_H_a, **ev) for m in models]
             results[row, L] = sum(r["success_rate"] for r in rs) / len(rs) if rs else float("nan")
             switches[row, L] = [(sum(r["side_switches"] for r in rs), sum(r["obstacle"] for r in rs))] if rs else []
             cells.append(pooled(rs) if rs else "not trained")
@@ -862,6 +863,8 @@ def main(argv=None):
     ap.add_argument("--rows", default="", help="decoders and latency parts: only the rows whose name contains one of these "
                     "comma-separated strings (latency: and the baselines)")
     ap.add_argument("--episodes", type=int, default=None)
+    ap.add_argument("--latency_H_a", type=int, default=8, help="latency part: steps executed per chunk, whatever the "
+                    "checkpoint's H_a (a delay L needs L <= H_a; the paper's 8 lets the table go to L = 8)")
     ap.add_argument("--plot", default="docs/latency.png", help="where to draw success against latency ('' = no plot)")
     ap.add_argument("--before", default="", help="step_speed part: an older tbd_vla.py to time side by side")
     ap.add_argument("--compile", action="store_true", help="add a torch.compile row to the speed breakdown")
