@@ -161,6 +161,11 @@ DECODER_ROWS = [  # (row, decoding options): the paper's rule, its ablation, and
     ("expectation, n_d=8 (token by token)", dict(decoding="expectation", temperature=0.0, n_d=8)),
     ("argmax, n_d=8 (token by token)", dict(decoding="argmax", temperature=0.0, n_d=8)),
     ("sampled (T=1), mode-local, n_d=8", dict(decoding="mode", temperature=1.0, n_d=8)),
+    # how many steps a chunk executes before the policy re-plans (the default H_a = m = 4: one block)
+    ("expectation, n_d=2 (paper), H_a=8 (two blocks a chunk)", dict(decoding="expectation", temperature=0.0, n_d=2, H_a=8)),
+    ("expectation, n_d=2 (paper), H_a=2 (half a block)", dict(decoding="expectation", temperature=0.0, n_d=2, H_a=2)),
+    ("argmax, n_d=8 (token by token), H_a=8 (two blocks a chunk)", dict(decoding="argmax", temperature=0.0, n_d=8, H_a=8)),
+    ("argmax, n_d=8 (token by token), H_a=2 (half a block)", dict(decoding="argmax", temperature=0.0, n_d=8, H_a=2)),
 ]
 
 
@@ -172,7 +177,8 @@ def wanted(args, row):
 def part_decoders(args):
     """Every decoding rule on the same default checkpoints (one per training seed), both held-out blocks."""
     print(f"\n### Decoders side by side (world {args.world}; the default checkpoints of training seeds {args.seeds}, "
-          f"{args.episodes} episodes per block; pooled success [95% CI] (each seed))\n")
+          f"{args.episodes} episodes per block, the checkpoint's H_a unless a row says; "
+          f"pooled success [95% CI] (each seed))\n")
     print(f"| decoder | {block_headers(args)} | obstacle hits | "
           "side switches | passes/chunk |")
     print("|---|---|---|---|---|---|")
@@ -865,6 +871,7 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=None)
     ap.add_argument("--latency_H_a", type=int, default=8, help="latency part: steps executed per chunk, whatever the "
                     "checkpoint's H_a (a delay L needs L <= H_a; the paper's 8 lets the table go to L = 8)")
+    ap.add_argument("--latencies", default=None, help="(default 0,1,2,4,6,8; --quick: 0,4) latency part: the delays L")
     ap.add_argument("--plot", default="docs/latency.png", help="where to draw success against latency ('' = no plot)")
     ap.add_argument("--before", default="", help="step_speed part: an older tbd_vla.py to time side by side")
     ap.add_argument("--compile", action="store_true", help="add a torch.compile row to the speed breakdown")
@@ -887,16 +894,18 @@ def main(argv=None):
     if args.quick:                            # a smoke run of every part: tiny models, a few steps, a few episodes
         args.episodes = args.episodes or 3
         args.budget = ["--max_iters=2", "--batch_size=4", "--stats_samples=32", "--d_model=32", "--n_layer=2"]
-        args.repeats, args.image_sizes, args.latencies, args.eval_interval = 3, [32], [0, 4], 1
+        args.repeats, args.image_sizes, args.eval_interval, args.latencies = 3, [32], 1, args.latencies or "0,4"
         args.levels, args.sigmas, args.chain_frames = [0, 5], [0.0, 1.0], 8
         args.seeds, args.demo_counts = args.seeds or "0", args.demo_counts or "4"
     else:
         args.episodes = args.episodes or 200
         args.budget = []
         args.seeds, args.demo_counts = args.seeds or "0,1,2", args.demo_counts or "500,1000,4000,8000,2000"
-        args.repeats, args.image_sizes, args.latencies, args.eval_interval = 100, [32, 64, 96, 128], [0, 1, 2, 4, 6, 8], 500
+        args.repeats, args.image_sizes, args.eval_interval = 100, [32, 64, 96, 128], 500
+        args.latencies = args.latencies or "0,1,2,4,6,8"
         args.levels, args.sigmas, args.chain_frames = [0, 1, 2, 3, 4, 5], [0.0, 0.5, 1.0, 2.0], 512
     args.budget = args.budget + args.train_args.split()
+    args.latencies = [int(x) for x in args.latencies.split(",")]
     args.seeds, args.variant_seeds, args.demo_counts = ([int(x) for x in a.split(",")] for a in
                                                         (args.seeds, args.variant_seeds, args.demo_counts))
     print(f"bench: {torch.get_num_threads()} threads, device {args.device}, {args.episodes} episodes per cell")

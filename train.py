@@ -38,11 +38,11 @@ device = "auto"              # 'auto' picks cuda, then mps, then cpu
 compile = False              # torch.compile the model for training (the uncompiled model is saved)
 # optimisation (paper: AdamW, weight decay 0.01, warmup, cosine decay; lr sized for training from scratch)
 batch_size = 32
-max_iters = 2000             # success is at 99% by then (docs/results.md, "A schedule sized to learning")
+max_iters = 3600             # 2000 reach 100% too, but not the camera robustness (docs/results.md, "Measured")
 learning_rate = 2e-3
 min_lr = 1e-4
 warmup_iters = 200
-decay_iters = 800            # lr holds at learning_rate, then decays (cosine) over the last decay_iters steps; 0 = all
+decay_iters = 1000           # lr holds at learning_rate, then decays (cosine) over the last decay_iters steps; 0 = all
 weight_decay = 0.01
 grad_clip = 1.0
 # data
@@ -72,10 +72,8 @@ model_overrides = {}
 MODEL_KEYS = [f for f in TBDConfig.__dataclass_fields__ if f not in ("words", "ground_colours")]
 MODEL_DEFAULTS = {**{f.name: f.default for f in TBDConfig.__dataclass_fields__.values()}, **reach2d.MODEL_OPTIONS}
 # what --world=X changes in the config above, unless the command line sets it too (its model options, such as
-# the obstacle query and the decoder, are reach2d.WORLD_OPTIONS[X]); the detour world learns slowly
-WORLD_DEFAULTS = {"reach2d": {}, "detour": {"max_iters": 7200, "decay_iters": 1000}}
-# --dataset runs keep the budget they were measured with (docs/results.md: recorded demonstrations learn slower)
-DATASET_DEFAULTS = {"max_iters": 3600, "decay_iters": 1000}
+# the obstacle query and the decoder, are reach2d.WORLD_OPTIONS[X])
+WORLD_DEFAULTS = {"reach2d": {}, "detour": {"max_iters": 7200}}   # the detour world learns slowly (docs/results.md)
 
 
 def configure(config, argv, extra_keys=()):
@@ -102,8 +100,6 @@ def configure(config, argv, extra_keys=()):
             config["model_overrides"] = {**config["model_overrides"], key: val}
     if config.get("world") in WORLD_DEFAULTS:
         config.update({k: v for k, v in WORLD_DEFAULTS[config["world"]].items() if k not in given})
-    if config.get("dataset"):
-        config.update({k: v for k, v in DATASET_DEFAULTS.items() if k not in given})
 
 
 def _coerce(key, default, val):

@@ -182,12 +182,3 @@ def test_the_detour_world_trains_with_its_own_defaults_unless_the_command_line_s
     assert config()["max_iters"] == train.max_iters
     assert R.WORLD_OPTIONS["detour"]["obstacle_query"] and not R.WORLD_OPTIONS["reach2d"].get("obstacle_query")
     assert "MODEL_DEFAULTS" not in train.CONFIG_KEYS and "WORLD_DEFAULTS" not in train.CONFIG_KEYS
-    assert "DATASET_DEFAULTS" not in train.CONFIG_KEYS
-
-
-def test_a_dataset_run_keeps_its_own_budget_unless_the_command_line_says_otherwise():
-    import train
-    config = lambda *argv: train.configure(c := {k: getattr(train, k) for k in train.CONFIG_KEYS}, list(argv)) or c
-    budget = lambda c: (c["max_iters"], c["decay_iters"])
-    assert budget(config("--dataset='demos.npz'")) == tuple(train.DATASET_DEFAULTS.values()) != budget(config())
-    assert budget(config("--dataset='demos.npz'", "--max_iters=5")) == (5, train.DATASET_DEFAULTS["decay_iters"])
