@@ -24,18 +24,16 @@ from data.world import (  # noqa: F401  (the shared part, re-exported: R.IMG, R.
 # instruction words: the scenes' phrases, the training-time phrasings (data/augment.py) and the colours
 VOCAB = tuple(sorted({w for p in PHRASES for w in p.format("").split()} | set(augment.WORDS) | set(COLOUR_NAMES)))
 WORLDS = ("reach2d", "detour")
-# the model options this world trains with: its words, the optional grounding part of the prompt
-# (agent_query: the offset to the goal is taken from where the image shows the agent, not from the state), and
-# one block executed before the policy re-plans (H_a = m = 4; the paper executes 8-12 steps): closing the loop
-# twice as often costs the same denoising passes per step (a chunk decodes one block instead of two; the prefix
-# pass is run twice as often), and it beats H_a = 8 on both worlds (docs/results.md, "One block per chunk")
-MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True, agent_query=True,
-                     H_a=4)
+# the model options this world trains with: its words, and the optional grounding part of the prompt
+# (agent_query: the offset to the goal is taken from where the image shows the agent, not from the state)
+MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True, agent_query=True)
 # the detour world also asks "where is the obstacle?" (and states its offset from the agent), uses a wider and
-# deeper model, and decodes each token's most likely bin, one token per step: there each beats the Reach2D
-# choice (docs/results.md, the detour world)
+# deeper model, decodes each token's most likely bin, one token per step, and executes one block (H_a = m = 4)
+# before it re-plans: there each beats the Reach2D choice (docs/results.md, the detour world; on Reach2D
+# H_a = 4 gains nothing clean and loses background robustness, docs/results.md, "One block per chunk")
 WORLD_OPTIONS = {"reach2d": MODEL_OPTIONS,
-                 "detour": dict(MODEL_OPTIONS, obstacle_query=True, d_model=96, n_layer=4, decoding="argmax", n_d=8)}
+                 "detour": dict(MODEL_OPTIONS, obstacle_query=True, d_model=96, n_layer=4, decoding="argmax", n_d=8,
+                                H_a=4)}
 
 
 class Reach2D:
