@@ -161,7 +161,7 @@ DECODER_ROWS = [  # (row, decoding options): the paper's rule, its ablation, and
     ("expectation, n_d=8 (token by token)", dict(decoding="expectation", temperature=0.0, n_d=8)),
     ("argmax, n_d=8 (token by token)", dict(decoding="argmax", temperature=0.0, n_d=8)),
     ("sampled (T=1), mode-local, n_d=8", dict(decoding="mode", temperature=1.0, n_d=8)),
-    # how many steps a chunk executes before the policy re-plans (the default H_a = m = 4: one block)
+    # how many steps a chunk executes before the policy re-plans (the detour default H_a = m = 4: one block)
     ("expectation, n_d=2 (paper), H_a=8 (two blocks a chunk)", dict(decoding="expectation", temperature=0.0, n_d=2, H_a=8)),
     ("expectation, n_d=2 (paper), H_a=2 (half a block)", dict(decoding="expectation", temperature=0.0, n_d=2, H_a=2)),
     ("argmax, n_d=8 (token by token), H_a=8 (two blocks a chunk)", dict(decoding="argmax", temperature=0.0, n_d=8, H_a=8)),
