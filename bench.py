@@ -104,18 +104,37 @@ def median_ms(fn, repeats, warmup=5):
 
 # ---- 1. design choices ------------------------------------------------------------------------------
 DESIGN_ROWS = [  # (row name, the decoder it stands for, block size m (one trained model per m and seed), eval settings)
-    ("m=1, n_d=1", "temporally autoregressive, one timestep per block", 1, dict(n_d=1)),
-    ("m=1, n_d=2", "the same, token by token (B=2)", 1, {}),
-    ("m=4, n_d=1", "", 4, dict(n_d=1)),
-    ("m=4, n_d=2, expectation (TBD-VLA default)", "", 4, {}),
-    ("m=4, n_d=2, argmax", "", 4, dict(decoding="argmax")),
-    ("m=4, n_d=B=8", "token by token in a block (autoregressive token VLAs)", 4, dict(n_d=8)),
-    ("m=16, n_d=1", "one-shot parallel decoding (OpenVLA-OFT)", 16, dict(n_d=1)),
-    ("m=16, n_d=2", "discrete diffusion over the whole chunk (Discrete Diffusion VLA)", 16, {}),
-    ("m=16, n_d=2, argmax", "", 16, dict(decoding="argmax")),
-    ("m=4, n_d=2, mode-local expectation", "the expectation over the bins within 3 of the argmax", 4, dict(decoding="mode")),
+    # every row names its decoding rule, so that its label holds on both worlds (their default rules differ);
+    # B = m * D_a tokens per block, so n_d = B commits one token per denoising step
+    ("m=1, n_d=1, expectation", "temporally autoregressive, one timestep per block", 1, dict(n_d=1, decoding="expectation")),
+    ("m=1, n_d=1, argmax", "", 1, dict(n_d=1, decoding="argmax")),
+    ("m=1, n_d=B=2, expectation", "the same, token by token", 1, dict(n_d=2, decoding="expectation")),
+    ("m=1, n_d=B=2, argmax", "", 1, dict(n_d=2, decoding="argmax")),
+    ("m=4, n_d=1, expectation", "", 4, dict(n_d=1, decoding="expectation")),
+    ("m=4, n_d=1, argmax", "", 4, dict(n_d=1, decoding="argmax")),
+    ("m=4, n_d=2, expectation (the paper's rule, the Reach2D default)", "", 4, dict(n_d=2, decoding="expectation")),
+    ("m=4, n_d=2, argmax", "", 4, dict(n_d=2, decoding="argmax")),
+    ("m=4, n_d=B=8, expectation", "token by token in a block (autoregressive token VLAs)", 4, dict(n_d=8, decoding="expectation")),
+    ("m=4, n_d=B=8, argmax (the detour default)", "", 4, dict(n_d=8, decoding="argmax")),
+    ("m=16, n_d=1, expectation", "one-shot parallel decoding (OpenVLA-OFT)", 16, dict(n_d=1, decoding="expectation")),
+    ("m=16, n_d=1, argmax", "", 16, dict(n_d=1, decoding="argmax")),
+    ("m=16, n_d=2, expectation", "discrete diffusion over the whole chunk (Discrete Diffusion VLA)", 16, dict(n_d=2, decoding="expectation")),
+    ("m=16, n_d=2, argmax", "", 16, dict(n_d=2, decoding="argmax")),
+    ("m=16, n_d=B=32, expectation", "the whole chunk token by token", 16, dict(n_d=32, decoding="expectation")),
+    ("m=16, n_d=B=32, argmax", "", 16, dict(n_d=32, decoding="argmax")),
+    ("m=4, n_d=2, mode-local expectation", "the expectation over the bins within 3 of the argmax", 4, dict(n_d=2, decoding="mode")),
     ("m=16, n_d=1, mode-local expectation", "", 16, dict(n_d=1, decoding="mode")),
 ]
+
+
+def design_overrides(world, m):
+    """train.py options for the design table's block size m: none for the default m = 4; a world whose default
+    n_d exceeds the B = m * D_a tokens of a smaller block (the detour world's n_d = 8 at m = 1) trains with
+    n_d = B, which training does not read (only its evaluation does)."""
+    if m == TBDConfig.m:
+        return {}
+    n_d = reach2d.WORLD_OPTIONS[world].get("n_d", TBDConfig.n_d)
+    return {"m": m, **({"n_d": m * TBDConfig.D_a} if n_d > m * TBDConfig.D_a else {})}
 
 
 def part_design(args):
@@ -127,7 +146,7 @@ def part_design(args):
     models, have = {}, {}
     for name, peer, m, ev in DESIGN_ROWS:
         if m not in models:
-            trained = [train_run(args, {} if m == 4 else {"m": m}, args.budget, s)[0] for s in args.seeds]
+            trained = [train_run(args, design_overrides(args.world, m), args.budget, s)[0] for s in args.seeds]
             models[m] = [x for x in trained if x is not None]
             have[m] = [s for s, x in zip(args.seeds, trained) if x is not None]  # --reuse_only: say which exist
         if not models[m]:

@@ -18,7 +18,7 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
                   "Robustness", "Recorded demonstrations", "The cost of a training step"):
         assert title in out, title
     design = [l for l in out.split("### Design choices")[1].split("###")[0].splitlines() if l.startswith("| m=")]
-    assert len(design) == 11
+    assert len(design) == 18                                      # m in {1, 4, 16} x n_d in {1, 2, B} x two rules, 2 mode-local
     for row in design:
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert float(cells[-3]) == float(cells[-2]), row          # counted passes == ceil(H_a/m) * n_d
@@ -73,3 +73,18 @@ def test_the_step_speed_part_times_an_older_model_file_beside_this_one():
     rows = [l for l in table.splitlines() if l.startswith("| ") and "x |" in l]
     assert rows[0].startswith("| before (") and rows[0].endswith("| 1.00x |") and "bf16 autocast" in table
     assert all(float(l.split("|")[2]) > 0 for l in rows)
+
+
+def test_design_table_block_sizes_make_valid_configs_on_both_worlds():
+    """The design table trains m = 1, 4, 16 on either world; the detour world's n_d = 8 exceeds m = 1's B = 2
+    tokens, so its m = 1 run trains with n_d = B (a config that train.py would otherwise refuse)."""
+    import bench
+    from data import reach2d
+    from tbd_vla import TBDConfig
+    for world in reach2d.WORLDS:
+        for m in (1, 4, 16):
+            over = bench.design_overrides(world, m)
+            cfg = TBDConfig.from_dict({**reach2d.WORLD_OPTIONS[world], **over})
+            assert cfg.m == m and 1 <= cfg.n_d <= cfg.m * cfg.D_a
+    assert bench.design_overrides("detour", 1) == {"m": 1, "n_d": 2}
+    assert bench.design_overrides("reach2d", 1) == {"m": 1}
