@@ -5,7 +5,10 @@
     python docs/figures.py --curve=runs/s0.log,runs/s1.log,runs/s2.log   # docs/training_curve.png
 
 A curve is read from the EVAL lines of `python train.py --eval_interval=500` logs (success on the held-out
-seeds against seconds of training, evaluations excluded). The rollout GIFs come from `sample.py --gif`.
+seeds against seconds of training, evaluations excluded). The rollout GIFs come from `sample.py --gif`;
+the latency GIF runs naive switching and RTC side by side on the same episodes:
+
+    python docs/figures.py --latency_gif=runs/detour/ckpt.pt --world=detour --latency=4 --gif_seeds=0,1
 """
 import argparse
 import json
@@ -84,6 +87,71 @@ def draw_curve(logs, path, W=640, H=400):
     img.save(path)
 
 
+def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
+    """Naive switching (left) and RTC (right) under `latency` steps of delay, the same episodes side by side,
+    one frame per environment step. White: the path so far. At each re-plan the new chunk is drawn from where
+    the agent was when its (stale) observation was taken: grey, its first `latency` timesteps, which the agent
+    executed from the previous chunk meanwhile; orange, the H_a timesteps it executes now. Under RTC the grey
+    dots are in-painted (hard-frozen to the executed actions, paper Sec. on real-time chunking), so they lie on
+    the white path and the new plan starts where the agent is; under naive switching they were decoded freely.
+    Returns, per rule, the largest distance between a grey dot and the position the agent actually had then."""
+    import numpy as np
+    from data import reach2d
+    from sample import load_checkpoint, to_batch
+    from tbd_vla import TBDPolicy
+    model, _ = load_checkpoint(ckpt)
+    model.eval()
+    size = reach2d.IMG * scale
+    to_px = lambda xy: ((xy[0] + 1) / 2 * size, (1 - xy[1]) / 2 * size)
+    frames, gaps = [], {"naive": 0.0, "rtc": 0.0}
+    for seed in seeds:
+        runs = []
+        for mode in ("naive", "rtc"):
+            env = reach2d.Reach2D(world=world)
+            runs.append(dict(mode=mode, env=env, obs=env.reset(int(seed)), done=False, status="", trail=[env.pos.copy()],
+                             policy=TBDPolicy(model, latency=latency, rtc=mode), plan=None))
+        while not all(r["done"] for r in runs):
+            panels = []
+            for r in runs:
+                env, pol = r["env"], r["policy"]
+                if not r["done"]:
+                    chunks = pol.chunks
+                    action = pol.select_action(to_batch([r["obs"]], "cpu"))[0].numpy()
+                    if pol.chunks > chunks:                  # a new chunk: anchor it where its observation was taken
+                        start, t0 = pol.prev_start, max(0, len(r["trail"]) - 1 - pol.prev_start)
+                        plan = r["trail"][t0] + np.cumsum(pol.prev_actions[0].float().numpy(), 0)   # [H, D_a] positions
+                        r["plan"] = (plan[:start], plan[start: start + pol.H_a])
+                        walked = np.array(r["trail"][t0 + 1: t0 + 1 + start]).reshape(-1, 2)     # [start, D_a]
+                        if len(walked) == start > 0:       # how far the planned prefix strays from the path walked
+                            gaps[r["mode"]] = max(gaps[r["mode"]], float(np.abs(plan[:start] - walked).max()))
+                    r["obs"], _, terminated, truncated, info = env.step(action)
+                    r["trail"].append(env.pos.copy())
+                    r["done"] = terminated or truncated
+                    if r["done"]:
+                        r["status"] = ("success" if info["is_success"] else "obstacle hit" if info.get("hit_obstacle")
+                                       else "touched a distractor" if info["touched_distractor"] else "timeout")
+                img = Image.fromarray(r["obs"]["observation.image"]).resize((size, size), Image.NEAREST)
+                d = ImageDraw.Draw(img)
+                for xy in r["trail"]:
+                    x, y = to_px(xy)
+                    d.ellipse([x - 1, y - 1, x + 1, y + 1], fill=(255, 255, 255))
+                if r["plan"] is not None:
+                    for part, rgb in zip(r["plan"], ((150, 150, 150), (255, 140, 0))):
+                        for xy in part:
+                            x, y = to_px(xy)
+                            d.ellipse([x - 2, y - 2, x + 2, y + 2], outline=rgb)
+                d.text((2, 2), f"{'RTC' if r['mode'] == 'rtc' else 'naive'}, latency {latency}  t={env.t}  {r['status']}",
+                       fill=(255, 255, 255))
+                panels.append(img)
+            frame = Image.new("RGB", (2 * size + 4, size), "white")
+            frame.paste(panels[0], (0, 0))
+            frame.paste(panels[1], (size + 4, 0))
+            frames.append(frame)
+        frames.extend([frames[-1]] * 8)                      # hold each episode's end
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=150, loop=0)
+    return gaps     # per rule: the largest distance of a re-plan's first `latency` planned positions from the path
+
+
 def main(argv=None):
     cfg = TBDConfig()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -92,8 +160,17 @@ def main(argv=None):
     ap.add_argument("--B", type=int, default=cfg.m * cfg.D_a)
     ap.add_argument("--out", default=None, help="default: docs/mask.png, or docs/training_curve.png with --curve")
     ap.add_argument("--curve", default="", help="comma-separated train.py logs: draw the training curve instead")
+    ap.add_argument("--latency_gif", default="", help="a checkpoint: draw docs/latency.gif (naive against RTC) instead")
+    ap.add_argument("--world", default="detour", help="--latency_gif: the world")
+    ap.add_argument("--latency", type=int, default=4, help="--latency_gif: the delay, in environment steps")
+    ap.add_argument("--gif_seeds", default="0,1", help="--latency_gif: comma-separated held-out episode seeds")
     a = ap.parse_args(argv)
     here = os.path.dirname(os.path.abspath(__file__))
+    if a.latency_gif:
+        out = a.out or os.path.join(here, "latency.gif")
+        draw_latency_gif(a.latency_gif, out, [int(x) for x in a.gif_seeds.split(",")], a.latency, a.world)
+        print(f"wrote {out}")
+        return
     if a.curve:
         out = a.out or os.path.join(here, "training_curve.png")
         draw_curve(a.curve.split(","), out)

@@ -1,11 +1,13 @@
 """Real-time chunking by hard in-painting, and the latency protocol of the policy wrapper."""
 import math
+import os
+import sys
 
 import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import make_model, make_obs
+from conftest import ROOT, make_model, make_obs
 from sample import TBDPolicy
 from tbd_vla import in_paint_prefix, normalize, to_bins
 
@@ -156,3 +158,22 @@ def test_the_loss_never_counts_a_given_prefix(model, obs):
     assert model.loss(batch)["action_loss"].item() == 0.0
     batch["action.prefix_steps"] = torch.tensor([1, 4, 7])
     assert model.loss(batch)["action_loss"].item() > 0.0
+
+
+def test_latency_gif_shows_rtc_replans_retracing_the_executed_path(tmp_path):
+    """docs/figures.py's latency GIF: under RTC a re-plan's first L timesteps are the executed actions
+    in-painted as their bins, so the drawn prefix retraces the path walked to within L half-bins (a prefix
+    drawn from the wrong anchor, or actions not frozen, would stray by whole steps)."""
+    sys.path.insert(0, os.path.join(ROOT, "docs"))
+    import figures
+    from PIL import Image
+    from sample import save_checkpoint
+    model = make_model(N_b=64)
+    c = model.cfg            # slow actions, so that no step is cut by the speed limit or the arena's walls
+    model.set_stats([-1.0] * c.D_s, [1.0] * c.D_s, [-0.02] * c.D_a, [0.02] * c.D_a)
+    save_checkpoint(tmp_path / "ckpt.pt", model)
+    gaps = figures.draw_latency_gif(tmp_path / "ckpt.pt", tmp_path / "lat.gif", [0], latency=2, world="reach2d")
+    gif = Image.open(tmp_path / "lat.gif")
+    assert gif.size[0] == 2 * gif.size[1] + 4 and gif.n_frames > 8          # two panels, one frame a step
+    bin_width = max(h - l for l, h in zip(model.action_lo.tolist(), model.action_hi.tolist())) / model.cfg.N_b
+    assert 0 < gaps["rtc"] <= 2 * bin_width / 2 + 1e-6, gaps                # latency 2: two half-bins
