@@ -144,7 +144,7 @@ def part_design(args):
           "obstacle hits | distractor hits | passes/chunk (counted) | ceil(H_a/m)*n_d | latency/chunk (ms, median over seeds) |")
     print("|---|---|---|---|---|---|---|---|---|")
     models, have = {}, {}
-    for name, peer, m, ev in DESIGN_ROWS:
+    for name, peer, m, ev in filter(lambda r: wanted(args, r[0]), DESIGN_ROWS):
         if m not in models:
             trained = [train_run(args, design_overrides(args.world, m), args.budget, s)[0] for s in args.seeds]
             models[m] = [x for x in trained if x is not None]
@@ -885,7 +885,7 @@ def main(argv=None):
     ap.add_argument("--runs", default="runs", help="folder of the checkpoints bench trains and reuses")
     ap.add_argument("--retrain", action="store_true", help="train again even when a checkpoint exists")
     ap.add_argument("--reuse_only", action="store_true", help="train nothing: rows without checkpoints say so")
-    ap.add_argument("--rows", default="", help="decoders and latency parts: only the rows whose name contains one of these "
+    ap.add_argument("--rows", default="", help="design, decoders and latency parts: only the rows whose name contains one of these "
                     "comma-separated strings (latency: and the baselines)")
     ap.add_argument("--episodes", type=int, default=None)
     ap.add_argument("--latency_H_a", type=int, default=8, help="latency part: steps executed per chunk, whatever the "
