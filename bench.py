@@ -482,7 +482,7 @@ def default_training_setup(device, seed=0):
     from train import to_torch
     torch.manual_seed(seed)
     model = TBDVLA(TBDConfig.from_dict(reach2d.WORLD_OPTIONS["reach2d"])).to(device).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=train.learning_rate, betas=(0.9, 0.95), weight_decay=train.weight_decay)
+    opt = train.make_optimizer(model, None)
     rng = np.random.default_rng(seed)
     kw = dict(noise_frac=train.noise_frac, noise_std=train.noise_std, random_vel_frac=train.random_vel_frac,
               augment_frac=train.augment_frac, rephrase_frac=train.rephrase_frac, filler_frac=train.filler_frac)

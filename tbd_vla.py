@@ -425,17 +425,20 @@ def bin_embedding_init(N_b, d, std=0.02):
 
 
 def rope_angles(pos, hd):
-    """cos, sin [T, hd/2] of the rotary embedding at integer positions pos [T]; once per pass."""
+    """cos, sin [T, 1, hd] of the rotary embedding at integer positions pos [T]; once per pass. Both
+    halves of the head dim get the same angles, and sin carries the sign of the rotation, so that rope is
+    two multiplies and an add over whole tensors (fewer, larger ops: the step is op-bound on a CPU)."""
     freq = 1.0 / (10000 ** (torch.arange(0, hd, 2, device=pos.device, dtype=torch.float32) / hd))
     ang = pos.to(torch.float32)[:, None] * freq[None]                   # [T, hd/2]
-    return ang.cos(), ang.sin()
+    cos, sin = ang.cos(), ang.sin()
+    return torch.cat([cos, cos], 1)[:, None], torch.cat([-sin, sin], 1)[:, None]   # [T, hd] -> [T, 1, hd]
 
 
 def rope(x, rot):
-    """Rotate x [N, h, T, hd] by the angles rot = (cos, sin) (rotate-half form)."""
+    """Rotate x [N, T, h, hd] by the angles rot = (cos, sin) of rope_angles (rotate-half form)."""
     cos, sin = (r.to(x.dtype) for r in rot)
     x1, x2 = x.chunk(2, dim=-1)
-    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+    return x * cos + torch.cat([x2, x1], dim=-1) * sin
 
 
 class KVCache:
@@ -453,20 +456,23 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model, bias=False)
         self.proj = nn.Linear(cfg.d_model, cfg.d_model, bias=False)
 
-    def forward(self, x, rot, mask, cache=None, layer=0, n_write=0):
+    def forward(self, x, rot, mask, cache=None, layer=0, n_write=0, out=None):
         """x [N, T, d]; rot from rope_angles; mask [T, C + T] over (cached keys, new keys). With a cache,
-        the keys and values of the first n_write new tokens are appended to it (a query writes nothing)."""
+        the keys and values of the first n_write new tokens are appended to it (a query writes nothing).
+        out: the rows (of T) that ask, default all: every token is a key, only these are queries."""
         N, T, d = x.shape
-        q, k, v = self.qkv(x).view(N, T, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)   # 3 x [N, h, T, hd]
-        # rotated as contiguous tensors: on the strided views of qkv the muls cost more
-        q, k = rope(q.contiguous(), rot), rope(k.contiguous(), rot)
+        q, k, v = self.qkv(x).view(N, T, 3, self.h, d // self.h).unbind(2)     # 3 x [N, T, h, hd]
+        rot_q = rot if out is None else (rot[0][out], rot[1][out])
+        q, mask = (q, mask) if out is None else (q[:, out], mask[out])
+        # rotated in the [N, T, h, hd] layout, where rot broadcasts over the heads; SDPA reads the transposes
+        q, k, v = (t.transpose(1, 2) for t in (rope(q, rot_q), rope(k, rot), v))   # -> [N, h, T, hd]
         if cache is not None and cache.k[layer] is not None:           # the cached tokens' keys come first
             k, v = torch.cat([cache.k[layer], k], 2), torch.cat([cache.v[layer], v], 2)
         if cache is not None and n_write:
             C = k.shape[2] - T
             cache.k[layer], cache.v[layer] = k[:, :, :C + n_write], v[:, :, :C + n_write]
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.proj(y.transpose(1, 2).reshape(N, T, d))           # [N, h, T, hd] -> [N, T, d]
+        return self.proj(y.transpose(1, 2).reshape(N, q.shape[2], d))  # [N, h, T_q, hd] -> [N, T_q, d]
 
 
 class Block(nn.Module):
@@ -477,8 +483,9 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(cfg.d_model, cfg.mlp_ratio * cfg.d_model), nn.GELU(),
                                  nn.Linear(cfg.mlp_ratio * cfg.d_model, cfg.d_model))
 
-    def forward(self, x, rot, mask, cache=None, layer=0, n_write=0):
-        x = x + self.attn(self.n1(x), rot, mask, cache, layer, n_write)
+    def forward(self, x, rot, mask, cache=None, layer=0, n_write=0, out=None):
+        """x [N, T, d] -> [N, T, d], or [N, len(out), d]: only the rows `out` go on past the attention."""
+        x = (x if out is None else x[:, out]) + self.attn(self.n1(x), rot, mask, cache, layer, n_write, out)
         return x + self.mlp(self.n2(x))
 
 
@@ -512,6 +519,7 @@ class TBDVLA(nn.Module):
         self.B, self.K = cfg.m * cfg.D_a, cfg.H_p // cfg.m
         self.spans = self.tok.spans                     # the named spans of the prefix (prompt_layout)
         self.P = self.spans["placeholders"].stop
+        self.L = self.P + 2 * self.K * self.B           # the doubled layout's length
         self.vision = VisionEncoder(cfg)                # shared by the cameras, each with its own embedding
         self.embed = nn.Embedding(self.tok.vocab_size, cfg.d_model)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
@@ -597,16 +605,17 @@ class TBDVLA(nn.Module):
         answers = None if goal is None or not self.cfg.goal_query else answer_bins(self, goal, state)
         return torch.cat(visual + [self.embed(self.tok.prompt_ids(state_bins, tasks, answers))], 1)
 
-    def forward(self, x, idx=None, cache=None, n_write=0):
+    def forward(self, x, idx=None, cache=None, n_write=0, out=None):
         """Hidden states [N, T, d] of the layout tokens idx (default: all L) with embeddings x [N, T, d], at
         their positions, attending to the cache and each other by block_diffusion_mask. With a cache, the
-        first n_write tokens are written to it."""
+        first n_write tokens are written to it. out: the rows (of T) to return, [N, len(out), d]; the last
+        layer runs only those (nothing reads its other rows: in training 60% of them)."""
         idx = list(range(x.shape[1])) if idx is None else idx
         keys = (cache.idx if cache is not None else []) + idx
         rot = rope_angles(self.pos[idx], self.cfg.d_model // self.cfg.n_head)
         mask = self.attn_mask[idx][:, keys]                              # [T, C + T]
         for i, layer in enumerate(self.blocks):
-            x = layer(x, rot, mask, cache, i, n_write)
+            x = layer(x, rot, mask, cache, i, n_write, out if i == len(self.blocks) - 1 else None)
         if cache is not None and n_write:
             cache.idx = cache.idx + idx[:n_write]
         return self.norm(x)
@@ -645,9 +654,13 @@ class TBDVLA(nn.Module):
         if pad is not None:
             masked = masked & ~pad
         clean = temporal_shift(x0, self.B, MASK)
-        h = self.forward(torch.cat([self.embed_prefix(batch, goal), self.embed(clean), self.embed(noisy)], 1))
-        out = self.action_loss(h[:, self.P + self.K * self.B:], u, masked)
-        ground = grounding_loss(self, h, batch, goal)                    # None: the paper's prompt
+        # the rows a loss reads: the grounding queries (if any), then the noisy stream
+        queries = [i for name in ("colour_queries", "goal_queries") for i in range(self.L)[self.spans[name]]]
+        rows = torch.tensor(queries + list(range(self.P + self.K * self.B, self.L)))
+        h = self.forward(torch.cat([self.embed_prefix(batch, goal), self.embed(clean), self.embed(noisy)], 1),
+                         out=rows)                                        # [N, len(rows), d]
+        out = self.action_loss(h[:, len(queries):], u, masked)
+        ground = grounding_loss(self, h[:, :len(queries)], batch, goal)  # None: the paper's prompt
         if ground is not None:
             out["ground_loss"], out["loss"] = ground, out["loss"] + c.ground_weight * ground
         return out
@@ -705,7 +718,7 @@ class TBDVLA(nn.Module):
         C = len(cache.idx) if use_cache else 0
         todo_idx = list(range(C, self.P)) + self.slot(0)
         todo_x = [prefix[:, C:], self.embed(torch.full((N, B), MASK, device=prefix.device))]
-        trace = []
+        trace, last_B = [], slice(-B, None)             # a pass returns only the query block
         for k in range(K_exec):
             blk = slice(k * B, (k + 1) * B)
             for s in range(c.n_d):
@@ -716,12 +729,12 @@ class TBDVLA(nn.Module):
                 query = self.embed(torch.where(masked, MASK, self.tok.bin_token(bins[:, blk])))
                 if use_cache:
                     idx = todo_idx + self.slot(k, noisy=True)
-                    h = self.forward(torch.cat(todo_x + [query], 1), idx, cache, len(todo_idx))[:, -B:]
+                    h = self.forward(torch.cat(todo_x + [query], 1), idx, cache, len(todo_idx), out=last_B)
                     todo_idx, todo_x = [], []
                 else:                                           # [prefix | anchor, blocks < k | query]
                     clean = temporal_shift(self.tok.bin_token(bins[:, :(k + 1) * B]), B, MASK)
                     idx = list(range(self.P + (k + 1) * B)) + self.slot(k, noisy=True)
-                    h = self.forward(torch.cat([prefix, self.embed(clean), query], 1), idx)[:, -B:]
+                    h = self.forward(torch.cat([prefix, self.embed(clean), query], 1), idx, out=last_B)
                 logits = self.bin_logits(h).float()
                 p = logits.softmax(-1)                                      # [N, B, N_b]
                 n = commit_count(remaining, c.n_d - s, c.first_commit, block_start=s == 0)
@@ -773,20 +786,21 @@ def goal_label(model, batch):
 
 
 def grounding_loss(model, h, batch, goal):
-    """Cross-entropy of the queries' answers, read from their hidden states in h [N, L, d], against soft
-    targets: the colour queries (ABSENT, one-hot, for a colour not in the scene), then the goal queries.
-    None when the batch holds no grounding label the model asks for."""
-    c, spans, loss = model.cfg, model.spans, None
+    """Cross-entropy of the queries' answers, read from their hidden states h [N, G + n_q, d] (the colour
+    queries', then the goal queries'), against soft targets: the colour queries (ABSENT, one-hot, for a
+    colour not in the scene), then the goal queries. None when the batch holds no grounding label the
+    model asks for."""
+    c, loss, G = model.cfg, None, 2 * len(model.cfg.ground_colours)
     if c.ground_colours and "ground.xy" in batch:
         tokens = F.pad(model.bin_tokens, (0, 1), value=model.tok.ABSENT)
-        g = model.bin_logits(h[:, spans["colour_queries"]], tokens)                       # [N, G, N_b + 1]
+        g = model.bin_logits(h[:, :G], tokens)                                            # [N, G, N_b + 1]
         xy = soft_bin_targets(batch["ground.xy"].flatten(1), c.N_b, c.target_sigma)     # [N, G, N_b]
         present = batch["ground.present"].bool().repeat_interleave(2, 1)[..., None]     # [N, C] -> [N, G, 1]
         absent = F.one_hot(torch.tensor(c.N_b, device=g.device), c.N_b + 1).float()
         target = torch.where(present, F.pad(xy, (0, 1)), absent)                       # [N, G, N_b + 1]
         loss = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
     if c.goal_query:
-        g = model.bin_logits(h[:, spans["goal_queries"]])                                # [N, n_q, N_b]
+        g = model.bin_logits(h[:, G:])                                                   # [N, n_q, N_b]
         target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)
         ce = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
         loss = ce if loss is None else loss + ce
@@ -801,8 +815,8 @@ def ground(model, prefix, state, goal=None, cache=None):
         return prefix, None, 0
     A, passes = model.spans["answer"].start, 0
     if goal is None:
-        h = model.forward(prefix[:, :A], list(range(A)), cache, A)
-        goal_bins, passes = model.bin_logits(h[:, model.spans["goal_queries"]]).argmax(-1), 1   # [N, n_q]
+        h = model.forward(prefix[:, :A], list(range(A)), cache, A, out=model.spans["goal_queries"])
+        goal_bins, passes = model.bin_logits(h).argmax(-1), 1                                 # [N, n_q]
     else:
         goal_bins = to_bins(goal.to(prefix.device).float().clamp(-1, 1), model.cfg.N_b)
     answers = model.embed(model.tok.bin_token(answer_bins(model, model.centres[goal_bins], state)))

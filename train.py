@@ -267,7 +267,8 @@ def make_optimizer(model, ckpt):
     decay = [p for p in model.parameters() if p.dim() >= 2]
     no_decay = [p for p in model.parameters() if p.dim() < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=learning_rate, betas=(0.9, 0.95))
+                             {"params": no_decay, "weight_decay": 0.0}], lr=learning_rate, betas=(0.9, 0.95),
+                            fused=True)
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
     return opt

@@ -30,10 +30,10 @@ def test_query_passes_never_write_the_cache(model, obs):
     lens = []
     orig = model.forward
 
-    def spy(x, idx=None, cache=None, n_write=0):
-        out = orig(x, idx, cache, n_write)
+    def spy(x, idx=None, cache=None, n_write=0, out=None):
+        h = orig(x, idx, cache, n_write, out)
         lens.append((cache.k[0].shape[2], len(cache.idx)))
-        return out
+        return h
 
     model.forward = spy
     model.decode_chunk(obs, horizon=12, n_d=2)           # 3 blocks, 2 passes each

@@ -33,10 +33,12 @@ def test_a_fully_frozen_block_costs_no_pass(model, obs):
 
 
 @torch.no_grad()
-def test_in_painted_context_changes_the_free_tokens(model, obs):
+def test_in_painted_context_changes_the_free_tokens_distribution(model, obs):
+    # the free block's first pass reads the frozen block as context (an untrained model's argmax may not move)
     a = model.decode_chunk(obs, horizon=8, frozen=torch.zeros(3, 8, dtype=torch.long))
     b = model.decode_chunk(obs, horizon=8, frozen=torch.full((3, 8), model.cfg.N_b - 1))
-    assert not torch.equal(a["tokens"][:, 8:], b["tokens"][:, 8:])
+    assert [t["block"] for t in a["trace"]] == [1] * model.cfg.n_d          # block 0 is frozen: no pass
+    assert not torch.allclose(a["trace"][0]["logits"], b["trace"][0]["logits"], atol=1e-3)
 
 
 class Recorder:
