@@ -360,6 +360,7 @@ def in_paint_prefix(masked, n_given, block_len):
 def masked_cross_entropy(logits, target, masked):
     """The paper's loss: cross-entropy averaged over the masked tokens only (0, with a gradient, if none).
     logits [N, T, C]; target [N, T] class ids or [N, T, C] probabilities (soft targets); masked [N, T]."""
+    logits = logits.float()                                       # the loss in fp32, under autocast too
     ce = F.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1), reduction="none").view(masked.shape)
     return (ce * masked).sum() / masked.sum().clamp_min(1)
 
@@ -471,7 +472,11 @@ class Attention(nn.Module):
         if cache is not None and n_write:
             C = k.shape[2] - T
             cache.k[layer], cache.v[layer] = k[:, :, :C + n_write], v[:, :, :C + n_write]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        if q.device.type == "cpu" and torch.is_autocast_enabled("cpu"):   # bf16 on a CPU: attention
+            with torch.autocast("cpu", enabled=False):                    # in fp32 (bf16 backward: 3x slower)
+                y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.proj(y.transpose(1, 2).reshape(N, q.shape[2], d))  # [N, h, T_q, hd] -> [N, T_q, d]
 
 
@@ -798,11 +803,11 @@ def grounding_loss(model, h, batch, goal):
         present = batch["ground.present"].bool().repeat_interleave(2, 1)[..., None]     # [N, C] -> [N, G, 1]
         absent = F.one_hot(torch.tensor(c.N_b, device=g.device), c.N_b + 1).float()
         target = torch.where(present, F.pad(xy, (0, 1)), absent)                       # [N, G, N_b + 1]
-        loss = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
+        loss = F.cross_entropy(g.float().flatten(0, 1), target.flatten(0, 1))
     if c.goal_query:
         g = model.bin_logits(h[:, G:])                                                   # [N, n_q, N_b]
         target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)
-        ce = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
+        ce = F.cross_entropy(g.float().flatten(0, 1), target.flatten(0, 1))
         loss = ce if loss is None else loss + ce
     return loss
 

@@ -36,6 +36,7 @@ init_from = "scratch"        # 'scratch' or 'resume' (from out_dir/ckpt.pt)
 seed = 0
 device = "auto"              # 'auto' picks cuda, then mps, then cpu
 compile = False              # torch.compile the model for training (the uncompiled model is saved)
+cpu_bf16 = False             # bf16 autocast on a CPU too (CUDA always uses it): 1.24x per step on this AMX CPU
 # optimisation (paper: AdamW, weight decay 0.01, warmup, cosine decay; lr sized for training from scratch)
 batch_size = 32
 max_iters = 3600             # 2000 reach 100% too, but not the camera robustness (docs/results.md, "Measured")
@@ -315,7 +316,8 @@ def main():
     if world_size > 1:
         loss_fn = DDP(loss_fn, device_ids=[dev] if dev.startswith("cuda") else None)
     loss_fn = torch.compile(loss_fn) if compile else loss_fn       # the uncompiled model is what is saved
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if dev.startswith("cuda") else nullcontext()
+    on = "cuda" if dev.startswith("cuda") else "cpu" if dev == "cpu" and cpu_bf16 else None
+    autocast = torch.autocast(on, dtype=torch.bfloat16) if on else nullcontext()     # weights stay fp32
     closed_loop = master and eval_episodes > 0 and (not dataset or str(a.get("world", "")) == "reach2d")
     t0, t_last, start_iter, eval_time = time.time(), time.time(), iter_num, 0.0   # eval_time: not training
 

@@ -78,7 +78,7 @@ def draw_curve(logs, path, W=640, H=400):
         d.text((px(t) - 10, y1 + 6), f"{t}s", fill="black")
     d.line([(x0, py(0.98)), (x1, py(0.98))], fill=(180, 180, 180))
     d.text((x1 - 30, py(0.98) - 14), "98%", fill=(120, 120, 120))
-    colours = [(70, 110, 170), (200, 110, 50), (60, 150, 90), (150, 60, 150)]
+    colours = [(70, 110, 170), (200, 110, 50), (60, 150, 90), (150, 60, 150), (40, 40, 40), (190, 60, 60)]
     for i, (log, run) in enumerate(zip(logs, runs)):
         rgb = colours[i % len(colours)]
         d.line([(px(t), py(s)) for t, s in run], fill=rgb, width=2)

@@ -52,3 +52,23 @@ def test_block_rule_masks_whole_blocks_often_block_zero_most():
     full = masked.view(-1, 4, 8).all(-1).float().mean(0)
     assert 0.25 <= full[1].item() <= 0.4                 # p_full plus the t ~ 1 tail
     assert full[0].item() > 0.6                          # 1 - (1 - 0.25)(1 - 0.5) = 0.625
+
+
+def test_bf16_autocast_on_a_cpu_keeps_attention_and_the_loss_in_fp32(model, obs, monkeypatch):
+    """train.py --cpu_bf16=True: the matrix multiplies run in bf16, attention in fp32 (the CPU's bf16
+    attention backward is slower), and the loss is computed in fp32."""
+    import torch.nn.functional as F
+    seen, sdpa = [], F.scaled_dot_product_attention
+    monkeypatch.setattr(F, "scaled_dot_product_attention", lambda q, k, v, **kw: seen.append(q.dtype) or sdpa(q, k, v, **kw))
+    g = torch.Generator().manual_seed(0)
+    N = obs["observation.image"].shape[0]
+    batch = {**obs, "action": torch.rand(N, model.cfg.H_p, model.cfg.D_a, generator=g) * 0.4 - 0.2,
+             "ground.goal": torch.rand(N, 2, generator=g) * 2 - 1}
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model.train().loss(batch)
+        h = model.blocks[0].mlp[0](torch.zeros(1, model.cfg.d_model))
+    assert h.dtype == torch.bfloat16                                   # autocast is on for the linears
+    assert seen and set(seen) == {torch.float32}
+    assert out["loss"].dtype == torch.float32 and torch.isfinite(out["loss"])
+    out["loss"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)

@@ -2,7 +2,7 @@
 import torch
 
 from bench import cached_block_losses
-from tbd_vla import mask_tokens, normalize, soft_bin_targets, to_bins
+from tbd_vla import mask_tokens, normalize, soft_bin_targets, temporal_shift, to_bins
 from test_no_leakage import layout_logits
 
 
@@ -48,3 +48,16 @@ def test_doubled_layout_loss_equals_k_separate_cached_passes(model, obs):
         xt, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, rule, generator=torch.Generator().manual_seed(2))
         one_pass = model.loss(batch, generator=torch.Generator().manual_seed(2))["action_loss"]
         torch.testing.assert_close(one_pass, cached_block_losses(model, obs, x0, xt, masked, target), atol=1e-5, rtol=1e-5)
+
+
+@torch.no_grad()
+def test_a_pass_that_returns_some_rows_gives_those_rows_of_the_full_pass(model, obs):
+    """forward(..., out=rows) runs the last layer on those rows only (training reads the noisy stream and the
+    grounding queries, 40% of the layout): the same hidden states as the full pass, row for row."""
+    x0 = torch.randint(0, model.cfg.N_b, (3, model.K * model.B), generator=torch.Generator().manual_seed(0))
+    clean = temporal_shift(x0 + model.tok.bin0, model.B, model.tok.MASK)
+    noisy = torch.full_like(x0, model.tok.MASK)
+    x = torch.cat([model.embed_prefix(obs, torch.zeros(3, 2)), model.embed(clean), model.embed(noisy)], 1)
+    full = model.forward(x)
+    for rows in (torch.tensor([0, 5, model.P, model.L - 1]), slice(-model.B, None), torch.arange(model.L)):
+        torch.testing.assert_close(model.forward(x, out=rows), full[:, rows], atol=1e-5, rtol=1e-5)
