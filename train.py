@@ -36,7 +36,7 @@ init_from = "scratch"        # 'scratch' or 'resume' (from out_dir/ckpt.pt)
 seed = 0
 device = "auto"              # 'auto' picks cuda, then mps, then cpu
 compile = False              # torch.compile the model for training (the uncompiled model is saved)
-cpu_bf16 = False             # bf16 autocast on a CPU too (CUDA always uses it): 1.24x per step on this AMX CPU
+cpu_bf16 = False             # bf16 autocast on a CPU too (CUDA always uses it): 1.1-1.2x per step on this AMX CPU
 # optimisation (paper: AdamW, weight decay 0.01, warmup, cosine decay; lr sized for training from scratch)
 batch_size = 32
 max_iters = 3600             # 2000 reach 100% too, but not the camera robustness (docs/results.md, "Measured")

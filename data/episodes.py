@@ -24,10 +24,12 @@ A training sample is one frame and the chunk of the next H_p actions of its epis
 end the chunk repeats the last action (the agent holds still). Without `ground.goal` the model trains
 without the grounding objective (goal_query=False). Positions in the ground.* keys are image coordinates:
 x from -1 (left edge) to 1 (right edge), y from -1 (bottom) to 1 (top); in the toy world these are also
-the world's coordinates. Training-time augmentation of recorded frames (`augment_frac`) shifts the image
-by up to SHIFT_PX pixels (the edge pixels repeat, as in DrQ), moving the ground.* positions with it, and
-adds sensor noise, blur and JPEG (with several cameras: the sensor effects only, to each). The actions are not
-changed: a moved camera does not move the robot.
+the world's coordinates. Training-time augmentation of recorded frames (`augment_frac`) turns and zooms the
+image about its centre (the fresh path's camera ranges, data/augment.py), shifts it by up to SHIFT_PX pixels
+(the edge pixels repeat, as in DrQ), moving the ground.* positions with it, and adds sensor noise, blur and
+JPEG (with several cameras: the sensor effects only, to each). The actions are not changed: a moved camera
+does not move the robot. Without the turn and zoom, a model trained on 2000 toy episodes grounded the goal
+> 0.15 off on 16% of new scenes (2.7% of its own) and reached 62% (docs/results.md).
 """
 import os
 
@@ -191,14 +193,37 @@ class EpisodeDataset:
             for x in out["images"].values():                # (which camera would the ground.* positions follow?)
                 x[aug] = A.random_sensor(x[aug], rng)
         elif aug.any():
-            shifted, moved = shift_images(out["image"][aug], rng, SHIFT_PX)
+            angle, _, zoom = A.random_views(rng, int(aug.sum()))         # the fresh path's rotation and zoom
+            turned = turn_images(out["image"][aug], angle, zoom)
+            shifted, moved = shift_images(turned, rng, SHIFT_PX)
             out["image"][aug] = A.random_sensor(shifted, rng)
+            view = R.camera((angle, np.zeros((len(angle), 2)), zoom), len(angle))
             for key in ("ground_goal", "ground_agent", "ground_xy"):      # the drawn positions move with the image
                 if key in out:
-                    out[key][aug] = np.clip(out[key][aug] + moved.reshape((-1,) + (1,) * (out[key].ndim - 2) + (2,)), -1, 1)
+                    at = moved.reshape((-1,) + (1,) * (out[key].ndim - 2) + (2,))
+                    out[key][aug] = np.clip(view(out[key][aug]) + at, -1, 1)
         if self.filler_frac > 0:
             out["task"] = A.rephrase(out["task"], [None] * n, rng, 0.0, self.filler_frac)
         return out
+
+
+def turn_images(images, angle, zoom):
+    """Images [n, H, W, 3] seen through a camera turned by angle [n] and zoomed by zoom [n] about the centre
+    (reach2d.camera's map without a shift): bilinear resampling, the edge pixels repeat."""
+    n, H, W = images.shape[:3]
+    gx, gy = np.meshgrid((np.arange(W) + 0.5) / W * 2 - 1, 1 - (np.arange(H) + 0.5) / H * 2)   # pixel centres
+    c, s = np.cos(angle)[:, None, None], np.sin(angle)[:, None, None]
+    x = (c * gx + s * gy) / zoom[:, None, None]                       # where each pixel looks: the inverse map
+    y = (-s * gx + c * gy) / zoom[:, None, None]
+    col = np.clip((x + 1) / 2 * W - 0.5, 0, W - 1)
+    row = np.clip((1 - y) / 2 * H - 0.5, 0, H - 1)
+    c0, r0 = np.minimum(col.astype(int), W - 2), np.minimum(row.astype(int), H - 2)
+    fc, fr = (col - c0)[..., None], (row - r0)[..., None]
+    i = np.arange(n)[:, None, None]
+    im = images.astype(np.float32)
+    top = im[i, r0, c0] * (1 - fc) + im[i, r0, c0 + 1] * fc
+    bottom = im[i, r0 + 1, c0] * (1 - fc) + im[i, r0 + 1, c0 + 1] * fc
+    return np.round(top * (1 - fr) + bottom * fr).astype(np.uint8)
 
 
 def shift_images(images, rng, k):

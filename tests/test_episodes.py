@@ -113,6 +113,32 @@ def test_a_shifted_frame_moves_its_drawn_positions_by_as_much_as_the_pixels_move
         np.testing.assert_allclose(centroid(img, R.AGENT_RGB) - centroid(image[0], R.AGENT_RGB), m, atol=0.01)
 
 
+def test_an_augmented_file_frame_shows_its_discs_where_its_grounding_labels_say(tmp_path, monkeypatch):
+    """The file path's camera (turn, zoom, pixel shift) moves the ground.* positions with the image."""
+    from data import augment as A
+    from test_augment import centroid
+    monkeypatch.setattr(A, "random_sensor", lambda images, rng: images)     # clean pixels, to find the discs
+    data = EpisodeDataset(load_episodes(build_reach2d(tmp_path / "toy.npz", episodes=6)), 16, augment_frac=1.0)
+    b, checked = data.batch(np.random.default_rng(0), 48), 0
+    plain = EpisodeDataset(data.a, 16).batch(np.random.default_rng(0), 48)
+    assert not np.allclose(b["ground_agent"], plain["ground_agent"], atol=0.01)   # the positions moved
+    for i in range(48):
+        with np.errstate(invalid="ignore"):
+            agent = centroid(b["image"][i], R.AGENT_RGB)
+        for k, colour in enumerate(R.COLOUR_NAMES):
+            if not b["ground_present"][i, k]:
+                continue
+            target = centroid(b["image"][i], R.COLOURS[colour])
+            near = np.linalg.norm(target - b["ground_agent"][i]) < 2 * (R.R_TARGET + R.R_AGENT)
+            if np.abs(target).max() > 0.75 or np.abs(b["ground_agent"][i]).max() > 0.75 or near:
+                continue                                                     # a disc cut by the border, or overlapping
+            np.testing.assert_allclose(b["ground_xy"][i, k], target, atol=0.05)   # within a pixel (0.0625)
+            if np.isfinite(agent).all():                         # the small agent disc can blur below the match
+                np.testing.assert_allclose(b["ground_agent"][i], agent, atol=0.05)
+            checked += 1
+    assert checked > 30
+
+
 def test_colour_labels_need_all_three_keys(tmp_path):
     path = E.build_reach2d(str(tmp_path / "d.npz"), episodes=2)
     a = E.load_episodes(path)
