@@ -360,7 +360,6 @@ def in_paint_prefix(masked, n_given, block_len):
 def masked_cross_entropy(logits, target, masked):
     """The paper's loss: cross-entropy averaged over the masked tokens only (0, with a gradient, if none).
     logits [N, T, C]; target [N, T] class ids or [N, T, C] probabilities (soft targets); masked [N, T]."""
-    logits = logits.float()                                       # the loss in fp32, under autocast too
     ce = F.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1), reduction="none").view(masked.shape)
     return (ce * masked).sum() / masked.sum().clamp_min(1)
 
@@ -545,6 +544,11 @@ class TBDVLA(nn.Module):
         self.register_buffer("pos", layout_positions(self.P, self.K, self.B), persistent=False)
         self.register_buffer("centres", bin_centres(cfg.N_b), persistent=False)
         self.register_buffer("bin_tokens", bins, persistent=False)
+        # the rows a loss reads (TBDVLA.loss): the grounding queries (if any), then the noisy stream
+        queries = [i for name in ("colour_queries", "goal_queries") for i in range(self.L)[self.spans[name]]]
+        self.n_queries = len(queries)
+        rows = queries + list(range(self.L - self.K * self.B, self.L))
+        self.register_buffer("loss_rows", torch.tensor(rows), persistent=False)
 
     @staticmethod
     def _init(mod):
@@ -574,7 +578,8 @@ class TBDVLA(nn.Module):
 
     def bin_logits(self, h, tokens=None):
         """Logits over the token ids `tokens` (default: the N_b bins, in order) of hidden states [..., d]."""
-        return F.linear(h, self.head.weight[self.bin_tokens if tokens is None else tokens])
+        logits = F.linear(h, self.head.weight[self.bin_tokens if tokens is None else tokens])
+        return logits.float()                            # losses and decoding in fp32, under autocast too
 
     def slot(self, k, noisy=False):
         """Layout indices of block slot k of the clean stream (noisy=True: of the noisy stream)."""
@@ -659,13 +664,10 @@ class TBDVLA(nn.Module):
         if pad is not None:
             masked = masked & ~pad
         clean = temporal_shift(x0, self.B, MASK)
-        # the rows a loss reads: the grounding queries (if any), then the noisy stream
-        queries = [i for name in ("colour_queries", "goal_queries") for i in range(self.L)[self.spans[name]]]
-        rows = torch.tensor(queries + list(range(self.P + self.K * self.B, self.L)))
         h = self.forward(torch.cat([self.embed_prefix(batch, goal), self.embed(clean), self.embed(noisy)], 1),
-                         out=rows)                                        # [N, len(rows), d]
-        out = self.action_loss(h[:, len(queries):], u, masked)
-        ground = grounding_loss(self, h[:, :len(queries)], batch, goal)  # None: the paper's prompt
+                         out=self.loss_rows)                              # [N, len(loss_rows), d]
+        out = self.action_loss(h[:, self.n_queries:], u, masked)
+        ground = grounding_loss(self, h[:, :self.n_queries], batch, goal)   # None: the paper's prompt
         if ground is not None:
             out["ground_loss"], out["loss"] = ground, out["loss"] + c.ground_weight * ground
         return out
@@ -740,7 +742,7 @@ class TBDVLA(nn.Module):
                     clean = temporal_shift(self.tok.bin_token(bins[:, :(k + 1) * B]), B, MASK)
                     idx = list(range(self.P + (k + 1) * B)) + self.slot(k, noisy=True)
                     h = self.forward(torch.cat([prefix, self.embed(clean), query], 1), idx, out=last_B)
-                logits = self.bin_logits(h).float()
+                logits = self.bin_logits(h)
                 p = logits.softmax(-1)                                      # [N, B, N_b]
                 n = commit_count(remaining, c.n_d - s, c.first_commit, block_start=s == 0)
                 commit, best = confidence_commit(p, masked, n, c.temperature, c.commit_noise, generator)
@@ -803,11 +805,11 @@ def grounding_loss(model, h, batch, goal):
         present = batch["ground.present"].bool().repeat_interleave(2, 1)[..., None]     # [N, C] -> [N, G, 1]
         absent = F.one_hot(torch.tensor(c.N_b, device=g.device), c.N_b + 1).float()
         target = torch.where(present, F.pad(xy, (0, 1)), absent)                       # [N, G, N_b + 1]
-        loss = F.cross_entropy(g.float().flatten(0, 1), target.flatten(0, 1))
+        loss = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
     if c.goal_query:
         g = model.bin_logits(h[:, G:])                                                   # [N, n_q, N_b]
         target = soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)
-        ce = F.cross_entropy(g.float().flatten(0, 1), target.flatten(0, 1))
+        ce = F.cross_entropy(g.flatten(0, 1), target.flatten(0, 1))
         loss = ce if loss is None else loss + ce
     return loss
 

@@ -309,7 +309,7 @@ def main():
         raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")
     opt = make_optimizer(model, ckpt)
     log(f"TBD-VLA: {sum(p.numel() for p in model.parameters()) / 1e3:.0f}k parameters, prefix P={model.P}, "
-        f"sequence L={model.attn_mask.shape[0]}, K={model.K} blocks of m={cfg.m} timesteps (B={model.B} tokens), "
+        f"sequence L={model.L}, K={model.K} blocks of m={cfg.m} timesteps (B={model.B} tokens), "
         f"N_b={cfg.N_b}, device={dev}, threads={torch.get_num_threads()}"
         + (f", {world_size} processes" if world_size > 1 else ""))
     loss_fn = LossModule(model)
