@@ -5,6 +5,8 @@ the expert's bounded-acceleration controller, the speed limit and the renderer. 
 - state (D_s = 4): the agent's position and velocity (velocity = the last displacement)
 - action (D_a = 2): a displacement per step, clipped to speed VMAX
 """
+import math
+
 import numpy as np
 
 IMG = 32                      # image side in pixels
@@ -37,26 +39,41 @@ def sample_scene(seed, n_targets=N_TARGETS, min_sep=0.45):
     """A scene from its seed: start, target positions and colours, the goal index and the instruction.
 
     Rejection sampling keeps targets apart and keeps the straight path to the goal clear of distractors,
-    so the expert succeeds on every seed.
+    so the expert succeeds on every seed. The checks run on Python floats (the arrays are 3 x 2: numpy's
+    per-call cost was a quarter of a training batch); each is the same arithmetic as seg_dist and
+    np.linalg.norm, in the same order, so a seed gives the same scene to the last bit.
     """
     rng = np.random.default_rng(seed)
     for _ in range(1000):
         targets = rng.uniform(-0.8, 0.8, size=(n_targets, 2))
-        d = np.linalg.norm(targets[:, None] - targets[None], axis=-1) + np.eye(n_targets) * 9
-        if d.min() < min_sep:
+        t = targets.tolist()
+        if any(_dist(t[i], t[j]) < min_sep for i in range(n_targets) for j in range(i + 1, n_targets)):
             continue
         start = rng.uniform(-0.9, 0.9, size=2)
-        if np.linalg.norm(targets - start, axis=-1).min() < 0.4:
+        a = start.tolist()
+        if min(_dist(p, a) for p in t) < 0.4:
             continue
         goal = int(rng.integers(n_targets))
-        clear = all(seg_dist(targets[j], start, targets[goal]) > R_TARGET + 0.13
-                    for j in range(n_targets) if j != goal)
-        if not clear:
+        if not all(_seg_dist(t[j], a, t[goal]) > R_TARGET + 0.13 for j in range(n_targets) if j != goal):
             continue
         colours = [COLOUR_NAMES[i] for i in rng.permutation(len(COLOUR_NAMES))[:n_targets]]
         task = PHRASES[int(rng.integers(len(PHRASES)))].format(colours[goal])
         return dict(start=start, targets=targets, colours=colours, goal=goal, task=task)
     raise RuntimeError(f"could not place a scene for seed {seed}")
+
+
+def _dist(p, q):
+    """np.linalg.norm(p - q) for two points given as [x, y] lists."""
+    dx, dy = p[0] - q[0], p[1] - q[1]
+    return math.sqrt(dx * dx + dy * dy)
+
+
+def _seg_dist(p, a, b):
+    """seg_dist for one point and one segment given as [x, y] lists."""
+    abx, aby = b[0] - a[0], b[1] - a[1]
+    t = ((p[0] - a[0]) * abx + (p[1] - a[1]) * aby) / max(abx * abx + aby * aby, 1e-12)
+    t = min(max(t, 0.0), 1.0)
+    return _dist(p, (a[0] + t * abx, a[1] + t * aby))
 
 
 def expert_action(pos, vel, goal):

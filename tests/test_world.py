@@ -137,3 +137,32 @@ def test_without_training_prefixes_the_batch_stream_is_unchanged():
     a = R.training_batch(np.random.default_rng(3), 8, 16)
     b = R.training_batch(np.random.default_rng(3), 8, 16, prefix_frac=0.0, prefix_noise=0.0)
     assert all(np.array_equal(a[k], b[k]) for k in ("image", "state", "action")) and not b["prefix_steps"].any()
+
+
+def numpy_sample_scene(seed, n_targets=R.N_TARGETS, min_sep=0.45):
+    """The oracle: sample_scene's checks written with numpy arrays, seg_dist and np.linalg.norm."""
+    rng = np.random.default_rng(seed)
+    while True:
+        targets = rng.uniform(-0.8, 0.8, size=(n_targets, 2))
+        if (np.linalg.norm(targets[:, None] - targets[None], axis=-1) + np.eye(n_targets) * 9).min() < min_sep:
+            continue
+        start = rng.uniform(-0.9, 0.9, size=2)
+        if np.linalg.norm(targets - start, axis=-1).min() < 0.4:
+            continue
+        goal = int(rng.integers(n_targets))
+        if not all(R.seg_dist(targets[j], start, targets[goal]) > R.R_TARGET + 0.13 for j in range(n_targets) if j != goal):
+            continue
+        colours = [R.COLOUR_NAMES[i] for i in rng.permutation(len(R.COLOUR_NAMES))[:n_targets]]
+        return dict(start=start, targets=targets, colours=colours, goal=goal,
+                    task=R.PHRASES[int(rng.integers(len(R.PHRASES)))].format(colours[goal]))
+
+
+@pytest.mark.parametrize("n_targets, min_sep", [(3, 0.45), (4, 0.39), (4, 0.30)])
+def test_a_scene_is_the_numpy_oracles_scene_to_the_last_bit(n_targets, min_sep):
+    """sample_scene checks its draws on Python floats for speed; the scenes (evaluation seeds included)
+    must be exactly those of the same checks on numpy arrays."""
+    seeds = list(range(300)) + list(range(R.TRAIN_SEED_MIN, R.TRAIN_SEED_MIN + 300))
+    for seed in seeds:
+        a, b = R.sample_scene(seed, n_targets, min_sep), numpy_sample_scene(seed, n_targets, min_sep)
+        assert a["start"].tobytes() == b["start"].tobytes() and a["targets"].tobytes() == b["targets"].tobytes()
+        assert (a["colours"], a["goal"], a["task"]) == (b["colours"], b["goal"], b["task"])
