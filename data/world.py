@@ -5,6 +5,7 @@ the expert's bounded-acceleration controller, the speed limit and the renderer. 
 - state (D_s = 4): the agent's position and velocity (velocity = the last displacement)
 - action (D_a = 2): a displacement per step, clipped to speed VMAX
 """
+import itertools
 import math
 
 import numpy as np
@@ -47,14 +48,14 @@ def sample_scene(seed, n_targets=N_TARGETS, min_sep=0.45):
     for _ in range(1000):
         targets = rng.uniform(-0.8, 0.8, size=(n_targets, 2))
         t = targets.tolist()
-        if any(_dist(t[i], t[j]) < min_sep for i in range(n_targets) for j in range(i + 1, n_targets)):
+        if any(_dist(p, q) < min_sep for p, q in itertools.combinations(t, 2)):
             continue
         start = rng.uniform(-0.9, 0.9, size=2)
-        a = start.tolist()
-        if min(_dist(p, a) for p in t) < 0.4:
+        s = start.tolist()
+        if min(_dist(p, s) for p in t) < 0.4:
             continue
         goal = int(rng.integers(n_targets))
-        if not all(_seg_dist(t[j], a, t[goal]) > R_TARGET + 0.13 for j in range(n_targets) if j != goal):
+        if not all(_seg_dist(t[j], s, t[goal]) > R_TARGET + 0.13 for j in range(n_targets) if j != goal):
             continue
         colours = [COLOUR_NAMES[i] for i in rng.permutation(len(COLOUR_NAMES))[:n_targets]]
         task = PHRASES[int(rng.integers(len(PHRASES)))].format(colours[goal])
