@@ -9,6 +9,7 @@ Checkpoints are trained with train.py into --runs (reused when they exist) with 
 """
 import argparse
 import ast
+import inspect
 import json
 import math
 import os
@@ -23,6 +24,7 @@ import torch
 import sample
 from data import reach2d
 from sample import load_checkpoint, pick_device, to_batch, wilson_interval
+from policy import TBDPolicy, model_inputs, model_loss
 from tbd_vla import KVCache, TBDConfig, TBDVLA, denormalize, expectation_decode, goal_label, masked_cross_entropy
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
@@ -172,8 +174,6 @@ DECODER_ROWS = [  # (row, decoding options): the paper's rule, its ablation, and
     ("sampled (T=1), expectation, n_d=2", dict(decoding="expectation", temperature=1.0, n_d=2)),
     ("sampled (T=1), the committed bin, n_d=2", dict(decoding="argmax", temperature=1.0, n_d=2)),
     ("sampled (T=1), mode-local, n_d=2", dict(decoding="mode", temperature=1.0, n_d=2)),
-    ("sampled (T=1), mode-local, n_d=2, one token first", dict(decoding="mode", temperature=1.0, n_d=2, first_commit=1)),
-    ("sampled (T=1), mode-local, n_d=2, Gumbel order", dict(decoding="mode", temperature=1.0, n_d=2, commit_noise=1.0)),
     ("sampled (T=0.5), mode-local, n_d=2", dict(decoding="mode", temperature=0.5, n_d=2)),
     ("expectation, n_d=4", dict(decoding="expectation", temperature=0.0, n_d=4)),
     ("argmax, n_d=4", dict(decoding="argmax", temperature=0.0, n_d=4)),
@@ -186,6 +186,11 @@ DECODER_ROWS = [  # (row, decoding options): the paper's rule, its ablation, and
     ("argmax, n_d=8 (token by token), H_a=8 (two blocks a chunk)", dict(decoding="argmax", temperature=0.0, n_d=8, H_a=8)),
     ("argmax, n_d=8 (token by token), H_a=2 (half a block)", dict(decoding="argmax", temperature=0.0, n_d=8, H_a=2)),
 ]
+
+
+def decode(model, obs, **kw):
+    """model.decode_chunk on a batched observation dict (policy.model_inputs turns it into tensors)."""
+    return model.decode_chunk(*model_inputs(model, obs), **kw)
 
 
 def wanted(args, row):
@@ -244,7 +249,7 @@ def part_modes(args):
         if model is None:
             continue
         with torch.no_grad():
-            out = model.decode_chunk(to_batch(obs, args.device))
+            out = decode(model, to_batch(obs, args.device))
         p0 = out["probs"][:, :model.cfg.D_a].cpu()                               # [N, D_a, N_b]: timestep 0
         bimodal = sum(two_modes(p) for p in p0.reshape(-1, p0.shape[-1]))
         first = out["trace"][0]["tokens"] >= 0                                   # committed by the first pass
@@ -295,7 +300,7 @@ def part_detour(args):
                 scenes.append(env.scene)
             expert_ok = detour.expert_succeeds(scenes, [sc["coin"] for sc in scenes], detour.MAX_STEPS).mean()
             with torch.no_grad():
-                plan = model.decode_chunk(to_batch(obs, args.device), horizon=8, **args.decode)["actions"].cpu().numpy()
+                plan = decode(model, to_batch(obs, args.device), horizon=8, **args.decode)["actions"].cpu().numpy()
             start = np.stack([sc["start"] for sc in scenes])
             goal = np.stack([sc["targets"][sc["goal"]] for sc in scenes])
             coin = np.array([sc["coin"] for sc in scenes])
@@ -315,7 +320,7 @@ def part_detour(args):
         batch = {"observation.image": torch.from_numpy(b["image"][pick]), "observation.state": torch.from_numpy(b["state"][pick]),
                  "task": [t for t, k in zip(b["task"], pick) if k]}
         with torch.no_grad():
-            plan = model.decode_chunk(batch, horizon=8, **args.decode)["actions"].cpu().numpy()
+            plan = decode(model, batch, horizon=8, **args.decode)["actions"].cpu().numpy()
         ends = label[pick, 7], sideways(start[pick], plan, goal[pick])[:, 7]
         axis, normal = detour.geometry(b["ground_obstacle"], goal)          # no augmentation: world coordinates
         rel = start - b["ground_obstacle"]
@@ -417,7 +422,7 @@ def part_speed(args):
     env = reach2d.Reach2D()
     obs = to_batch([env.reset(0)], args.device)
     c = model.cfg
-    cached, uncached = model.decode_chunk, lambda obs, **kw: model.decode_chunk(obs, use_cache=False, **kw)
+    cached, uncached = (lambda obs, **kw: decode(model, obs, **kw)), lambda obs, **kw: decode(model, obs, use_cache=False, **kw)
     steps = [("baseline: all K blocks, no cache", lambda: uncached(obs, horizon=c.H_p)),
              ("+ decode as needed (ceil(H_a/m) blocks)", lambda: uncached(obs, horizon=c.H_a)),
              ("+ prefix KV cache", lambda: cached(obs, horizon=c.H_a))]
@@ -462,7 +467,7 @@ def part_step_cost(args):
         for name, model, opt, data_kw, rng, times in runs:
             t0 = time.perf_counter()
             b = reach2d.training_batch(rng, 32, model.cfg.H_p, **data_kw)
-            loss = model.loss(to_torch(b, args.device))["loss"]
+            loss = model_loss(model, to_torch(b, args.device))["loss"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -482,7 +487,7 @@ def default_training_setup(device, seed=0):
     from train import to_torch
     torch.manual_seed(seed)
     model = TBDVLA(TBDConfig.from_dict(reach2d.WORLD_OPTIONS["reach2d"])).to(device).train()
-    opt = train.make_optimizer(model, None)
+    opt = train.make_optimizer(TBDPolicy(model), None)
     rng = np.random.default_rng(seed)
     kw = dict(noise_frac=train.noise_frac, noise_std=train.noise_std, random_vel_frac=train.random_vel_frac,
               augment_frac=train.augment_frac, rephrase_frac=train.rephrase_frac, filler_frac=train.filler_frac)
@@ -495,7 +500,7 @@ def timed_step(model, opt, next_batch, loss_fn=None, autocast=None):
     batch = next_batch()
     t.append(time.perf_counter())
     with autocast or torch.autocast("cpu", enabled=False):
-        out = (loss_fn or model.loss)(batch)
+        out = (loss_fn or (lambda b: model_loss(model, b)))(batch)
     t.append(time.perf_counter())
     opt.zero_grad(set_to_none=True)
     out["loss"].backward()
@@ -557,7 +562,7 @@ def part_step_profile(args):
     soft = tbd_vla.soft_bin_targets
     tbd_vla.soft_bin_targets, model.bin_logits = timed("soft targets", soft), timed("head (bin logits)", model.bin_logits)
     for _ in range(n):                                                   # a training step; only the forward is timed
-        model.loss(next_batch())["loss"].backward()
+        model_loss(model, next_batch())["loss"].backward()
         opt.zero_grad(set_to_none=True)
     tbd_vla.soft_bin_targets = soft
     del model.bin_logits                                                 # back to the class's method
@@ -618,8 +623,11 @@ def part_step_speed(args):
         old = load_module_from(args.before, "tbd_vla_before")
         torch.manual_seed(0)
         m0 = old.TBDVLA(old.TBDConfig.from_dict(reach2d.WORLD_OPTIONS["reach2d"])).to(args.device).train()
-        m0.load_state_dict(model.state_dict())
-        rows.append((f"before ({os.path.relpath(args.before)}), eager", m0, torch.optim.AdamW(m0.parameters()), {}, contextlib.nullcontext))
+        m0.load_state_dict(model.state_dict(), strict=False)              # an older file may lack stats_set
+        legacy = "batch" in inspect.signature(m0.loss).parameters             # before the split: loss(batch)
+        loss_fn = m0.loss if legacy else (lambda b: model_loss(m0, b))
+        rows.append((f"before ({os.path.relpath(args.before)}), eager", m0, torch.optim.AdamW(m0.parameters()),
+                     {"loss_fn": loss_fn}, contextlib.nullcontext))
     rows.append(("this tbd_vla.py, eager", model, opt, {}, contextlib.nullcontext))
 
     @contextlib.contextmanager
@@ -664,7 +672,7 @@ def cached_block_losses(model, obs, x0, xt, masked, target=None):
     [N, K*B, N_b] (default: one-hot on x0)."""
     tok, B = model.tok, model.B
     cache = KVCache(len(model.blocks))
-    prefix = model.embed_prefix(obs, goal_label(model, obs))
+    prefix = model.embed_prefix(*model_inputs(model, obs), goal_label(model, obs))
     anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
     idx = list(range(model.P)) + model.slot(0)
     model.forward(torch.cat([prefix, anchor], 1), idx, cache, len(idx))        # prefill: prefix and anchor
@@ -690,8 +698,8 @@ def part_growth(args):
         obs = {"observation.image": torch.randint(0, 256, (1, size, size, 3), dtype=torch.uint8),
                "observation.state": torch.zeros(1, 4), "task": ["reach the red target"]}
         with torch.no_grad():
-            t_nc = median_ms(lambda: model.decode_chunk(obs, use_cache=False), args.repeats)
-            t_c = median_ms(lambda: model.decode_chunk(obs), args.repeats)
+            t_nc = median_ms(lambda: decode(model, obs, use_cache=False), args.repeats)
+            t_c = median_ms(lambda: decode(model, obs), args.repeats)
         print(f"| {model.spans['visual'].stop} | {model.P} | {t_nc:.2f} | {t_c:.2f} | {t_nc / t_c:.2f}x |", flush=True)
     # training: one doubled-layout pass against K separate passes of the inference path, same batch
     from tbd_vla import mask_tokens, normalize, soft_bin_targets, to_bins
@@ -708,7 +716,7 @@ def part_growth(args):
 
     def one_pass():
         model.zero_grad()
-        loss = model.loss(batch, generator=g())["action_loss"]
+        loss = model_loss(model, batch, generator=g())["action_loss"]
         loss.backward()
         return loss
 
@@ -800,14 +808,14 @@ def part_chain(args):
     label, x0 = b["action"], to_bins(normalize(b["action"], model.action_lo, model.action_hi), c.N_b).flatten(1)
     err = lambda a, t: (a - label[:, t]).norm(dim=-1).mean().item()          # mean distance, arena units
     with torch.no_grad():
-        own = model.decode_chunk(obs, horizon=c.H_p)["actions"]
+        own = decode(model, obs, horizon=c.H_p)["actions"]
         print(f"\n### The block chain, open loop ({n} unseen training-distribution frames, seed {args.seeds[0]}; mean "
               f"action error, arena units; one action bin is {(model.action_hi - model.action_lo).max().item() / c.N_b:.4f})\n")
         print("| block | timesteps | own previous blocks | true previous blocks |")
         print("|---|---|---|---|")
         for k in range(c.H_p // c.m):
             t = slice(k * c.m, (k + 1) * c.m)
-            true_ctx = model.decode_chunk(obs, horizon=(k + 1) * c.m, frozen=x0[:, : k * model.B] if k else None)
+            true_ctx = decode(model, obs, horizon=(k + 1) * c.m, frozen=x0[:, : k * model.B] if k else None)
             print(f"| {k} | {k * c.m}-{(k + 1) * c.m - 1} | {err(own[:, t], t):.4f} | {err(true_ctx['actions'][:, t], t):.4f} |")
         print("\nSwap the observation for another scene's, keep the frozen prefix (the true first L actions): how far "
               "do the next H_a actions move, against the move with nothing frozen?\n")
@@ -816,7 +824,7 @@ def part_chain(args):
         other = {k: (v[-1:] + v[:-1] if isinstance(v, list) else torch.roll(v, 1, 0)) for k, v in obs.items()}   # another scene each
         for L in [L for L in args.latencies if L > 0]:
             t = slice(L, L + c.H_a)
-            run = lambda o, fz: model.decode_chunk(o, horizon=L + c.H_a, frozen=fz)["actions"][:, t]
+            run = lambda o, fz: decode(model, o, horizon=L + c.H_a, frozen=fz)["actions"][:, t]
             a, a_sw = run(obs, x0[:, : L * c.D_a]), run(other, x0[:, : L * c.D_a])
             f, f_sw = run(obs, None), run(other, None)
             moved, free = (a - a_sw).norm(dim=-1).mean().item(), (f - f_sw).norm(dim=-1).mean().item()

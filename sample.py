@@ -10,8 +10,10 @@
 Prints the success rate with its 95% Wilson interval, the median latency per chunk (batch 1) and the
 denoising passes per chunk (counted; plus the one grounding pass); --json writes the same numbers (with
 how the failures ended and, on the detour world, the side switches), --gif an animation of rollouts that
-shows each chunk being decoded block by block. Also here, for train.py, bench.py and your own loop:
-save_checkpoint / load_checkpoint (and TBDPolicy, imported from tbd_vla).
+shows each chunk being decoded block by block. The policy (policy.TBDPolicy) runs as a deployed robot
+would: it starts a chunk when `latency` queued actions are left, which run while it is computed. In
+this step-by-step simulator the chunk is ready at once, so that schedule alone is the delay: the chunk
+reads the observation of `latency` steps before it takes over, as a real delay would give it.
 """
 import argparse
 import json
@@ -24,45 +26,41 @@ import torch
 
 from data import reach2d
 from data.perturb import TYPES, Perturbation
-from tbd_vla import DECODE_KEYS, TBDConfig, TBDPolicy, TBDVLA, denormalize, normalize, to_bins  # noqa: F401 (TBDPolicy: re-exported)
+from policy import FORMAT_VERSION, TBDPolicy, atomic_save, load_weights, model_inputs
+from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, denormalize
 
 
-# ----------------------------------------------------------------------------------------------------
-# Checkpoints (written by train.py, read here and by bench.py): plain types only, written atomically,
-# loaded with weights_only=True.
-
-FORMAT_VERSION = 2                 # 2: one token per word (typos read as the word, others hashed)
-
+# Checkpoints (train.py writes them, sample.py and bench.py read them): the model's config, weights
+# and statistics, and train.py's training state.
 
 def save_checkpoint(path, model, **extra):
-    """Write {format_version, model_args, model, **extra} to a temp file, fsync, then rename over path."""
-    ckpt = {"format_version": FORMAT_VERSION, "model_args": model.cfg.to_dict(), "model": model.state_dict(), **extra}
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        torch.save(ckpt, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """{format_version, model_args, model, **extra}: plain types and tensors, atomically."""
+    atomic_save({"format_version": FORMAT_VERSION, "model_args": model.cfg.to_dict(),
+                 "model": model.state_dict(), **extra}, path)
 
 
 def load_checkpoint(path, device="cpu"):
-    """Return (model, checkpoint dict). Refuses pickled objects, corrupt files and mismatched weights."""
+    """(model, checkpoint dict) with weights_only=True. Refuses pickled objects, corrupt files
+    and weights that do not match; reads format 2 too (before stats_set)."""
     if not os.path.exists(path):
         raise FileNotFoundError(path)
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:
-        raise ValueError(f"cannot load checkpoint {path}: it is corrupt or holds objects other than plain "
-                         f"types and tensors ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format_version") != FORMAT_VERSION:
-        got = ckpt.get("format_version") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(f"checkpoint {path} has format_version {got!r}; this code reads version {FORMAT_VERSION}")
+        raise ValueError(f"cannot load checkpoint {path}: it is corrupt or holds objects other "
+                         f"than plain types and tensors ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0][:200]})") from None
+    version = ckpt.get("format_version") if isinstance(ckpt, dict) else type(ckpt).__name__
+    if version == 2:                          # its decoder had two options since removed, at 0
+        args = ckpt["model_args"]
+        ckpt["model_args"] = {k: v for k, v in args.items()
+                              if k not in ("commit_noise", "first_commit") or v != 0}
+        ckpt["model"]["stats_set"] = torch.tensor(True)       # train.py always set them
+    elif version != FORMAT_VERSION:
+        raise ValueError(f"checkpoint {path} has format_version {version!r}; this code reads "
+                         f"versions 2 and {FORMAT_VERSION}")
     model = TBDVLA(TBDConfig.from_dict(ckpt["model_args"])).to(device)
-    try:
-        model.load_state_dict(ckpt["model"])
-    except RuntimeError as e:
-        raise ValueError(f"checkpoint {path} does not match its model_args: {str(e)[:300]}") from None
+    load_weights(model, ckpt["model"], path)
     return model, ckpt
 
 
@@ -120,7 +118,7 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
         chunks = policy.chunks
         actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
         if world == "detour" and policy.chunks > chunks:                  # a new chunk: which way does it go?
-            plan = policy.prev_actions[:, policy.prev_start:].float().cpu().numpy()
+            plan = policy.last["actions"][:, policy.last["start"]:].float().cpu().numpy()
             for i, env in enumerate(envs):
                 side = 0 if done[i] else chunk_side(env, plan[i])
                 switches += side != 0 and sides[i] != 0 and side != sides[i]
@@ -149,7 +147,7 @@ def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="c
     times = []
     for i in range(warmup + repeats):
         t0 = time.perf_counter()
-        model.decode_chunk(obs[i % len(obs)], horizon=horizon, frozen=frozen, **decode)
+        model.decode_chunk(*model_inputs(model, obs[i % len(obs)]), horizon=horizon, frozen=frozen, **decode)
         if device == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
@@ -200,9 +198,9 @@ def write_gif(model, path, seeds, scale=6, world="reach2d", **decode):
         env, policy = reach2d.Reach2D(world=world), TBDPolicy(model, **decode)
         obs, done, info = env.reset(int(seed)), False, {}
         while not done:
-            policy.trace = trace = []
+            chunks = policy.chunks
             action = policy.select_action(to_batch([obs], "cpu"))[0].numpy()
-            for step in trace:                                  # a new chunk was decoded this step
+            for step in policy.last["trace"] if policy.chunks > chunks else []:   # a new chunk's passes
                 tokens = step["tokens"][0]
                 committed = (tokens.view(-1, model.cfg.D_a) >= 0).all(-1)   # [K_exec*B] -> [K_exec*m, D_a]
                 u = model.centres[tokens.clamp_min(0)].view(-1, model.cfg.D_a)
@@ -222,7 +220,6 @@ def write_gif(model, path, seeds, scale=6, world="reach2d", **decode):
             ImageDraw.Draw(img).text((2, 2), f"{obs['task']}  t={env.t}" + ("  success" if info.get("is_success") else ""),
                                      fill=(255, 255, 255))
             frames.append(img)
-        policy.trace = None
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=120, loop=0)
 
 
@@ -234,8 +231,6 @@ def main(argv=None):
     ap.add_argument("--decoding", choices=["expectation", "argmax", "mode"], default=None,
                     help="mode: the expectation over the bins near the committed bin only (mode-local)")
     ap.add_argument("--temperature", type=float, default=None, help="> 0: sample the committed bins (0: the most likely)")
-    ap.add_argument("--commit_noise", type=float, default=None, help="Gumbel noise on the commit order's confidence")
-    ap.add_argument("--first_commit", type=int, default=None, help="> 0: commit only this many tokens in a block's first step")
     ap.add_argument("--mode_window", type=int, default=None, help="'mode': bins on either side of the committed one")
     ap.add_argument("--H_a", type=int, default=None, help="executed actions per chunk")
     ap.add_argument("--latency", type=int, default=0, help="simulated inference latency in env steps")

@@ -27,8 +27,9 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
+from policy import TBDPolicy, lerobot_ranges, task_words
 from sample import format_result, load_checkpoint, pick_device, run_eval, save_checkpoint
-from tbd_vla import TBDConfig, TBDVLA, Tokenizer
+from tbd_vla import TBDConfig, TBDVLA
 
 # ---- config ------------------------------------------------------------------------------------------
 out_dir = "out"
@@ -138,17 +139,6 @@ def lr_at(it):
     return min_lr + 0.5 * (1 + math.cos(math.pi * frac)) * (learning_rate - min_lr)
 
 
-class LossModule(torch.nn.Module):
-    """Wraps model.loss as forward(), the one method DDP hooks its gradient averaging into."""
-
-    def __init__(self, model):
-        super().__init__()
-        self.model = model
-
-    def forward(self, batch):
-        return self.model.loss(batch)
-
-
 def setup_distributed():
     """(rank, world_size, device): from torchrun's environment, or (0, 1, pick_device(device)) alone."""
     dev = pick_device(device)
@@ -200,7 +190,7 @@ def build_model(dev, a):
     if init_from != "scratch":
         raise SystemExit(f"init_from must be 'scratch' or 'resume', got {init_from!r}")
     if dataset:
-        words = sorted({w for t in np.unique(a["task"]) for w in Tokenizer.words_of(str(t))})
+        words = task_words(np.unique(a["task"]))
         has_goal, colours = "ground.goal" in a, tuple(str(c) for c in a.get("ground.colours", ()))
         agent = has_goal and "ground.agent" in a
         offset = has_goal and (agent or a["observation.state"].shape[1] >= 2)
@@ -211,7 +201,7 @@ def build_model(dev, a):
         model = TBDVLA(cfg).to(dev)
         st, act = a["observation.state"], a["action"]
         stats = episodes.file_stats(a)                    # LeRobot's dataset stats if the file carries them
-        model.set_stats(stats) if stats else model.set_stats(st.min(0), st.max(0), act.min(0), act.max(0))
+        model.set_stats(*lerobot_ranges(stats)) if stats else model.set_stats(st.min(0), st.max(0), act.min(0), act.max(0))
         if is_master():
             print(f"dataset {dataset}: {len(act)} frames, {len(np.unique(a['episode_index']))} episodes, "
                   f"D_a={cfg.D_a}, D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: "
@@ -263,13 +253,9 @@ def final_evaluation(model, it, train_seconds, dev):
     return result
 
 
-def make_optimizer(model, ckpt):
-    """AdamW with weight decay on the matrices only (paper: 0.01), resumed from the checkpoint if any."""
-    decay = [p for p in model.parameters() if p.dim() >= 2]
-    no_decay = [p for p in model.parameters() if p.dim() < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=learning_rate, betas=(0.9, 0.95),
-                            fused=True)
+def make_optimizer(policy, ckpt):
+    """AdamW over the policy's groups (weight decay on the matrices only), resumed from the checkpoint if any."""
+    opt = torch.optim.AdamW(policy.get_optim_params(weight_decay), lr=learning_rate, betas=(0.9, 0.95), fused=True)
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
     return opt
@@ -307,14 +293,15 @@ def main():
     data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac) if dataset else None
     if data is not None and any(v != getattr(cfg, k) for k, v in data.dims.items()):
         raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")
-    opt = make_optimizer(model, ckpt)
+    policy = TBDPolicy(model)                                 # LeRobot's forward(batch) -> (loss, logs)
+    opt = make_optimizer(policy, ckpt)
     log(f"TBD-VLA: {sum(p.numel() for p in model.parameters()) / 1e3:.0f}k parameters, prefix P={model.P}, "
         f"sequence L={model.L}, K={model.K} blocks of m={cfg.m} timesteps (B={model.B} tokens), "
         f"N_b={cfg.N_b}, device={dev}, threads={torch.get_num_threads()}"
         + (f", {world_size} processes" if world_size > 1 else ""))
-    loss_fn = LossModule(model)
-    if world_size > 1:
-        loss_fn = DDP(loss_fn, device_ids=[dev] if dev.startswith("cuda") else None)
+    loss_fn = policy
+    if world_size > 1:                                        # DDP averages the gradients in forward's backward
+        loss_fn = DDP(policy, device_ids=[dev] if dev.startswith("cuda") else None)
     loss_fn = torch.compile(loss_fn) if compile else loss_fn       # the uncompiled model is what is saved
     on = "cuda" if dev.startswith("cuda") else "cpu" if dev == "cpu" and cpu_bf16 else None
     autocast = torch.autocast(on, dtype=torch.bfloat16) if on else nullcontext()     # weights stay fp32
@@ -327,19 +314,19 @@ def main():
             g["lr"] = lr_at(iter_num)
         batch = get_batch(data, rng, batch_size // world_size, cfg, dev)
         with autocast:
-            out = loss_fn(batch)
+            loss, logs = loss_fn(batch)
         opt.zero_grad(set_to_none=True)
-        out["loss"].backward()
+        loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
         opt.step()
         iter_num += 1
         if iter_num % log_interval == 0 or iter_num == max_iters:
             el = time.time() - t0
             eta = el / max(1, iter_num - start_iter) * (max_iters - iter_num)
-            g = f" ground {out['ground_loss'].item():.3f}" if "ground_loss" in out else ""
-            blocks = " ".join(f"{v:.2f}" for v in out["block_loss"].tolist())
-            log(f"step {iter_num:5d}/{max_iters} | loss {out['loss'].item():.3f} (action "
-                f"{out['action_loss'].item():.3f}{g}; per block {blocks}) | lr {lr_at(iter_num - 1):.2e} | "
+            g = f" ground {logs['ground_loss']:.3f}" if "ground_loss" in logs else ""
+            blocks = " ".join(f"{v:.2f}" for v in logs["block_loss"])
+            log(f"step {iter_num:5d}/{max_iters} | loss {logs['loss']:.3f} (action "
+                f"{logs['action_loss']:.3f}{g}; per block {blocks}) | lr {lr_at(iter_num - 1):.2e} | "
                 f"{1000 * (time.time() - t_last) / log_interval:.0f} ms/step | elapsed {el:.0f}s | ETA {eta:.0f}s",
                 flush=True)
             t_last = time.time()

@@ -89,16 +89,16 @@ def draw_curve(logs, path, W=640, H=400):
 
 def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
     """Naive switching (left) and RTC (right) under `latency` steps of delay, the same episodes side by side,
-    one frame per environment step. White: the path so far. At each re-plan the new chunk is drawn from where
-    the agent was when its (stale) observation was taken: grey, its first `latency` timesteps, which the agent
-    executed from the previous chunk meanwhile; orange, the H_a timesteps it executes now. Under RTC the grey
+    one frame per environment step. White: the path so far. A new chunk is planned `latency` steps before the
+    queue runs out, and drawn from where the agent is then: grey, its first `latency` timesteps, which the
+    agent executes from the previous chunk meanwhile; orange, the H_a timesteps it executes after them. Under RTC the grey
     dots are in-painted (hard-frozen to the executed actions, paper Sec. on real-time chunking), so they lie on
     the white path and the new plan starts where the agent is; under naive switching they were decoded freely.
     Returns, per rule, the largest distance between a grey dot and the position the agent actually had then."""
     import numpy as np
     from data import reach2d
+    from policy import TBDPolicy
     from sample import load_checkpoint, to_batch
-    from tbd_vla import TBDPolicy
     model, _ = load_checkpoint(ckpt)
     model.eval()
     size = reach2d.IMG * scale
@@ -117,15 +117,17 @@ def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
                 if not r["done"]:
                     chunks = pol.chunks
                     action = pol.select_action(to_batch([r["obs"]], "cpu"))[0].numpy()
-                    if pol.chunks > chunks:                  # a new chunk: anchor it where its observation was taken
-                        start, t0 = pol.prev_start, max(0, len(r["trail"]) - 1 - pol.prev_start)
-                        plan = r["trail"][t0] + np.cumsum(pol.prev_actions[0].float().numpy(), 0)   # [H, D_a] positions
+                    if pol.chunks > chunks:                  # a new chunk, planned where the agent is now
+                        start = pol.last["start"]
+                        plan = r["trail"][-1] + np.cumsum(pol.last["actions"][0].float().numpy(), 0)   # [H, D_a]
                         r["plan"] = (plan[:start], plan[start: start + pol.H_a])
-                        walked = np.array(r["trail"][t0 + 1: t0 + 1 + start]).reshape(-1, 2)     # [start, D_a]
-                        if len(walked) == start > 0:       # how far the planned prefix strays from the path walked
-                            gaps[r["mode"]] = max(gaps[r["mode"]], float(np.abs(plan[:start] - walked).max()))
+                        r["check"] = (len(r["trail"]), plan[:start])
                     r["obs"], _, terminated, truncated, info = env.step(action)
                     r["trail"].append(env.pos.copy())
+                    t1, prefix = r.get("check", (0, []))
+                    if len(prefix) and len(r["trail"]) == t1 + len(prefix):   # the queued prefix has been walked
+                        walked = np.array(r["trail"][t1:])                      # [start, D_a]
+                        gaps[r["mode"]] = max(gaps[r["mode"]], float(np.abs(prefix - walked).max()))
                     r["done"] = terminated or truncated
                     if r["done"]:
                         r["status"] = ("success" if info["is_success"] else "obstacle hit" if info.get("hit_obstacle")

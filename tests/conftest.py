@@ -7,6 +7,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from policy import model_inputs, model_loss  # noqa: E402
 from tbd_vla import TBDConfig, TBDVLA  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -14,6 +15,20 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ROOT_ENV = {**os.environ, "PYTHONPATH": ROOT, "OMP_NUM_THREADS": "1"}
 
 torch.set_num_threads(1)      # tests are many small passes; one thread avoids oversubscription
+
+
+def decode(model, obs, **kw):
+    """model.decode_chunk on an observation dict (policy.model_inputs turns it into the model's tensors)."""
+    return model.decode_chunk(*model_inputs(model, obs), **kw)
+
+
+def batch_loss(model, batch, **kw):
+    """model.loss on a batch dict (policy.model_loss unpacks it)."""
+    return model_loss(model, batch, **kw)
+
+
+def prefix_of(model, obs, goal=None):
+    return model.embed_prefix(*model_inputs(model, obs), goal)
 
 
 def tiny_config(**kw):

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from conftest import make_obs, tiny_config
+from conftest import batch_loss, decode, make_obs, tiny_config
 from tbd_vla import TBDConfig
 
 
@@ -11,11 +11,11 @@ def test_images_in_neither_convention_or_out_of_range_are_refused_by_name(model,
     chw = img.permute(0, 3, 1, 2).float() / 255                         # float [N, 3, H, W] in [0, 1]
     nan = chw.clone()
     nan[0, 0, 0, 0] = float("nan")
-    for image, msg in ((img[0], "must be a tensor"), (img.float() / 255, "channels-first"), (img[..., :1], "channels-last"),
+    for image, msg in ((img[0], "must be a tensor"), (img.float() / 255, "channels-first"), (img[..., :1], "must be RGB"),
                        (chw * 255, r"must lie in \[0, 1\]"), (nan, "NaN or inf"), (img.int(), "uint8 or floating point"),
                        (img.numpy(), "must be a tensor")):
         with pytest.raises(ValueError, match=msg):
-            model.decode_chunk({**obs, "observation.image": image})
+            decode(model, {**obs, "observation.image": image})
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
@@ -23,27 +23,27 @@ def test_nan_or_inf_in_state_or_action(model, obs, bad):
     state = obs["observation.state"].clone()
     state[0, 1] = bad
     with pytest.raises(ValueError, match="NaN or inf"):
-        model.decode_chunk({**obs, "observation.state": state})
+        decode(model, {**obs, "observation.state": state})
     action = torch.zeros(3, model.cfg.H_p, model.cfg.D_a)
     action[1, 2, 0] = bad
     with pytest.raises(ValueError, match="NaN or inf"):
-        model.loss({**obs, "action": action})
+        batch_loss(model, {**obs, "action": action})
 
 
 def test_wrong_state_or_action_shape(model, obs):
     with pytest.raises(ValueError, match="observation.state"):
-        model.decode_chunk({**obs, "observation.state": obs["observation.state"][:, :2]})
+        decode(model, {**obs, "observation.state": obs["observation.state"][:, :2]})
     with pytest.raises(ValueError, match="action must be"):
-        model.loss({**obs, "action": torch.zeros(3, 8, 2)})
+        batch_loss(model, {**obs, "action": torch.zeros(3, 8, 2)})
 
 
 def test_empty_or_too_long_instruction(model, obs):
     with pytest.raises(ValueError, match="non-empty"):
-        model.decode_chunk({**obs, "task": ["", "a", "b"]})
+        decode(model, {**obs, "task": ["", "a", "b"]})
     with pytest.raises(ValueError, match="24 words, not 1..max_text=12"):
-        model.decode_chunk({**obs, "task": ["reach the " + "very " * 20 + "red target"] * 3})
+        decode(model, {**obs, "task": ["reach the " + "very " * 20 + "red target"] * 3})
     with pytest.raises(ValueError, match="0 words"):
-        model.decode_chunk({**obs, "task": ["?!", "a", "b"]})
+        decode(model, {**obs, "task": ["?!", "a", "b"]})
 
 
 @pytest.mark.parametrize("kw, msg", [(dict(H_p=15), "not divisible by m"), (dict(H_a=17), "H_a=17"),
@@ -62,7 +62,7 @@ def test_a_config_value_of_the_wrong_type_is_named():
 
 
 def test_latency_that_does_not_fit_the_chunk_is_refused(model):
-    from sample import TBDPolicy
+    from policy import TBDPolicy
     with pytest.raises(ValueError, match=r"H_a \+ latency <= H_p"):
         TBDPolicy(model, H_a=14, latency=4)
 
@@ -74,7 +74,7 @@ def test_unknown_config_keys_are_named():
 
 def test_a_horizon_outside_the_chunk_is_refused(model, obs):
     with pytest.raises(ValueError, match="horizon"):
-        model.decode_chunk(obs, horizon=17)
+        decode(model, obs, horizon=17)
 
 
 def test_the_computed_offset_needs_a_position_in_the_state():
@@ -85,7 +85,7 @@ def test_the_computed_offset_needs_a_position_in_the_state():
         make_model(D_s=1)
     plain = make_model(D_s=1, goal_offset=False)                     # without the offset, D_s = 1 is fine
     obs = make_obs(plain.cfg)
-    assert torch.isfinite(plain.loss({**obs, "action": torch.zeros(3, 16, 2), "ground.goal": torch.zeros(3, 2)})["loss"])
+    assert torch.isfinite(batch_loss(plain, {**obs, "action": torch.zeros(3, 16, 2), "ground.goal": torch.zeros(3, 2)})["loss"])
 
 
 def test_an_offset_without_the_goal_query_it_is_computed_from_is_refused():
@@ -97,12 +97,12 @@ def test_an_offset_without_the_goal_query_it_is_computed_from_is_refused():
                                      (dict(decoding="expectaton"), "expectaton")])
 def test_decoder_settings_that_would_silently_change_meaning_are_refused(model, obs, kw, msg):
     with pytest.raises(ValueError, match=msg):
-        model.decode_chunk(obs, **kw)
+        decode(model, obs, **kw)
 
 
 def test_an_empty_frozen_prefix_means_nothing_is_frozen(model, obs):
-    a = model.decode_chunk(obs, frozen=torch.zeros(3, 0, dtype=torch.long))
-    assert torch.equal(a["tokens"], model.decode_chunk(obs)["tokens"])
+    a = decode(model, obs, frozen=torch.zeros(3, 0, dtype=torch.long))
+    assert torch.equal(a["tokens"], decode(model, obs)["tokens"])
 
 
 def test_a_width_the_vision_stem_cannot_normalize_is_refused_in_the_config():
@@ -116,6 +116,6 @@ def test_a_bfloat16_model_decodes(obs):
     float32 commit distributions meet float32 bin centres."""
     from conftest import make_model
     model = make_model().to(torch.bfloat16)
-    out = model.decode_chunk(obs, horizon=8)
+    out = decode(model, obs, horizon=8)
     assert out["actions"].shape == (3, 8, 2) and torch.isfinite(out["actions"].float()).all()
 

@@ -3,8 +3,9 @@
 import pytest
 import torch
 
-from conftest import make_model
-from sample import FORMAT_VERSION, load_checkpoint, save_checkpoint
+from conftest import decode, make_model
+from policy import FORMAT_VERSION
+from sample import load_checkpoint, save_checkpoint
 from tbd_vla import TBDConfig, TBDVLA
 
 
@@ -17,7 +18,7 @@ def test_round_trip_gives_the_same_policy(tmp_path, obs):
     loaded, ckpt = load_checkpoint(path)
     assert ckpt["iter_num"] == 7 and ckpt["format_version"] == FORMAT_VERSION
     assert loaded.cfg == model.cfg
-    a, b = model.decode_chunk(obs), loaded.eval().decode_chunk(obs)
+    a, b = decode(model, obs), decode(loaded.eval(), obs)
     assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
 
 
@@ -103,3 +104,25 @@ def test_the_checkpoint_holds_plain_types_only(tmp_path, model):
     ckpt = torch.load(path, weights_only=True)
     assert isinstance(ckpt["model_args"], dict) and all(isinstance(v, (int, float, str, list)) for v in ckpt["model_args"].values())
     assert TBDConfig.from_dict(ckpt["model_args"]) == model.cfg
+
+
+def test_a_checkpoint_of_the_previous_format_still_loads_and_decodes_the_same(tmp_path, obs):
+    """Format 2 had two decoder options (at 0 in every checkpoint train.py wrote) and no stats_set; it loads as a
+    model whose statistics count as set. One of those options at a value this decoder lacks is refused."""
+    torch.manual_seed(0)
+    model = TBDVLA(make_model().cfg).eval()                 # tied head, as train.py builds it
+    model.set_stats([-1, -2, -3, -4], [1, 2, 3, 4], [-0.5, -0.5], [0.5, 0.5])
+    path = str(tmp_path / "ckpt.pt")
+    save_checkpoint(path, model)
+    ckpt = torch.load(path, weights_only=True)
+    del ckpt["model"]["stats_set"]
+    ckpt["format_version"] = 2
+    ckpt["model_args"].update(commit_noise=0.0, first_commit=0)
+    torch.save(ckpt, path)
+    loaded, _ = load_checkpoint(path)
+    assert bool(loaded.stats_set) and loaded.cfg == model.cfg
+    assert torch.equal(decode(loaded.eval(), obs)["tokens"], decode(model, obs)["tokens"])
+    ckpt["model_args"]["commit_noise"] = 1.0
+    torch.save(ckpt, path)
+    with pytest.raises(ValueError, match="commit_noise"):
+        load_checkpoint(path)

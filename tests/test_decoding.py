@@ -4,7 +4,7 @@ import math
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import make_model, make_obs
+from conftest import decode, make_model, make_obs
 from tbd_vla import commit_count, confidence_commit
 
 
@@ -12,7 +12,7 @@ from tbd_vla import commit_count, confidence_commit
 @given(st.integers(1, 16), st.integers(1, 8))
 def test_forward_passes_are_ceil_Ha_over_m_times_n_d(H_a, n_d):
     model = make_model()
-    out = model.decode_chunk(make_obs(model.cfg, n=1), horizon=H_a, n_d=n_d)
+    out = decode(model, make_obs(model.cfg, n=1), horizon=H_a, n_d=n_d)
     assert out["passes"] == math.ceil(H_a / model.cfg.m) * n_d
     assert out["actions"].shape == (1, math.ceil(H_a / model.cfg.m) * model.cfg.m, model.cfg.D_a)
 
@@ -21,7 +21,7 @@ def test_forward_passes_are_ceil_Ha_over_m_times_n_d(H_a, n_d):
 @given(st.integers(1, 8), st.integers(0, 50))
 def test_every_token_committed_once_and_never_changed(n_d, seed):
     model = make_model(seed % 2)
-    out = model.decode_chunk(make_obs(model.cfg, n=2, seed=seed), horizon=16, n_d=n_d)
+    out = decode(model, make_obs(model.cfg, n=2, seed=seed), horizon=16, n_d=n_d)
     trace = out["trace"]
     assert (out["tokens"] >= 0).all()
     prev = torch.full_like(out["tokens"], -1)
@@ -34,7 +34,7 @@ def test_every_token_committed_once_and_never_changed(n_d, seed):
 
 @torch.no_grad()
 def test_each_step_commits_the_most_confident_tokens(model, obs):
-    out = model.decode_chunk(obs, horizon=16, n_d=3)
+    out = decode(model, obs, horizon=16, n_d=3)
     trace = out["trace"]
     B = model.B
     for p, t in enumerate(trace):
@@ -69,8 +69,8 @@ def test_confidence_commit_picks_top_n_among_masked_only():
 def test_a_sample_decodes_the_same_alone_or_in_a_batch(model):
     """Nothing mixes samples: image statistics, norms and attention are per sample."""
     obs = make_obs(model.cfg, n=3, seed=4)
-    together = model.decode_chunk(obs, horizon=12)
+    together = decode(model, obs, horizon=12)
     for i in range(3):
-        alone = model.decode_chunk({k: v[i: i + 1] for k, v in obs.items()}, horizon=12)
+        alone = decode(model, {k: v[i: i + 1] for k, v in obs.items()}, horizon=12)
         assert torch.equal(alone["tokens"][0], together["tokens"][i])
         torch.testing.assert_close(alone["actions"][0], together["actions"][i], atol=1e-5, rtol=1e-5)

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from data import detour as D
+from conftest import batch_loss
 from data import reach2d as R
 
 SEEDS = range(200)
@@ -168,8 +169,8 @@ def test_the_detour_prompt_asks_where_the_obstacle_is_and_states_its_offset_from
              "task": ["reach the red target"], "action": torch.zeros(1, 16, 2), "ground.goal": answer[:, :2],
              "ground.agent": answer[:, 2:4]}
     with pytest.raises(ValueError, match="ground.obstacle"):
-        model.loss(batch)
-    assert model.loss({**batch, "ground.obstacle": answer[:, 4:]})["ground_loss"] > 0
+        batch_loss(model, batch)
+    assert batch_loss(model, {**batch, "ground.obstacle": answer[:, 4:]})["ground_loss"] > 0
     with pytest.raises(ValueError, match="obstacle_query"):
         make_model(goal_query=False, goal_offset=False, obstacle_query=True)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT, ROOT_ENV
+from conftest import ROOT, ROOT_ENV, decode
 from data import episodes as E
 from data import reach2d as R
 from data.episodes import EpisodeDataset, build_reach2d, load_episodes, write_episodes
@@ -37,7 +37,7 @@ def test_training_on_a_file_with_three_action_dims_works_end_to_end(tmp_path):
     model, _ = load_checkpoint(str(out / "ckpt.pt"))
     assert (model.cfg.D_a, model.cfg.D_s, model.cfg.image_size, model.cfg.goal_query) == (3, 3, 16, False)
     a = load_episodes(path)
-    chunk = model.eval().decode_chunk({"observation.image": torch.from_numpy(a["observation.image"][:1]),
+    chunk = decode(model.eval(), {"observation.image": torch.from_numpy(a["observation.image"][:1]),
                                                "observation.state": torch.from_numpy(a["observation.state"][:1]),
                                                "task": "pick the cube"})
     assert chunk["actions"].shape == (1, 4, 3) and chunk["grounding_passes"] == 0

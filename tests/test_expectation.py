@@ -2,6 +2,7 @@
 import torch
 from hypothesis import given, settings, strategies as st
 
+from conftest import decode
 from tbd_vla import bin_centres, expectation_decode
 
 
@@ -67,11 +68,11 @@ def test_the_decoder_returns_actions_in_the_action_units_not_normalized():
     from conftest import make_model, make_obs
     model = make_model()
     obs = make_obs(model.cfg)
-    out = model.decode_chunk(obs, horizon=8, decoding="argmax")
+    out = decode(model, obs, horizon=8, decoding="argmax")
     lo, hi = model.action_lo, model.action_hi
     u = model.centres[out["tokens"]].view(3, 8, 2)                      # [N, K_exec*B] -> [N, K_exec*m, D_a]
     torch.testing.assert_close(out["actions"], (u + 1) / 2 * (hi - lo) + lo)
-    exp = model.decode_chunk(obs, horizon=8)["actions"]
+    exp = decode(model, obs, horizon=8)["actions"]
     assert (exp >= lo - 1e-6).all() and (exp <= hi + 1e-6).all() and not torch.allclose(exp, out["actions"])
 
 
@@ -81,7 +82,7 @@ def test_each_decoding_rule_decodes_the_committed_distributions_the_decoder_retu
     model = make_model()
     obs = make_obs(model.cfg)
     for decoding, window in (("expectation", None), ("argmax", 0), ("mode", model.cfg.mode_window)):
-        out = model.decode_chunk(obs, horizon=8, decoding=decoding)
+        out = decode(model, obs, horizon=8, decoding=decoding)
         u = expectation_decode(out["probs"], model.centres, window).view(3, 8, 2)   # [N, K_exec*B] -> [N, K_exec*m, D_a]
         torch.testing.assert_close(out["actions"], (u + 1) / 2 * (model.action_hi - model.action_lo) + model.action_lo)
         assert torch.equal(out["probs"].argmax(-1), out["tokens"])     # each token is its distribution's argmax

@@ -4,7 +4,7 @@ import zlib
 import pytest
 import torch
 
-from conftest import make_model, make_obs
+from conftest import batch_loss, decode, make_model, make_obs
 from tbd_vla import TBDConfig, TBDVLA, answer_bins, bin_embedding_init
 from test_no_leakage import layout_logits, setup
 
@@ -23,28 +23,28 @@ def test_the_goal_queries_never_see_their_answers_but_the_actions_do(model, obs)
 
 @torch.no_grad()
 def test_the_decoder_acts_on_the_argmax_answer_of_one_grounding_pass(model, obs):
-    out = model.decode_chunk(obs, horizon=8)
+    out = decode(model, obs, horizon=8)
     assert out["grounding_passes"] == 1
     x0, xt = setup(model, obs)
     _, pre = layout_logits(model, obs, x0, xt)
     answer = pre[:, model.spans["goal_queries"]].argmax(-1)    # [N, 2] bins of the goal queries
     assert torch.equal(out["goal"], model.centres[answer])
-    oracle = model.decode_chunk(obs, horizon=8, goal=out["goal"])
+    oracle = decode(model, obs, horizon=8, goal=out["goal"])
     assert oracle["grounding_passes"] == 0 and torch.equal(oracle["tokens"], out["tokens"])
 
 
 @torch.no_grad()
 def test_a_different_answer_changes_the_actions(model, obs):
-    a = model.decode_chunk(obs, horizon=8, goal=torch.full((3, 2), -0.8))
-    b = model.decode_chunk(obs, horizon=8, goal=torch.full((3, 2), 0.8))
+    a = decode(model, obs, horizon=8, goal=torch.full((3, 2), -0.8))
+    b = decode(model, obs, horizon=8, goal=torch.full((3, 2), 0.8))
     assert not torch.allclose(a["trace"][0]["logits"], b["trace"][0]["logits"], atol=1e-5)
 
 
 def test_training_with_goal_queries_needs_the_grounding_label(model, obs):
     batch = {**obs, "action": torch.zeros(3, model.cfg.H_p, model.cfg.D_a)}
     with pytest.raises(ValueError, match="ground.goal"):
-        model.loss(batch)
-    assert model.loss({**batch, "ground.goal": torch.zeros(3, 2)})["ground_loss"] > 0
+        batch_loss(model, batch)
+    assert batch_loss(model, {**batch, "ground.goal": torch.zeros(3, 2)})["ground_loss"] > 0
 
 
 def test_with_agent_query_the_offset_comes_from_the_agents_answer_not_the_state():
@@ -64,11 +64,11 @@ def test_with_agent_query_the_offset_comes_from_the_agents_answer_not_the_state(
 def test_agent_query_asks_four_values_and_needs_its_label(obs):
     model = make_model(agent_query=True)
     assert model.spans["goal_queries"].stop - model.spans["goal_queries"].start == 4
-    assert model.decode_chunk(obs)["goal"].shape == (3, 4)
+    assert decode(model, obs)["goal"].shape == (3, 4)
     batch = {**obs, "action": torch.zeros(3, model.cfg.H_p, model.cfg.D_a), "ground.goal": torch.zeros(3, 2)}
     with pytest.raises(ValueError, match="ground.agent"):
-        model.loss(batch)
-    assert model.loss({**batch, "ground.agent": torch.zeros(3, 2)})["ground_loss"] > 0
+        batch_loss(model, batch)
+    assert batch_loss(model, {**batch, "ground.agent": torch.zeros(3, 2)})["ground_loss"] > 0
     with pytest.raises(ValueError, match="agent_query=True needs goal_offset=True"):
         TBDConfig(goal_query=True, agent_query=True)
 
@@ -87,9 +87,9 @@ def test_the_default_config_is_the_papers_prompt_and_trains_on_plain_lerobot_bat
                    + [go] + [tok.PAD] * (c.max_text - 1) + [tok.word_id[","], tok.word_id["Actions:"]]
                    + [tok.PH] * (c.H_p // c.m))
     obs = make_obs(c)
-    out = plain.loss({**obs, "action": torch.zeros(3, c.H_p, c.D_a)})    # no grounding labels needed
+    out = batch_loss(plain, {**obs, "action": torch.zeros(3, c.H_p, c.D_a)})    # no grounding labels needed
     assert "ground_loss" not in out and torch.isfinite(out["loss"])
-    assert plain.decode_chunk(obs)["grounding_passes"] == 0
+    assert decode(plain, obs)["grounding_passes"] == 0
 
 
 def test_bin_embeddings_are_tied_to_the_output_head_and_start_ordered():

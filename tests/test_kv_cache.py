@@ -3,7 +3,7 @@
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import make_model, make_obs
+from conftest import decode, make_model, make_obs
 
 
 @settings(deadline=None, max_examples=12)
@@ -14,8 +14,8 @@ def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, fro
     obs = make_obs(model.cfg, n=2, seed=seed)
     frozen_steps = min(frozen_steps, horizon)
     frozen = torch.randint(0, model.cfg.N_b, (2, frozen_steps * model.cfg.D_a)) if frozen_steps else None
-    a = model.decode_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen)
-    b = model.decode_chunk(obs, horizon=horizon, n_d=n_d, frozen=frozen, use_cache=False)
+    a = decode(model, obs, horizon=horizon, n_d=n_d, frozen=frozen)
+    b = decode(model, obs, horizon=horizon, n_d=n_d, frozen=frozen, use_cache=False)
     assert torch.equal(a["tokens"], b["tokens"])
     assert a["passes"] == b["passes"]
     for la, lb in zip((t["logits"] for t in a["trace"]), (t["logits"] for t in b["trace"])):
@@ -36,7 +36,7 @@ def test_query_passes_never_write_the_cache(model, obs):
         return h
 
     model.forward = spy
-    model.decode_chunk(obs, horizon=12, n_d=2)           # 3 blocks, 2 passes each
+    decode(model, obs, horizon=12, n_d=2)           # 3 blocks, 2 passes each
     P, B = model.P, model.B
     A = model.spans["answer"].start
     assert [k for k, _ in lens] == [A, P + B, P + B, P + 2 * B, P + 2 * B, P + 3 * B, P + 3 * B]

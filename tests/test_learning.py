@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import tiny_config
+from conftest import batch_loss, tiny_config
 from data import reach2d as R
 from tbd_vla import TBDVLA, mask_tokens, normalize, soft_bin_targets, to_bins
 
@@ -38,13 +38,13 @@ def test_loss_falls_clearly_within_a_few_dozen_steps(sigma):
     _, masked = mask_tokens(to_bins(u, c.N_b), model.B, -1, c.mask_rule, c.p_full, c.p_full_first, g())
     p = soft_bin_targets(u, c.N_b, sigma)
     floor = (-(p * p.clamp_min(1e-12).log()).sum(-1) * masked).sum() / masked.sum()
-    first = model.loss(b, generator=g())["action_loss"].item() - floor
+    first = batch_loss(model, b, generator=g())["action_loss"].item() - floor
     for _ in range(40):
-        loss = model.loss(b, generator=g())["loss"]
+        loss = batch_loss(model, b, generator=g())["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()
-    last = model.loss(b, generator=g())["action_loss"].item() - floor
+    last = batch_loss(model, b, generator=g())["action_loss"].item() - floor
     assert last < 0.6 * first, (first, last)
 
 

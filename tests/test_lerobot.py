@@ -1,14 +1,18 @@
-"""LeRobot's conventions: float CHW images of any size, several cameras, dataset_stats, action_is_pad, and the
-policy methods forward / select_action / predict_action_chunk / reset. The toy's own convention is unchanged."""
+"""policy.py as a LeRobot user meets it: images of any layout and size, several cameras, dataset_stats and
+their guard, action_is_pad, the methods of PreTrainedPolicy, save_pretrained / from_pretrained, and errors
+that name the fix."""
+import warnings
+
 import pytest
 import torch
-import torch.nn.functional as F
 from hypothesis import given, settings, strategies as st
 
-from conftest import make_model, make_obs
-from tbd_vla import TBDPolicy, prepare_image, prompt_layout
+from conftest import batch_loss, decode, make_model, prefix_of
+from policy import TBDPolicy, lerobot_ranges, prepare_image, task_words
+from tbd_vla import TBDConfig, TBDVLA, normalize, prompt_layout
 
 CAMS = ("top", "wrist")
+TASKS = ["pick up the red cube", "open the drawer", "put the cube in the drawer"]
 
 
 def lerobot_model(cameras=CAMS):
@@ -27,10 +31,47 @@ def lerobot_batch(cfg, n=3, size=(96, 96), seed=0, cameras=CAMS):
             "task": ["reach the red target", "reach the blue target", "reach the target"][:n]}
 
 
-def test_uint8_channels_last_and_float_channels_first_images_give_the_same_chunk(model, obs):
-    as_float = {**obs, "observation.image": obs["observation.image"].permute(0, 3, 1, 2).float() / 255}
-    a, b = model.decode_chunk(obs, horizon=16), model.decode_chunk(as_float, horizon=16)
-    assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
+def robot_stats(D_s=14, D_a=7):
+    """LeRobot's dataset_stats of a robot whose joints are in degrees."""
+    return {"observation.state": {"min": torch.full((D_s,), -180.0), "max": torch.full((D_s,), 180.0),
+                                  "mean": torch.zeros(D_s), "std": torch.full((D_s,), 60.0)},
+            "action": {"min": torch.full((D_a,), -150.0), "max": torch.full((D_a,), 150.0),
+                       "mean": torch.zeros(D_a), "std": torch.full((D_a,), 50.0)}}
+
+
+def robot_batch(cfg, n=4, seed=0):
+    """A bimanual robot's batch: two cameras of different sizes (uint8 channels-first, as LeRobot's
+    return_uint8 gives them, and float), 14-dim state and 7-dim actions in degrees, padded steps, 3 tasks."""
+    g = torch.Generator().manual_seed(seed)
+    state = (torch.rand(n, 14, generator=g) * 2 - 1) * 170
+    task = torch.arange(n) % 3                                          # each task has its plan: [N, H_p, 7]
+    action = 70.0 * (task - 1)[:, None, None] + 2.0 * torch.arange(cfg.H_p)[:, None] + 5.0 * torch.arange(7)
+    return {"observation.images.top": torch.randint(0, 256, (n, 3, 48, 64), generator=g, dtype=torch.uint8),
+            "observation.images.wrist": torch.rand(n, 3, 24, 24, generator=g),
+            "observation.state": state, "action": action,
+            "action_is_pad": torch.arange(cfg.H_p)[None] >= torch.tensor([16, 9, 16, 4][:n])[:, None],
+            "task": [TASKS[i % 3] for i in range(n)]}
+
+
+def robot_policy(seed=0, **kw):
+    torch.manual_seed(seed)
+    cfg = TBDConfig(D_s=14, D_a=7, cameras=CAMS, words=task_words(TASKS), d_model=32, n_layer=2, n_head=2, N_b=32)
+    policy = TBDPolicy(TBDVLA(cfg), **kw)
+    policy.set_stats(robot_stats())
+    return policy
+
+
+def observation(batch):
+    return {k: v for k, v in batch.items() if k.startswith("observation.") or k == "task"}
+
+
+# ---- images and cameras -------------------------------------------------------------------------------------
+def test_uint8_channels_last_uint8_channels_first_and_float_images_give_the_same_chunk(model, obs):
+    chw = obs["observation.image"].permute(0, 3, 1, 2)
+    a = decode(model, obs, horizon=16)
+    for image in (chw, chw.float() / 255):
+        b = decode(model, {**obs, "observation.image": image}, horizon=16)
+        assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
 
 
 @settings(deadline=None, max_examples=10)
@@ -45,7 +86,8 @@ def test_an_image_of_another_size_is_resized_at_the_input(factor, seed):
 
 
 def test_two_cameras_double_the_visual_span_and_the_layout_follows():
-    one, two = make_model(), make_model(cameras=CAMS)
+    one = make_model()
+    two = make_model(cameras=CAMS)
     V = one.spans["visual"].stop
     assert two.spans["visual"] == slice(0, 2 * V) and two.P == one.P + V
     assert two.attn_mask.shape == (two.P + 2 * two.K * two.B,) * 2
@@ -57,10 +99,11 @@ def test_two_cameras_double_the_visual_span_and_the_layout_follows():
 def test_the_cache_is_exact_with_one_or_two_cameras(cameras):
     model = lerobot_model(cameras)
     batch = lerobot_batch(model.cfg, cameras=cameras or ("x",))
-    obs = {k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}
+    obs = observation(batch)
     if not cameras:
         obs["observation.image"] = obs.pop("observation.images.x")
-    a, b = model.decode_chunk(obs, horizon=12, n_d=2), model.decode_chunk(obs, horizon=12, n_d=2, use_cache=False)
+    a = decode(model, obs, horizon=12, n_d=2)
+    b = decode(model, obs, horizon=12, n_d=2, use_cache=False)
     assert torch.equal(a["tokens"], b["tokens"])
     for la, lb in zip((t["logits"] for t in a["trace"]), (t["logits"] for t in b["trace"])):
         torch.testing.assert_close(la, lb, atol=1e-5, rtol=1e-5)
@@ -72,7 +115,8 @@ def test_each_camera_is_told_apart_by_its_embedding():
     batch = lerobot_batch(model.cfg)
     swapped = {**batch, "observation.images.top": batch["observation.images.wrist"],
                "observation.images.wrist": batch["observation.images.top"]}
-    a, b = model.embed_prefix(batch), model.embed_prefix(swapped)
+    a = prefix_of(model, batch)
+    b = prefix_of(model, swapped)
     V = model.spans["visual"].stop // 2
     torch.testing.assert_close(a[:, :V] - model.camera[0], b[:, V:2 * V] - model.camera[1])   # same encoder
     assert not torch.allclose(a[:, :2 * V], b[:, :2 * V])
@@ -83,22 +127,184 @@ def test_a_missing_camera_is_named():
     batch = lerobot_batch(model.cfg)
     del batch["observation.images.wrist"]
     with pytest.raises(ValueError, match="observation.images.wrist"):
-        model.loss(batch)
+        batch_loss(model, batch)
 
 
-def test_dataset_stats_in_lerobots_dict_set_the_same_ranges_as_four_vectors():
-    a, b = make_model(), make_model()
+# ---- statistics ---------------------------------------------------------------------------------------------
+def test_dataset_stats_set_the_min_and_max_of_each_feature():
+    policy = TBDPolicy(make_model())
     s_lo, s_hi, a_lo, a_hi = [-1.0, -2, -3, -4], [1.0, 2, 3, 4], [-0.5, -0.4], [0.5, 0.6]
-    a.set_stats(s_lo, s_hi, a_lo, a_hi)
-    b.set_stats({"observation.state": {"min": torch.tensor(s_lo), "max": torch.tensor(s_hi), "mean": 0, "std": 1},
-                 "action": {"min": a_lo, "max": a_hi}})
-    for name in ("state_lo", "state_hi", "action_lo", "action_hi"):
-        assert torch.equal(getattr(a, name), getattr(b, name))
+    policy.set_stats({"observation.state": {"min": torch.tensor(s_lo), "max": torch.tensor(s_hi), "mean": 0, "std": 1},
+                      "action": {"min": a_lo, "max": a_hi}})
+    for name, want in zip(("state_lo", "state_hi", "action_lo", "action_hi"), (s_lo, s_hi, a_lo, a_hi)):
+        assert getattr(policy.model, name).tolist() == pytest.approx(want)
     for bad, msg in (({"action": {"min": a_lo, "max": a_hi}}, "observation.state"),
-                     ({"observation.state": {"min": s_lo[:2], "max": s_hi[:2]}, "action": {"min": a_lo, "max": a_hi}}, "shape"),
+                     ({"observation.state": {"min": s_lo[:2], "max": s_hi[:2]}, "action": {"min": a_lo, "max": a_hi}},
+                      "shape"),
                      ({"observation.state": {"min": s_hi, "max": s_lo}, "action": {"min": a_lo, "max": a_hi}}, "exceeds")):
         with pytest.raises(ValueError, match=msg):
-            b.set_stats(bad)
+            policy.set_stats(bad)
+    with pytest.raises(ValueError, match="mean"):                       # MEAN_STD needs the mean and std
+        policy.set_stats({"observation.state": {"min": s_lo, "max": s_hi}, "action": {"min": a_lo, "max": a_hi}},
+                         normalized_by="MEAN_STD")
+
+
+@settings(deadline=None, max_examples=20)
+@given(st.integers(0, 1000), st.sampled_from(["MEAN_STD", "MIN_MAX"]))
+def test_behind_lerobots_normalizer_the_tokens_are_those_of_the_raw_values(seed, mode):
+    """Oracle: LeRobot's normalizer maps x to (x - mean) / (std + eps) or to 2 (x - min) / (max - min) - 1. With
+    normalized_by=mode the model's MinMax of the normalized x is its MinMax of the raw x under raw stats."""
+    g = torch.Generator().manual_seed(seed)
+    lo = torch.rand(5, generator=g) * -100
+    hi = lo + 1 + torch.rand(5, generator=g) * 200
+    stats = {"observation.state": {"min": lo, "max": hi, "mean": (lo + hi) / 2 + torch.rand(5, generator=g),
+                                   "std": 1 + torch.rand(5, generator=g) * 30},
+             "action": {"min": lo[:2], "max": hi[:2], "mean": lo[:2], "std": torch.ones(2)}}
+    x = lo + (hi - lo) * torch.rand(64, 5, generator=g)
+    s = stats["observation.state"]
+    arrives = (x - s["mean"]) / (s["std"] + 1e-8) if mode == "MEAN_STD" else 2 * (x - lo) / (hi - lo) - 1
+    raw = lerobot_ranges(stats)
+    behind = lerobot_ranges(stats, normalized_by=mode)
+    torch.testing.assert_close(normalize(arrives, behind[0], behind[1]), normalize(x, raw[0], raw[1]),
+                               atol=1e-4, rtol=0)
+
+
+def test_a_model_whose_statistics_were_never_set_is_refused_with_the_fix():
+    policy = TBDPolicy(lerobot_model())
+    policy.model.stats_set.fill_(False)                   # as TBDVLA(cfg) comes
+    batch = lerobot_batch(policy.model.cfg)
+    for call in (lambda: policy(batch), lambda: policy.select_action(observation(batch)),
+                 lambda: policy.predict_action_chunk(observation(batch))):
+        with pytest.raises(ValueError, match=r"never set.*set_stats\(dataset.meta.stats\).*normalized_by"):
+            call()
+    assert not bool(TBDVLA(policy.model.cfg).stats_set)
+
+
+def test_raw_values_behind_raw_statistics_train_silently_and_mismatches_do_not():
+    """Raw degrees with raw stats: no warning. Values mostly outside the range (stats of normalized data,
+    raw values in) raise with the share; values in a sliver of it (raw stats, normalized data in) warn."""
+    policy = robot_policy()
+    batch = robot_batch(policy.model.cfg)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        policy(batch)
+    policy.set_stats(robot_stats(), normalized_by="MEAN_STD")            # says normalized, gets degrees
+    with pytest.raises(ValueError, match=r"\d+% of the batch's observation.state values lie outside"):
+        policy(batch)
+    policy.set_stats(robot_stats())                                       # says raw, gets z-scores
+    z = {**batch, "observation.state": batch["observation.state"] / 60, "action": batch["action"] / 50}
+    with pytest.warns(UserWarning, match=r"span \d+\.\d% of it"):
+        policy(z)
+
+
+# ---- the batch, and messages that name the fix --------------------------------------------------------------
+def test_a_batch_without_an_action_chunk_names_delta_timestamps():
+    policy = robot_policy()
+    batch = robot_batch(policy.model.cfg)
+    with pytest.raises(ValueError, match=r"no 'action'.*delta_timestamps=\{'action': \[i / fps for i in range\(16\)\]\}"):
+        policy(observation(batch))
+    with pytest.raises(ValueError, match=r"action is \[4, 7\], not a chunk.*delta_timestamps"):
+        policy({**batch, "action": batch["action"][:, 0]})
+
+
+def test_a_task_longer_than_max_text_names_the_option():
+    policy = robot_policy()
+    batch = robot_batch(policy.model.cfg)
+    long_task = " ".join(["pick"] * 17)
+    with pytest.raises(ValueError, match=r"17 words, not 1..max_text=12 \(TBDConfig\(max_text=...\)"):
+        policy({**batch, "task": [long_task] * 4})
+
+
+def test_task_words_is_the_vocabulary_of_the_tasks():
+    assert task_words(TASKS) == ("cube", "drawer", "in", "open", "pick", "put", "red", "the", "up")
+    model = TBDVLA(TBDConfig(words=task_words(TASKS)))
+    assert all(i >= model.cfg.unknown_buckets for t in TASKS for i in model.tok.encode_text(t))   # none unknown
+
+
+# ---- PreTrainedPolicy's methods -----------------------------------------------------------------------------
+def test_forward_select_action_and_predict_action_chunk_have_lerobots_shapes():
+    policy = robot_policy()
+    batch = robot_batch(policy.model.cfg)
+    loss, logs = policy(batch)                                            # forward(batch) -> (loss, dict)
+    assert loss.ndim == 0 and torch.isfinite(loss) and isinstance(logs["action_loss"], float)
+    per_sample, _ = policy(batch, reduction="none")
+    assert per_sample.shape == (4,) and torch.isfinite(per_sample).all()
+    obs = observation(batch)
+    chunk = policy.predict_action_chunk(obs)
+    assert chunk.shape == (4, 16, 7)                                      # the whole chunk
+    assert policy.predict_action_chunk(obs, horizon=5).shape == (4, 5, 7)
+    first = policy.select_action(obs)
+    assert first.shape == (4, 7) and len(policy.queue) == policy.H_a - 1
+    torch.testing.assert_close(first, chunk[:, 0])                        # the queue serves the same chunk
+    single = {k: v[0] for k, v in obs.items()}
+    policy.reset()
+    assert policy.queue == [] and policy.select_action(single).shape == (7,)
+
+
+def test_reduction_none_gives_each_samples_own_loss():
+    """Sample i's loss under reduction='none' is the loss of a batch of sample i alone (same masks)."""
+    model = lerobot_model().train()
+    batch = lerobot_batch(model.cfg)
+    per_sample = batch_loss(model, batch, reduction="none", generator=torch.Generator().manual_seed(4))["loss"]
+    g = torch.Generator().manual_seed(4)
+    mean = batch_loss(model, batch, generator=g)["loss"]
+    assert per_sample.shape == (3,) and per_sample.min() < mean < per_sample.max()
+    model.cfg.p_full = 1.0                                # every block fully masked: no draw depends on N
+    everything = {**batch, "action_is_pad": torch.zeros(3, model.cfg.H_p, dtype=torch.bool)}
+    per_sample = batch_loss(model, everything, reduction="none")["loss"]
+    for i in range(3):
+        alone = {k: v[i:i + 1] for k, v in everything.items()}
+        torch.testing.assert_close(batch_loss(model, alone)["loss"], per_sample[i], atol=1e-5, rtol=1e-5)
+
+
+def test_get_optim_params_decays_the_matrices_only_and_covers_every_parameter():
+    policy = robot_policy()
+    decay, rest = policy.get_optim_params(weight_decay=0.03)
+    assert decay["weight_decay"] == 0.03 and rest["weight_decay"] == 0.0
+    assert all(p.dim() >= 2 for p in decay["params"]) and all(p.dim() < 2 for p in rest["params"])
+    ids = [id(p) for p in decay["params"] + rest["params"]]
+    assert sorted(ids) == sorted(id(p) for p in policy.parameters()) and len(set(ids)) == len(ids)
+
+
+def test_save_pretrained_and_from_pretrained_give_a_policy_that_acts_the_same(tmp_path):
+    policy = robot_policy(H_a=4, latency=2, rtc="naive", temperature=1.0, decoding="mode")
+    policy.save_pretrained(tmp_path / "policy")
+    loaded = TBDPolicy.from_pretrained(tmp_path / "policy")
+    assert loaded.options == policy.options and loaded.model.cfg == policy.model.cfg
+    obs = observation(robot_batch(policy.model.cfg))
+    a = [policy.select_action(obs) for _ in range(9)]                     # re-plans, sampling from the seed
+    b = [loaded.select_action(obs) for _ in range(9)]
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    raw = torch.load(tmp_path / "policy" / "model.pt", weights_only=True)
+    assert bool(raw["stats_set"]) and torch.equal(raw["action_hi"], torch.full((7,), 150.0))
+
+
+def test_from_pretrained_refuses_weights_that_do_not_match_the_config(tmp_path):
+    robot_policy().save_pretrained(tmp_path)
+    TBDPolicy(TBDVLA(TBDConfig(D_s=14, D_a=6, cameras=CAMS))).save_pretrained(tmp_path / "other")
+    (tmp_path / "model.pt").write_bytes((tmp_path / "other" / "model.pt").read_bytes())
+    with pytest.raises(ValueError, match="does not match"):
+        TBDPolicy.from_pretrained(tmp_path)
+    with pytest.raises(ValueError, match="config.json"):
+        TBDPolicy.from_pretrained(tmp_path / "nowhere")
+
+
+def test_training_on_a_robots_batches_lowers_the_loss():
+    """End to end, as a LeRobot user trains: 2 cameras of different sizes, 14-dim state, 7-dim action in degrees,
+    padded steps, 3 tasks; 50 AdamW steps over the policy's own groups lower the loss."""
+    policy = robot_policy().train()
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
+    batches = [robot_batch(policy.model.cfg, seed=s) for s in range(4)]
+    losses = []
+    for step in range(50):
+        loss, _ = policy(batches[step % 4])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    early = sum(losses[:8]) / 8
+    late = sum(losses[-8:]) / 8
+    assert late < early - 0.3, (early, late)          # on the way from log(N_b) to the soft targets' entropy
 
 
 def test_padded_steps_carry_no_loss_and_are_never_read():
@@ -108,47 +314,13 @@ def test_padded_steps_carry_no_loss_and_are_never_read():
     batch = lerobot_batch(model.cfg)
     garbage = batch["action"].masked_fill(batch["action_is_pad"][..., None], float("nan"))
     other = batch["action"].masked_fill(batch["action_is_pad"][..., None], 0.19)
-    loss = lambda b: model.loss(b, generator=torch.Generator().manual_seed(3))["loss"]
+    loss = lambda b: batch_loss(model, b, generator=torch.Generator().manual_seed(3))["loss"]
     base = loss(batch)
     assert torch.equal(base, loss({**batch, "action": garbage})) and torch.equal(base, loss({**batch, "action": other}))
     unpadded = {k: v for k, v in batch.items() if k != "action_is_pad"}
     assert not torch.equal(loss(unpadded), loss({**unpadded, "action": other}))
     ends = {**batch, "action_is_pad": (torch.arange(model.cfg.H_p) >= model.cfg.m).expand(3, -1)}   # only block 0 real
-    per_block = model.loss(ends, generator=torch.Generator().manual_seed(3))["block_loss"]
+    per_block = batch_loss(model, ends, generator=torch.Generator().manual_seed(3))["block_loss"]
     assert per_block[0] > 0 and (per_block[1:] == 0).all()
     with pytest.raises(ValueError, match="action_is_pad"):
         loss({**batch, "action_is_pad": batch["action_is_pad"].int()})
-
-
-def test_a_lerobot_batch_runs_through_forward_select_action_and_predict_action_chunk():
-    model = lerobot_model()
-    model.set_stats({"observation.state": {"min": [-1.0] * 4, "max": [1.0] * 4}, "action": {"min": [-0.2] * 2, "max": [0.2] * 2}})
-    policy = TBDPolicy(model, H_a=8)
-    batch = lerobot_batch(model.cfg)
-    loss, logs = policy(batch)                                            # forward(batch) -> (loss, dict)
-    assert loss.ndim == 0 and torch.isfinite(loss) and isinstance(logs["action_loss"], float)
-    obs = {k: v for k, v in batch.items() if k.startswith("observation.") or k == "task"}
-    chunk = policy.predict_action_chunk(obs)
-    assert isinstance(chunk, torch.Tensor) and chunk.shape == (3, 8, 2)
-    first = policy.select_action(obs)
-    assert first.shape == (3, 2) and len(policy.queue) == 7
-    torch.testing.assert_close(first, chunk[:, 0])                        # the queue serves the same chunk
-    single = {k: v[0] if torch.is_tensor(v) else v[0] for k, v in obs.items()}
-    policy.reset()
-    assert policy.queue == [] and policy.select_action(single).shape == (2,)
-
-
-def test_training_on_lerobot_batches_lowers_the_loss():
-    torch.manual_seed(0)
-    model = lerobot_model().train()
-    policy = TBDPolicy(model)
-    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
-    batches = [lerobot_batch(model.cfg, seed=s) for s in range(4)]
-    losses = []
-    for step in range(60):
-        loss, _ = policy(batches[step % 4])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    assert sum(losses[-8:]) / 8 < 0.8 * sum(losses[:8]) / 8

@@ -2,6 +2,7 @@
 import torch
 from hypothesis import given, settings, strategies as st
 
+from conftest import batch_loss
 from tbd_vla import mask_tokens, masked_cross_entropy
 
 MASK = 99
@@ -65,7 +66,7 @@ def test_bf16_autocast_on_a_cpu_keeps_attention_and_the_loss_in_fp32(model, obs,
     batch = {**obs, "action": torch.rand(N, model.cfg.H_p, model.cfg.D_a, generator=g) * 0.4 - 0.2,
              "ground.goal": torch.rand(N, 2, generator=g) * 2 - 1}
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        out = model.train().loss(batch)
+        out = batch_loss(model.train(), batch)
         h = model.blocks[0].mlp[0](torch.zeros(1, model.cfg.d_model))
     assert h.dtype == torch.bfloat16                                   # autocast is on for the linears
     assert seen and set(seen) == {torch.float32}

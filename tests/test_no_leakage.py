@@ -1,6 +1,7 @@
 """No information leaks across the doubled layout, checked by behaviour on an untrained model."""
 import torch
 
+from conftest import prefix_of
 from tbd_vla import temporal_shift
 
 
@@ -9,7 +10,7 @@ def layout_logits(model, obs, x0, xt, goal=None):
     goal answers teacher-forced to `goal` (default: the centre of the arena)."""
     tok, P, KB = model.tok, model.P, model.K * model.B
     goal = torch.zeros(x0.shape[0], 2) if goal is None else goal
-    prefix = model.embed_prefix(obs, goal)
+    prefix = prefix_of(model, obs, goal)
     clean = temporal_shift(x0 + tok.bin0, model.B, tok.MASK)
     x = torch.cat([prefix, model.embed(clean), model.embed(xt)], 1)
     h = model.forward(x)

@@ -13,4 +13,4 @@ def test_the_use_it_in_your_project_snippet_runs_as_printed():
     assert len(code.strip().splitlines()) <= 20
     r = subprocess.run([sys.executable, "-c", code], cwd="/", env=ROOT_ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert re.fullmatch(r"loss \d+\.\d\d, action \[2, 7\], chunk \[2, 8, 7\]\n", r.stdout), r.stdout
+    assert re.fullmatch(r"loss \d+\.\d\d, action \[2, 7\], chunk \[2, 16, 7\]\n", r.stdout), r.stdout

@@ -1,5 +1,5 @@
-"""The repository's shape, as the design card states it: tbd_vla.py can be copied alone, data/ has no
-import circle, bench.py does not lean on the tests, and the README's line counts are the files'."""
+"""The repository's shape, as the design card states it: tbd_vla.py can be copied alone (policy.py with it),
+data/ has no import circle, bench.py does not lean on the tests, and the README's line counts are the files'."""
 import ast
 import glob
 import os
@@ -26,9 +26,24 @@ def test_tbd_vla_imports_only_torch_and_the_standard_library():
     assert roots - {"torch"} <= set(sys.stdlib_module_names), roots
 
 
-def test_tbd_vla_has_no_line_over_110_characters():
-    long = [i + 1 for i, line in enumerate(open(f"{ROOT}/tbd_vla.py", encoding="utf-8")) if len(line.rstrip("\n")) > 110]
-    assert not long, f"lines over 110 characters: {long}"
+def test_policy_imports_only_torch_the_standard_library_and_tbd_vla():
+    roots = {n.split(".")[0] for n in imports(f"{ROOT}/policy.py")}
+    assert "tbd_vla" in roots and roots - {"torch", "tbd_vla"} <= set(sys.stdlib_module_names), roots
+
+
+def test_the_two_files_have_no_line_over_100_characters_and_no_function_over_45_lines():
+    for name in ("tbd_vla.py", "policy.py"):
+        text = open(f"{ROOT}/{name}", encoding="utf-8").read()
+        long = [i + 1 for i, line in enumerate(text.splitlines()) if len(line) > 100]
+        assert not long, f"{name}: lines over 100 characters: {long}"
+        funcs = [n for n in ast.walk(ast.parse(text)) if isinstance(n, ast.FunctionDef)]
+        assert funcs
+        big = {n.name: n.end_lineno - n.lineno + 1 for n in funcs if n.end_lineno - n.lineno + 1 > 45}
+        assert not big, f"{name}: functions over 45 lines: {big}"
+
+
+def test_policy_fits_in_300_lines():
+    assert len(open(f"{ROOT}/policy.py", encoding="utf-8").read().splitlines()) <= 300
 
 
 def test_the_data_modules_import_each_other_without_a_circle():

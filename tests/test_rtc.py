@@ -7,8 +7,8 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import ROOT, make_model, make_obs
-from sample import TBDPolicy
+from conftest import ROOT, batch_loss, decode, make_model, make_obs
+from policy import TBDPolicy
 from tbd_vla import in_paint_prefix, normalize, to_bins
 
 
@@ -16,7 +16,7 @@ from tbd_vla import in_paint_prefix, normalize, to_bins
 def test_frozen_tokens_come_back_exactly_and_are_never_repredicted(model, obs):
     D_a = model.cfg.D_a
     frozen = torch.randint(0, model.cfg.N_b, (3, 3 * D_a))
-    out = model.decode_chunk(obs, horizon=12, frozen=frozen)
+    out = decode(model, obs, horizon=12, frozen=frozen)
     assert torch.equal(out["tokens"][:, :3 * D_a], frozen)
     centres = model.centres[frozen].view(3, 3, D_a)
     expect = (centres + 1) / 2 * (model.action_hi - model.action_lo) + model.action_lo
@@ -28,15 +28,15 @@ def test_a_fully_frozen_block_costs_no_pass(model, obs):
     m, D_a, n_d = model.cfg.m, model.cfg.D_a, model.cfg.n_d
     for frozen_steps, free_blocks in ((m, 2), (m + 1, 2), (2 * m, 1)):
         frozen = torch.randint(0, model.cfg.N_b, (3, frozen_steps * D_a))
-        out = model.decode_chunk(obs, horizon=12, frozen=frozen)
+        out = decode(model, obs, horizon=12, frozen=frozen)
         assert out["passes"] == (3 - frozen_steps // m) * n_d, (frozen_steps, out["passes"])
 
 
 @torch.no_grad()
 def test_in_painted_context_changes_the_free_tokens_distribution(model, obs):
     # the free block's first pass reads the frozen block as context (an untrained model's argmax may not move)
-    a = model.decode_chunk(obs, horizon=8, frozen=torch.zeros(3, 8, dtype=torch.long))
-    b = model.decode_chunk(obs, horizon=8, frozen=torch.full((3, 8), model.cfg.N_b - 1))
+    a = decode(model, obs, horizon=8, frozen=torch.zeros(3, 8, dtype=torch.long))
+    b = decode(model, obs, horizon=8, frozen=torch.full((3, 8), model.cfg.N_b - 1))
     assert [t["block"] for t in a["trace"]] == [1] * model.cfg.n_d          # block 0 is frozen: no pass
     assert not torch.allclose(a["trace"][0]["logits"], b["trace"][0]["logits"], atol=1e-3)
 
@@ -50,9 +50,9 @@ class Recorder:
     def __getattr__(self, name):                      # action_lo, action_hi, ...: the wrapped model's
         return getattr(self.model, name)
 
-    def decode_chunk(self, obs, **kw):
-        out = self.model.decode_chunk(obs, **kw)
-        self.calls.append({"obs": obs, "out": out, **kw})
+    def decode_chunk(self, images, state, tasks, **kw):
+        out = self.model.decode_chunk(images, state, tasks, **kw)
+        self.calls.append({"state": state, "out": out, **kw})
         return out
 
 
@@ -71,8 +71,9 @@ def test_first_chunk_is_synchronous_then_rtc_freezes_the_executed_tail(freeze):
     H_a, L = 8, 3
     rec, obs_seq, actions = run_policy(model, 2 * H_a + 1, H_a=H_a, latency=L, rtc="rtc", freeze=freeze)
     first, second, third = rec.calls
-    assert first["frozen"] is None and first["obs"] is obs_seq[0] and first["horizon"] == H_a
-    assert second["obs"] is obs_seq[H_a - L]                          # the stale observation
+    assert first["frozen"] is None and first["horizon"] == H_a
+    assert first["state"] is obs_seq[0]["observation.state"]
+    assert second["state"] is obs_seq[H_a - L]["observation.state"]   # planned L steps before it takes over
     D_a = model.cfg.D_a
 
     def frozen_for(call, t0, env_steps):    # what stands for chunk timesteps t0..t0+L-1, run at env_steps
@@ -104,7 +105,7 @@ def test_naive_async_executes_from_L_without_in_painting_and_none_from_zero():
     assert rec.calls[1]["frozen"] is None
     torch.testing.assert_close(actions[8], rec.calls[1]["out"]["actions"][:, 2])
     rec, obs_seq, actions = run_policy(model, 9, H_a=8, latency=2, rtc="none")
-    assert rec.calls[1]["frozen"] is None and rec.calls[1]["obs"] is obs_seq[6]
+    assert rec.calls[1]["frozen"] is None and rec.calls[1]["state"] is obs_seq[6]["observation.state"]
     torch.testing.assert_close(actions[8], rec.calls[1]["out"]["actions"][:, 0])
 
 
@@ -157,9 +158,9 @@ def test_the_loss_never_counts_a_given_prefix(model, obs):
     action = torch.rand(3, c.H_p, c.D_a, generator=torch.Generator().manual_seed(0)) * 2 - 1
     batch = {**obs, "action": action, "ground.goal": torch.zeros(3, 2),
              "action.prefix_steps": torch.full((3,), c.H_p)}
-    assert model.loss(batch)["action_loss"].item() == 0.0
+    assert batch_loss(model, batch)["action_loss"].item() == 0.0
     batch["action.prefix_steps"] = torch.tensor([1, 4, 7])
-    assert model.loss(batch)["action_loss"].item() > 0.0
+    assert batch_loss(model, batch)["action_loss"].item() > 0.0
 
 
 def test_latency_gif_shows_rtc_replans_retracing_the_executed_path(tmp_path):

@@ -1,24 +1,23 @@
-"""The decoder that commits to one way: sampled commits, a sampled commit order, one token first, and the
-action read near the committed bin, so that a two-mode distribution gives one mode's action, not the mean."""
+"""The decoder that commits to one way: sampled commits, and the action read near the committed bin, so that a
+two-mode distribution gives one mode's action, not the mean."""
 import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import make_model, make_obs
-from tbd_vla import bin_centres, commit_count, confidence_commit, expectation_decode
+from conftest import decode, make_model, make_obs
+from tbd_vla import bin_centres, confidence_commit, expectation_decode
 
 
 def test_sampling_with_a_fixed_generator_repeats_exactly(model, obs):
-    run = lambda seed: model.decode_chunk(obs, horizon=16, temperature=1.0, commit_noise=1.0,
-                                                  generator=torch.Generator().manual_seed(seed))
+    run = lambda seed: decode(model, obs, horizon=16, temperature=1.0, generator=torch.Generator().manual_seed(seed))
     a, b, other = run(5), run(5), run(6)
     assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
     assert not torch.equal(a["tokens"], other["tokens"])               # the draws come from the generator
 
 
 def test_a_temperature_near_zero_gives_the_argmax_decoder(model, obs):
-    greedy = model.decode_chunk(obs, horizon=16)
-    cold = model.decode_chunk(obs, horizon=16, temperature=1e-6, generator=torch.Generator().manual_seed(0))
+    greedy = decode(model, obs, horizon=16)
+    cold = decode(model, obs, horizon=16, temperature=1e-6, generator=torch.Generator().manual_seed(0))
     assert torch.equal(greedy["tokens"], cold["tokens"])
 
 
@@ -59,45 +58,26 @@ def test_a_window_without_mass_decodes_to_the_committed_bins_centre():
 def test_a_sampled_chunks_actions_lie_in_the_bins_it_committed(model, obs, decoding, window):
     """The action of each token is read near the token the decoder committed: a decoder that drew the action's
     bin independently of the commit (or averaged over both modes) fails this on an untrained, spread model."""
-    out = model.decode_chunk(obs, horizon=16, temperature=1.0, decoding=decoding,
-                                     generator=torch.Generator().manual_seed(0))
+    out = decode(model, obs, horizon=16, temperature=1.0, decoding=decoding, generator=torch.Generator().manual_seed(0))
     c, lo, hi = model.centres, model.action_lo, model.action_hi
     u = 2 * (out["actions"] - lo) / (hi - lo) - 1                       # back to [-1, 1]
     tokens = out["tokens"].view(u.shape)                               # [N, K_exec*B] -> [N, K_exec*m, D_a]
     N_b = model.cfg.N_b
     assert ((u - c[tokens]).abs() <= window * 2 / N_b + 1e-5).all()
-    assert not torch.equal(tokens, model.decode_chunk(obs, horizon=16)["tokens"].view(u.shape))  # it sampled
+    assert not torch.equal(tokens, decode(model, obs, horizon=16)["tokens"].view(u.shape))  # it sampled
 
 
-def test_first_commit_commits_that_many_tokens_first_in_every_block(model, obs):
-    out = model.decode_chunk(obs, horizon=16, n_d=2, first_commit=1)
-    committed = [int((t["tokens"][0] >= 0).sum()) for t in out["trace"]]
-    B = model.B
-    assert committed == [1, B, B + 1, 2 * B, 2 * B + 1, 3 * B, 3 * B + 1, 4 * B]
-    assert commit_count(8, 2, first=1, block_start=True) == 1 and commit_count(8, 1, first=1, block_start=True) == 8
-
-
-def test_without_noise_or_temperature_the_decoder_is_the_papers(model, obs):
-    """The new options default off: the same tokens as the confidence-ordered argmax decoder, whatever the generator."""
-    a = model.decode_chunk(obs, horizon=16)
-    b = model.decode_chunk(obs, horizon=16, temperature=0.0, commit_noise=0.0, generator=torch.Generator().manual_seed(3))
+def test_at_temperature_zero_the_decoder_is_the_papers_whatever_the_generator(model, obs):
+    """The default decoder is the paper's deterministic one: a generator given to it changes nothing."""
+    a = decode(model, obs, horizon=16)
+    b = decode(model, obs, horizon=16, temperature=0.0, generator=torch.Generator().manual_seed(3))
     assert torch.equal(a["tokens"], b["tokens"])
-
-
-def test_commit_noise_changes_the_order_not_the_candidates():
-    probs = torch.softmax(torch.randn(1, 8, 16, generator=torch.Generator().manual_seed(0)) * 3, -1)
-    masked = torch.ones(1, 8, dtype=torch.bool)
-    plain, tokens = confidence_commit(probs, masked, 2)
-    orders = {tuple(confidence_commit(probs, masked, 2, noise=5.0, generator=torch.Generator().manual_seed(s))[0][0].tolist())
-              for s in range(20)}
-    assert len(orders) > 1 and tuple(plain[0].tolist()) in orders
-    assert torch.equal(confidence_commit(probs, masked, 2, noise=5.0, generator=torch.Generator().manual_seed(0))[1], tokens)
 
 
 def test_unknown_decoding_options_are_refused_by_name(model, obs):
     with pytest.raises(ValueError, match="temprature"):
-        model.decode_chunk(obs, temprature=1.0)
+        decode(model, obs, temprature=1.0)
     with pytest.raises(ValueError, match="temperature"):
-        model.decode_chunk(obs, temperature=-1.0)
-    with pytest.raises(ValueError, match="first_commit"):
-        model.decode_chunk(obs, first_commit=99)
+        decode(model, obs, temperature=-1.0)
+    with pytest.raises(ValueError, match="commit_noise"):             # an option this decoder does not have
+        decode(model, obs, commit_noise=1.0)

@@ -5,7 +5,7 @@ import torch
 import torch.nn.functional as F
 from hypothesis import given, settings, strategies as st
 
-from conftest import make_model, make_obs
+from conftest import batch_loss, make_model, make_obs, prefix_of
 from tbd_vla import soft_bin_targets, to_bins
 
 values = st.lists(st.floats(-1, 1, allow_nan=False), min_size=1, max_size=16)
@@ -56,12 +56,12 @@ def test_with_sigma_zero_the_loss_is_the_one_hot_cross_entropy():
     obs = make_obs(model.cfg)
     g = torch.Generator().manual_seed(0)
     batch = {**obs, "action": torch.rand(3, 16, 2, generator=g) * 2 - 1, "ground.goal": torch.rand(3, 2, generator=g) * 2 - 1}
-    a = model.loss(batch, generator=torch.Generator().manual_seed(1))["action_loss"]
+    a = batch_loss(model, batch, generator=torch.Generator().manual_seed(1))["action_loss"]
     from tbd_vla import masked_cross_entropy, mask_tokens, normalize, temporal_shift
     u = normalize(batch["action"], model.action_lo, model.action_hi).reshape(3, -1)
     x0 = to_bins(u, 16)
     _, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, generator=torch.Generator().manual_seed(1))
-    prefix = model.embed_prefix(obs, batch["ground.goal"])
+    prefix = prefix_of(model, obs, batch["ground.goal"])
     x = torch.cat([prefix, model.embed(temporal_shift(x0 + model.tok.bin0, model.B, model.tok.MASK)),
                    model.embed(torch.where(masked, model.tok.MASK, x0 + model.tok.bin0))], 1)
     logits = model.bin_logits(model.forward(x)[:, model.P + x0.shape[1]:])

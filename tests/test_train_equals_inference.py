@@ -3,6 +3,7 @@ import torch
 
 from bench import cached_block_losses
 from tbd_vla import mask_tokens, normalize, soft_bin_targets, temporal_shift, to_bins
+from conftest import batch_loss, decode, prefix_of
 from test_no_leakage import layout_logits
 
 
@@ -21,7 +22,7 @@ def test_layout_logits_equal_the_cached_block_by_block_decoder(model, obs):
         raise AssertionError("no raw goal found whose offset bins depend on the quantization")
     for goal in (None, raw):
         for n_d in (1, 2):
-            out = model.decode_chunk(obs, horizon=model.cfg.H_p, n_d=n_d, goal=goal)
+            out = decode(model, obs, horizon=model.cfg.H_p, n_d=n_d, goal=goal)
             trace = out["trace"]
             x0 = out["tokens"]                                         # all K blocks decoded
             for p, lg in enumerate(t["logits"] for t in trace):
@@ -46,7 +47,7 @@ def test_doubled_layout_loss_equals_k_separate_cached_passes(model, obs):
     for rule in ("token", "block"):
         model.cfg.mask_rule = rule
         xt, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, rule, generator=torch.Generator().manual_seed(2))
-        one_pass = model.loss(batch, generator=torch.Generator().manual_seed(2))["action_loss"]
+        one_pass = batch_loss(model, batch, generator=torch.Generator().manual_seed(2))["action_loss"]
         torch.testing.assert_close(one_pass, cached_block_losses(model, obs, x0, xt, masked, target), atol=1e-5, rtol=1e-5)
 
 
@@ -57,7 +58,7 @@ def test_a_pass_that_returns_some_rows_gives_those_rows_of_the_full_pass(model, 
     x0 = torch.randint(0, model.cfg.N_b, (3, model.K * model.B), generator=torch.Generator().manual_seed(0))
     clean = temporal_shift(x0 + model.tok.bin0, model.B, model.tok.MASK)
     noisy = torch.full_like(x0, model.tok.MASK)
-    x = torch.cat([model.embed_prefix(obs, torch.zeros(3, 2)), model.embed(clean), model.embed(noisy)], 1)
+    x = torch.cat([prefix_of(model, obs, torch.zeros(3, 2)), model.embed(clean), model.embed(noisy)], 1)
     full = model.forward(x)
     for rows in (torch.tensor([0, 5, model.P, model.L - 1]), slice(-model.B, None), torch.arange(model.L)):
         torch.testing.assert_close(model.forward(x, out=rows), full[:, rows], atol=1e-5, rtol=1e-5)

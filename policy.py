@@ -1,0 +1,300 @@
+"""TBD-VLA behind LeRobot's policy interface: the runtime around the method in tbd_vla.py.
+
+    policy = TBDPolicy(TBDVLA(TBDConfig(D_s=14, D_a=7, cameras=("top", "wrist"), words=words)))
+    policy.set_stats(dataset.meta.stats)         # normalized_by=... behind LeRobot's normalizer
+    loss, logs = policy(batch)                   # training; policy.select_action(obs) at run time
+
+Batch keys: 'observation.image' or 'observation.images.<camera>', 'observation.state', 'task',
+'action' [N, H_p, D_a] (delta_timestamps={'action': [i / fps for i in range(H_p)]} in LeRobot)
+and 'action_is_pad'. Imports: torch, the standard library and tbd_vla.
+"""
+import json
+import os
+import warnings
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, Tokenizer, normalize, to_bins
+
+FORMAT_VERSION = 3      # 3: policy.py apart from tbd_vla.py, and stats_set among the weights
+NORMALIZED_BY = (None, "MIN_MAX", "MEAN_STD")
+
+
+def prepare_image(image, size, key="observation.image"):
+    """uint8 [N, H, W, 3] or [N, 3, H, W], or float [N, 3, H, W] in [0, 1] -> float32
+    [N, 3, size, size] in [0, 1]; another size is resized (cell means when shrinking, bilinear
+    when growing; the aspect ratio is not kept)."""
+    shape = list(getattr(image, "shape", []))
+    if not isinstance(image, torch.Tensor) or image.ndim != 4:
+        got = getattr(image, "dtype", type(image).__name__)
+        raise ValueError(f"{key} must be a tensor [N, H, W, 3] or [N, 3, H, W], got {got} {shape}")
+    if image.dtype == torch.uint8:
+        if 3 not in (image.shape[1], image.shape[3]):
+            raise ValueError(f"{key}: a uint8 image must be RGB [N, H, W, 3] or [N, 3, H, W]: "
+                             f"{shape}")
+        if image.shape[3] == 3:
+            image = image.permute(0, 3, 1, 2)                  # [N, H, W, 3] -> [N, 3, H, W]
+        x = image.to(torch.float32) / 255.0
+    elif image.is_floating_point():
+        if image.shape[1] != 3:
+            raise ValueError(f"{key}: a float image must be channels-first [N, 3, H, W]: {shape}")
+        if not torch.isfinite(image).all():
+            raise ValueError(f"{key} contains NaN or inf")
+        if image.min() < 0 or image.max() > 1:
+            raise ValueError(f"{key}: a float image must lie in [0, 1], got [{image.min():.3g}, "
+                             f"{image.max():.3g}] (divide 0-255 floats by 255)")
+        x = image.to(torch.float32)
+    else:
+        raise ValueError(f"{key} must be uint8 or floating point, got {image.dtype}")
+    if tuple(x.shape[2:]) == (size, size):
+        return x
+    if min(x.shape[2:]) >= size:
+        return F.interpolate(x, size=(size, size), mode="area")
+    return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
+
+
+def model_inputs(model, batch):
+    """A LeRobot batch -> the model's (images, one per camera; state [N, D_s]; N tasks)."""
+    keys = [f"observation.images.{n}" for n in model.cfg.cameras] or ["observation.image"]
+    missing = [k for k in keys + ["observation.state", "task"] if k not in batch]
+    if missing:
+        raise ValueError(f"the batch lacks {missing}; this model reads {keys}, 'observation.state' "
+                         f"and 'task'; it holds {sorted(batch)}")
+    images = [prepare_image(batch[k], model.cfg.image_size, k) for k in keys]
+    state = batch["observation.state"]
+    if not torch.is_tensor(state):
+        raise ValueError(f"observation.state must be a tensor, got {type(state).__name__}")
+    tasks = batch["task"]
+    tasks = [tasks] * len(state) if isinstance(tasks, str) else list(tasks)
+    return images, state, tasks
+
+
+def model_loss(model, batch, reduction="mean", generator=None):
+    """TBDVLA.loss of a batch ('ground.*': the toy's labels; 'action.prefix_steps': RTC's)."""
+    labels = {k: v for k, v in batch.items() if k.startswith("ground.")}
+    return model.loss(*model_inputs(model, batch), batch["action"], batch.get("action_is_pad"),
+                      batch.get("action.prefix_steps"), labels, generator, reduction)
+
+
+def task_words(tasks):
+    """The word vocabulary (TBDConfig.words) of a dataset's task strings."""
+    return tuple(sorted({w for t in tasks for w in Tokenizer.words_of(str(t))}))
+
+
+def lerobot_ranges(stats, normalized_by=None):
+    """(state_lo, state_hi, action_lo, action_hi) from LeRobot's dataset_stats, in the space the
+    values arrive in: raw (None), after MIN_MAX ([-1, 1]) or after MEAN_STD ((x - mean) / std)."""
+    if normalized_by not in NORMALIZED_BY:
+        raise ValueError(f"normalized_by={normalized_by!r} is not one of {NORMALIZED_BY}")
+    need = ("min", "max") + (("mean", "std") if normalized_by == "MEAN_STD" else ())
+    ranges = []
+    for key in ("observation.state", "action"):
+        s = stats.get(key) if isinstance(stats, dict) else None
+        if not isinstance(s, dict) or any(q not in s for q in need):
+            held = sorted(stats) if isinstance(stats, dict) else type(stats).__name__
+            raise ValueError(f"dataset stats must hold {key!r}: {need}; got {held}")
+        q = {n: torch.as_tensor(s[n], dtype=torch.float32).flatten().cpu() for n in need}
+        if normalized_by == "MEAN_STD":                 # where min and max land, as LeRobot maps
+            q = {n: (q[n] - q["mean"]) / (q["std"] + 1e-8) for n in ("min", "max")}
+        if normalized_by == "MIN_MAX":
+            q = {n: torch.full_like(q[n], v) for n, v in (("min", -1.0), ("max", 1.0))}
+        ranges += [q["min"], q["max"]]
+    return ranges
+
+
+def atomic_save(obj, path):
+    """torch.save (or, for a str, the text) to a temp file, fsync, then rename over path: a crash
+    never leaves half a file."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        if isinstance(obj, str):
+            f.write(obj.encode())
+        else:
+            torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_weights(model, state, path):
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as e:
+        raise ValueError(f"{path} does not match its model config: {str(e)[:300]}") from None
+
+
+class TBDPolicy(nn.Module):
+    """A TBDVLA behind LeRobot's PreTrainedPolicy methods: forward(batch, reduction) -> (loss,
+    logs), select_action(obs) from a queue of H_a, predict_action_chunk(obs) -> [N, H_p, D_a],
+    reset(), get_optim_params(), save_pretrained(dir) and from_pretrained(dir).
+    Real-time chunking (paper Sec. 4.3) as a deployed robot runs it: a chunk takes `latency` steps
+    to compute, so the next one starts when `latency` queued actions are left, which run
+    meanwhile. rtc: 'none' executes the new chunk from index 0; 'naive' from index `latency`;
+    'rtc' also freezes those actions as its first timesteps (hard in-painting): the bins of the
+    executed values (freeze='executed') or the previous chunk's tokens ('tokens'). The first
+    chunk is planned synchronously. decode: DECODE_KEYS; a sampling decoder draws from the
+    policy's generator, seeded with `seed`, so an evaluation repeats."""
+    name = "tbd_vla"
+
+    def __init__(self, model, H_a=None, latency=0, rtc="rtc", freeze="executed", seed=0,
+                 **decode):
+        super().__init__()
+        unknown = sorted(set(decode) - set(DECODE_KEYS))
+        if unknown:
+            raise ValueError(f"unknown policy options {unknown}; decoding options: {DECODE_KEYS}")
+        self.model = model
+        self.H_a = H_a or model.cfg.H_a
+        self.options = {"H_a": self.H_a, "latency": latency, "rtc": rtc, "freeze": freeze,
+                        "seed": seed, **decode}
+        self.latency = latency
+        self.rtc = rtc
+        self.freeze = freeze
+        self.decode = {k: v for k, v in decode.items() if v is not None}
+        for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")),
+                            ("freeze", freeze, ("executed", "tokens"))):
+            if v not in ok:
+                raise ValueError(f"{name}={v!r} is not one of {ok}")
+        if not 0 <= latency <= self.H_a or (rtc != "none" and self.H_a + latency > model.cfg.H_p):
+            raise ValueError(f"need 0 <= latency <= H_a and H_a + latency <= H_p; got H_a="
+                             f"{self.H_a}, latency={latency}, H_p={model.cfg.H_p}")
+        self.generator = torch.Generator(device=model.action_lo.device).manual_seed(seed)
+        self.warned = set()
+        self.reset()
+
+    def reset(self):
+        self.queue = []
+        self.last = None               # the decoder's output for the newest chunk, and its start
+        self.passes = 0
+        self.chunks = 0
+        self.grounding_passes = 0
+
+    def set_stats(self, stats, normalized_by=None):
+        """MinMax ranges from LeRobot's dataset_stats; normalized_by: what its normalizer did."""
+        self.model.set_stats(*lerobot_ranges(stats, normalized_by))
+
+    def check_stats(self):
+        if not bool(self.model.stats_set):
+            raise ValueError("the model's normalization statistics were never set, so values are "
+                             "read as if in [-1, 1]: call policy.set_stats(dataset.meta.stats) for "
+                             "raw values, set_stats(stats, normalized_by='MEAN_STD' or 'MIN_MAX') "
+                             "behind LeRobot's normalizer, or model.set_stats(four vectors)")
+
+    def check_range(self, name, x, lo, hi):
+        """Mostly outside the range (clipped) or in a sliver of it: the stats of other data."""
+        x = x.reshape(-1, x.shape[-1]).float()                  # [..., D] -> [M, D]
+        outside = ((x < lo) | (x > hi)).float().mean().item()
+        span = ((x.amax(0) - x.amin(0)) / (hi - lo).clamp_min(1e-8)).max().item()
+        msg = (f"{outside:.0%} of the batch's {name} values lie outside the normalization range "
+               f"and are clipped, and they span {span:.1%} of it: give set_stats the statistics "
+               "of the values as they arrive (normalized_by= behind LeRobot's normalizer)")
+        if outside > 0.5:
+            raise ValueError(msg)
+        if (outside > 0.05 or (span < 0.05 and len(x) >= 8)) and name not in self.warned:
+            self.warned.add(name)
+            warnings.warn(msg)
+
+    def batch_action(self, batch):
+        """The batch's action chunk and action_is_pad, or an error that names the fix."""
+        H_p = self.model.cfg.H_p
+        fix = (f"make the LeRobotDataset with delta_timestamps={{'action': [i / fps for i in "
+               f"range({H_p})]}}, which builds the chunk [N, H_p={H_p}, D_a]")
+        action = batch.get("action")
+        if action is None:
+            raise ValueError(f"the batch has no 'action' to train on: {fix}; keys: {sorted(batch)}")
+        if not torch.is_tensor(action) or action.ndim != 3:
+            raise ValueError(f"action is {list(getattr(action, 'shape', []))}, not a chunk: {fix}")
+        return action, batch.get("action_is_pad")
+
+    def forward(self, batch, reduction="mean"):
+        """The loss of a LeRobot batch (a scalar, or [N] for reduction='none'), and its parts."""
+        self.check_stats()
+        m = self.model
+        action, is_pad = self.batch_action(batch)
+        state = batch.get("observation.state")
+        if torch.is_tensor(state) and state.ndim == 2 and state.shape[1] == m.cfg.D_s:
+            self.check_range("observation.state", state, m.state_lo, m.state_hi)
+        real = action if is_pad is None or is_pad.shape != action.shape[:2] else action[~is_pad]
+        if real.shape[-1] == m.cfg.D_a:
+            self.check_range("action", real, m.action_lo, m.action_hi)
+        out = model_loss(m, batch, reduction)
+        return out["loss"], {k: v.detach().tolist() for k, v in out.items()}
+
+    def get_optim_params(self, weight_decay=0.01):
+        """AdamW's groups (paper: weight decay 0.01), decay on the matrices only; train.py uses
+        torch.optim.AdamW(groups, lr, betas=(0.9, 0.95))."""
+        decay = [p for p in self.parameters() if p.dim() >= 2]
+        rest = [p for p in self.parameters() if p.dim() < 2]
+        return [{"params": decay, "weight_decay": weight_decay},
+                {"params": rest, "weight_decay": 0.0}]
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch, horizon=None):
+        """The next `horizon` (default H_p) actions [N, horizon, D_a]; the queue is left alone."""
+        self.check_stats()
+        horizon = horizon or self.model.cfg.H_p
+        out = self.model.decode_chunk(*model_inputs(self.model, batch), horizon=horizon,
+                                      generator=self.generator, **self.decode)
+        return out["actions"][:, :horizon]
+
+    @torch.no_grad()
+    def select_action(self, batch):
+        """One action [N, D_a] for a batched observation, or [D_a] for one (state [D_s])."""
+        self.check_stats()
+        single = batch["observation.state"].ndim == 1
+        if single:                                                  # add the batch dimension
+            batch = {k: [v] if k == "task" and isinstance(v, str) else
+                     v[None] if k.startswith("observation.") else v for k, v in batch.items()}
+        if self.last is None:
+            self.plan(batch)                          # the first chunk: synchronous
+        if len(self.queue) <= self.latency:
+            self.plan(batch)                          # the queue's last `latency` run meanwhile
+        action = self.queue.pop(0)
+        return action[0] if single else action
+
+    def plan(self, batch):
+        """Decode the next chunk, only the blocks it executes, and queue its H_a actions."""
+        start = 0 if self.last is None or self.rtc == "none" else self.latency
+        frozen = self.frozen_prefix() if start and self.rtc == "rtc" else None
+        out = self.model.decode_chunk(*model_inputs(self.model, batch), horizon=start + self.H_a,
+                                      frozen=frozen, generator=self.generator, **self.decode)
+        self.last = {**out, "start": start}
+        self.passes += out["passes"]
+        self.grounding_passes += out["grounding_passes"]
+        self.chunks += 1
+        self.queue += list(out["actions"][:, start:start + self.H_a].unbind(1))
+
+    def frozen_prefix(self):
+        """Bins [N, latency * D_a] of the queued actions that run while the chunk is computed."""
+        if self.freeze == "tokens":
+            D_a = self.model.cfg.D_a
+            end = self.last["start"] + self.H_a
+            return self.last["tokens"][:, (end - self.latency) * D_a:end * D_a]
+        queued = torch.stack(self.queue, 1)                           # [N, latency, D_a]
+        u = normalize(queued, self.model.action_lo, self.model.action_hi)
+        return to_bins(u, self.model.cfg.N_b).flatten(1)              # -> [N, latency * D_a]
+
+    def save_pretrained(self, directory):
+        """directory/config.json (the model's config and these options) and model.pt (weights
+        and statistics, weights_only loadable), each written atomically."""
+        config = {"format_version": FORMAT_VERSION, "type": self.name,
+                  "model": self.model.cfg.to_dict(), "policy": self.options}
+        atomic_save(self.model.state_dict(), os.path.join(directory, "model.pt"))
+        atomic_save(json.dumps(config, indent=2), os.path.join(directory, "config.json"))
+
+    @classmethod
+    def from_pretrained(cls, directory, device="cpu"):
+        path = os.path.join(directory, "config.json")
+        try:
+            with open(path) as f:
+                config = json.load(f)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"cannot read {path}: {e}") from None
+        if not isinstance(config, dict) or config.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"{path} is not a TBD-VLA policy of format {FORMAT_VERSION}")
+        model = TBDVLA(TBDConfig.from_dict(config["model"]))
+        weights = os.path.join(directory, "model.pt")
+        load_weights(model, torch.load(weights, map_location="cpu", weights_only=True), weights)
+        return cls(model.to(device).eval(), **config["policy"])
