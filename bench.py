@@ -775,6 +775,57 @@ def part_recipe(args):
               f"{pooled([e[1] for e in evals])} | {times} |", flush=True)
 
 
+# ---- 5d. the paper's recipe against this project's departures, one change at a time ------------------------
+PAPER_ROWS = [  # (row, train.py overrides, seeds: 'all' or 'first')
+    ("the paper's training: per-token t (mask_rule=token), one-hot targets", {"mask_rule": "token", "target_sigma": 0.0}, "all"),
+    ("+ the block masking rule only", {"target_sigma": 0.0}, "all"),
+    ("+ soft targets only", {"mask_rule": "token"}, "all"),
+    ("both: this project's default", {}, "all"),
+    ("the paper's prompt (no grounding part), default training",
+     {"colour_queries": False, "goal_query": False, "goal_offset": False, "agent_query": False}, "first"),
+]
+
+
+def train_seconds(args, overrides, seed):
+    """The training time train.py logged for a run ('trained N steps in Xs'), or None."""
+    path = os.path.join(args.runs, run_name(overrides, seed), "train.log")
+    lines = [l for l in open(path).read().splitlines() if l.startswith("trained ")] if os.path.exists(path) else []
+    return int(lines[-1].split(" in ")[1].split("s")[0]) if lines else None
+
+
+def part_paper_recipe(args):
+    """From the paper's recipe to this project's, one change at a time: both held-out blocks, camera and
+    background at level 3, and the training time. Runs train seed by seed (every row's first seed, then the
+    next), each printed as it ends, so a partial run is a screen; the table comes last."""
+    from data.perturb import Perturbation
+    rows = [(n, o, args.seeds if w == "all" else args.seeds[:1]) for n, o, w in PAPER_ROWS if wanted(args, n)]
+    cols = [("seeds 0-", {}), ("seeds 10000-", {"seed_offset": 10000}),
+            ("camera L3", {"perturb": Perturbation("camera", 3)}), ("background L3", {"perturb": Perturbation("background", 3)})]
+    results = {}
+    for seed in args.seeds:
+        for name, over, seeds in rows:
+            if seed not in seeds:
+                continue
+            model, _ = train_run(args, over, args.budget, seed)
+            if model is None:
+                continue
+            results[name, seed] = [run_eval(model, args.episodes, device=args.device, **kw) for _, kw in cols]
+            print(f"  {name}, seed {seed}: " + ", ".join(f"{c} {cell(r)}" for (c, _), r in zip(cols, results[name, seed]))
+                  + f"; trained in {train_seconds(args, over, seed)} s", file=sys.stderr, flush=True)
+    print(f"\n### The paper's recipe against this project's (Reach2D, {args.episodes} episodes per cell, pooled success "
+          f"[95% CI] (each seed); training seeds {args.seeds})\n")
+    print("| recipe | seeds | seeds 0-199 | seeds 10000-10199 | camera level 3 | background level 3 | training s (each seed) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, over, seeds in rows:
+        have = [s for s in seeds if (name, s) in results]
+        if not have:
+            print(f"| {name} | {seeds} | not trained | | | | |")
+            continue
+        cells = [pooled([results[name, s][i] for s in have]) for i in range(len(cols))]
+        times = " / ".join(str(train_seconds(args, over, s)) for s in have)
+        print(f"| {name} | {', '.join(map(str, have))} | " + " | ".join(cells) + f" | {times} |", flush=True)
+
+
 VARIANTS = [("default", {}, {}), ("--n_layer=4", {"n_layer": 4}, {}), ("--d_model=96", {"d_model": 96}, {}),
             ("--m=16", {"m": 16}, {}), ("--n_d=1 (inference only)", {}, dict(n_d=1)),
             ("--batch_size=64", {"batch_size": 64}, {}), ("--goal_offset=False (no computed offset, so no agent query)", {"goal_offset": False, "agent_query": False}, {})]
@@ -868,7 +919,7 @@ DETOUR_ONLY = ("detour",)              # parts that need the obstacle
 PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, "detour": part_detour, "latency": part_latency, "speed": part_speed, "growth": part_growth,
          "training": part_training, "recipe": part_recipe, "variants": part_variants, "chain": part_chain,
          "robustness": part_robustness, "demos": part_demos, "step_cost": part_step_cost,
-         "step_profile": part_step_profile, "step_speed": part_step_speed}
+         "step_profile": part_step_profile, "step_speed": part_step_speed, "paper_recipe": part_paper_recipe}
 
 
 def parse_decode(ap, text):

@@ -9,7 +9,8 @@ from data.perturb import TYPES
 def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
                         "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", f"--plot={tmp_path / 'lat.png'}",
-                        "--seeds=0", "--demo_counts=4", "--part=design,modes,latency,speed,growth,training,recipe,variants,chain,robustness,demos,step_cost"],
+                        "--seeds=0", "--demo_counts=4", "--part=design,modes,latency,speed,growth,training,recipe,variants,chain,robustness,demos,step_cost,"
+                        "paper_recipe"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = r.stdout
@@ -30,6 +31,11 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     robust = [l for l in out.split("### Robustness")[1].split("###")[0].splitlines() if l.startswith("| ") and "level" not in l]
     assert [l.split("|")[1].strip() for l in robust] == list(TYPES)          # every perturbation type, phrasing too
     assert "\n| 4 | " in out.split("### Recorded demonstrations")[1]       # the row of the 4-episode file
+    from bench import PAPER_ROWS
+    paper = out.split("### The paper's recipe against this project's")[1].split("###")[0]
+    rows = [l for l in paper.splitlines() if l.startswith("| ") and "[" in l]
+    assert [l.split("|")[1].strip() for l in rows] == [n for n, _, _ in PAPER_ROWS]
+    assert all(len(l.strip("|").split("|")) == 7 and l.split("|")[-2].strip().isdigit() for l in rows)   # a time
 
 
 def test_bench_quick_runs_the_detour_parts(tmp_path):
