@@ -120,6 +120,8 @@ def to_torch(b, device):
         out.update({f"observation.images.{c}": t(x) for c, x in b["images"].items()})
     else:
         out["observation.image"] = t(b["image"])
+    if "action_is_pad" in b:                                        # a file's steps past an episode's end
+        out["action_is_pad"] = t(b["action_is_pad"])
     if "prefix_steps" in b and b["prefix_steps"].any():             # training-time RTC, when switched on
         out["action.prefix_steps"] = t(b["prefix_steps"])
     for src, dst in (("ground_xy", "ground.xy"), ("ground_present", "ground.present"), ("ground_goal", "ground.goal"),
@@ -290,6 +292,10 @@ def main():
             torch.cuda.set_rng_state(ckpt["cuda_rng"][rank], dev)
         log(f"resumed from {ckpt_path()} at iter {iter_num}")
     cfg = model.cfg
+    if dataset and episodes.longest_task(a)[0] > cfg.max_text:      # every task, before the first step
+        words, task = episodes.longest_task(a)
+        raise SystemExit(f"{dataset}: the task {task!r} is {words} words, more than the model's max_text="
+                         f"{cfg.max_text}; train with --max_text={words} (one token per word)")
     data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac) if dataset else None
     if data is not None and any(v != getattr(cfg, k) for k, v in data.dims.items()):
         raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")

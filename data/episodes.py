@@ -5,8 +5,8 @@ One `.npz` file holds every frame of every episode, in episode order, with LeRob
     observation.image  uint8   [F, H, W, 3]   one camera; H == W, a multiple of 8, is the model's image_size
     observation.images.<name>                 or several cameras (LeRobot's keys), uint8 [F, H, W, 3] each, of
                                               any size: the model resizes them to --image_size (default 32)
-    observation.state  float32 [F, D_s]       1 <= D_s <= 16
-    action             float32 [F, D_a]       1 <= D_a <= 8; the action taken at that frame
+    observation.state  float32 [F, D_s]       any D_s >= 1
+    action             float32 [F, D_a]       any D_a >= 1; the action taken at that frame
     task               str     [F]            the instruction (constant within an episode)
     episode_index      int64   [F]            0, 0, ..., 1, 1, ...
     frame_index        int64   [F]            0, 1, 2, ... within each episode
@@ -20,8 +20,8 @@ One `.npz` file holds every frame of every episode, in episode order, with LeRob
     stats.<feature>.min / .max  float32 [D]   optional, for observation.state and action: the tokenizer's
                                               MinMax ranges (LeRobot's dataset stats), instead of the file's own
 
-A training sample is one frame and the chunk of the next H_p actions of its episode; past the episode's
-end the chunk repeats the last action (the agent holds still). Without `ground.goal` the model trains
+A training sample is one frame and the chunk of the next H_p actions of its episode; the steps past the
+episode's end are marked in `action_is_pad` (LeRobot's key): they carry no loss and are never read. Without `ground.goal` the model trains
 without the grounding objective (goal_query=False). Positions in the ground.* keys are image coordinates:
 x from -1 (left edge) to 1 (right edge), y from -1 (bottom) to 1 (top); in the toy world these are also
 the world's coordinates. Training-time augmentation of recorded frames (`augment_frac`) turns and zooms the
@@ -40,7 +40,6 @@ from data import reach2d as R
 
 REQUIRED = {"observation.state": np.float32, "action": np.float32, "episode_index": np.int64, "frame_index": np.int64}
 STATS = ("observation.state", "action")
-LIMITS = {"D_s": 16, "D_a": 8}
 COLOUR_KEYS = ("ground.xy", "ground.present", "ground.colours")
 SHIFT_PX = 2
 
@@ -133,8 +132,8 @@ def check(a, path="episodes"):
                 raise ValueError(f"{path}: stats need finite float32 [{D}] arrays under every one of "
                                  f"{[f'stats.{g}.{r}' for g in STATS for r in ('min', 'max')]}; {key!r} is not one")
     for key, name in (("observation.state", "D_s"), ("action", "D_a")):
-        if a[key].ndim != 2 or not 1 <= a[key].shape[1] <= LIMITS[name]:
-            raise ValueError(f"{path}: {key!r} must be [F, {name}] with 1 <= {name} <= {LIMITS[name]}, got {list(a[key].shape)}")
+        if a[key].ndim != 2 or a[key].shape[1] < 1:
+            raise ValueError(f"{path}: {key!r} must be [F, {name}] with {name} >= 1, got {list(a[key].shape)}")
     for key in ("ground.goal", "ground.agent"):
         if key in a and (a[key].dtype != np.float32 or a[key].shape != (F, 2)):
             raise ValueError(f"{path}: {key!r} must be float32 [F, 2]")
@@ -178,9 +177,11 @@ class EpisodeDataset:
     def batch(self, rng, n):
         """The same dict as reach2d.training_batch (ground_* only when the file has them)."""
         idx = rng.integers(0, len(self.a["action"]), size=n)
-        steps = np.minimum(idx[:, None] + np.arange(self.horizon)[None], self.last[idx][:, None])   # [n, H_p]
+        steps = idx[:, None] + np.arange(self.horizon)[None]                     # [n, H_p]
+        pad = steps > self.last[idx][:, None]                                    # past the episode's end
+        steps = np.minimum(steps, self.last[idx][:, None])     # a filler from the same episode, never read
         out = {"state": self.a["observation.state"][idx], "action": self.a["action"][steps],
-               "task": [str(t) for t in self.a["task"][idx]]}
+               "action_is_pad": pad, "task": [str(t) for t in self.a["task"][idx]]}
         if self.cameras:                                    # several cameras: {name: [n, H, W, 3]}
             out["images"] = {c: self.a[f"observation.images.{c}"][idx] for c in self.cameras}
         else:
@@ -205,6 +206,75 @@ class EpisodeDataset:
         if self.filler_frac > 0:
             out["task"] = A.rephrase(out["task"], [None] * n, rng, 0.0, self.filler_frac)
         return out
+
+
+def longest_task(a):
+    """(word count, task) of the file's longest instruction, as the tokenizer counts words."""
+    from tbd_vla import Tokenizer
+    return max((len(Tokenizer.words_of(str(t))), str(t)) for t in np.unique(a["task"]))
+
+
+def episode_bounds(dataset):
+    """[(first, end)] frame ranges of a LeRobotDataset's episodes (v3 meta.episodes, or v2's
+    episode_data_index)."""
+    if getattr(dataset, "episode_data_index", None) is not None:
+        starts, ends = dataset.episode_data_index["from"], dataset.episode_data_index["to"]
+    else:
+        starts, ends = dataset.meta.episodes["dataset_from_index"], dataset.meta.episodes["dataset_to_index"]
+    return [(int(s), int(e)) for s, e in zip(starts, ends)]
+
+
+def is_depth(feature):
+    """A LeRobot feature that is a depth map: marked so in its video info, or with one channel."""
+    info = feature.get("info") or {}
+    return bool(info.get("video.is_depth_map")) or 3 not in tuple(feature.get("shape", (3,)))
+
+
+def from_lerobot(dataset, path, log=print):
+    """Write a LeRobotDataset (or an object with its surface: len, dataset[i], meta.camera_keys,
+    meta.features, meta.stats, and episode bounds) to `path` in this format, one episode in memory at a
+    time: each key streams into a .npy file on disk, and the .npz is zipped from those files. Depth cameras
+    (one channel, or marked video.is_depth_map) are skipped, with a message."""
+    import tempfile
+    import zipfile
+    meta = dataset.meta
+    cams = [k for k in meta.camera_keys if not is_depth(meta.features.get(k, {}))]
+    for k in sorted(set(meta.camera_keys) - set(cams)):
+        log(f"from_lerobot: skipping the depth camera {k!r} (this format takes RGB cameras only)")
+    bounds = episode_bounds(dataset)
+    F = bounds[-1][1] - bounds[0][0]
+    with tempfile.TemporaryDirectory(dir=os.path.dirname(os.path.abspath(path))) as tmp:
+        files, tasks = {}, []
+        for e, (first, end) in enumerate(bounds):
+            frames = [dataset[i] for i in range(first, end)]                  # one episode in memory
+            cols = {k: np.stack([(f[k].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+                                 for f in frames]) for k in cams}          # [3, H, W] -> [H, W, 3]
+            for k in ("observation.state", "action"):
+                cols[k] = np.stack([np.asarray(f[k], np.float32) for f in frames])
+            cols["episode_index"] = np.full(len(frames), e, np.int64)
+            cols["frame_index"] = np.arange(len(frames), dtype=np.int64)
+            tasks += [str(f["task"]) for f in frames]
+            check({**cols, "task": np.asarray(tasks[-len(frames):])}, f"{path}, episode {e}")
+            for k, v in cols.items():                        # append the episode to each key's .npy on disk
+                if k not in files:
+                    files[k] = np.lib.format.open_memmap(os.path.join(tmp, k + ".npy"), "w+", v.dtype,
+                                                         (F,) + v.shape[1:])
+                files[k][first - bounds[0][0]: end - bounds[0][0]] = v
+        arrays = {"task": np.asarray(tasks)}
+        for f in STATS:
+            for q in ("min", "max"):
+                if f in (meta.stats or {}) and q in meta.stats[f]:
+                    arrays[f"stats.{f}.{q}"] = np.asarray(meta.stats[f][q], np.float32).reshape(-1)
+        for k, v in arrays.items():
+            np.save(os.path.join(tmp, k + ".npy"), v)
+        for m in files.values():
+            m.flush()
+        with zipfile.ZipFile(path + ".tmp", "w", zipfile.ZIP_DEFLATED) as z:
+            for k in list(files) + list(arrays):
+                z.write(os.path.join(tmp, k + ".npy"), k + ".npy")
+    os.replace(path + ".tmp", path)
+    log(f"from_lerobot: wrote {path}: {F} frames, {len(bounds)} episodes, cameras {cams}")
+    return path
 
 
 def turn_images(images, angle, zoom):

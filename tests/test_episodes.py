@@ -52,16 +52,21 @@ def test_the_toy_worlds_demos_use_the_same_format(tmp_path):
     ds = EpisodeDataset(a, horizon=16)
     b = ds.batch(np.random.default_rng(0), 8)
     assert b["action"].shape == (8, 16, 2) and b["ground_goal"].shape == (8, 2)
-    # a chunk drawn near an episode's end repeats that episode's last action, never the next episode's
+    # a chunk drawn near an episode's end marks the steps past it in action_is_pad, and never reads the next
+    # episode (its filler is the episode's own last action, which the loss never sees)
     ends = {e: np.flatnonzero(a["episode_index"] == e)[-1] for e in np.unique(a["episode_index"])}
     rng = np.random.default_rng(1)
+    padded = 0
     for _ in range(20):
         b = ds.batch(rng, 16)
         for i in range(16):
             frame = int(np.flatnonzero((a["observation.state"] == b["state"][i]).all(1))[0])
             end = ends[a["episode_index"][frame]]
-            want = a["action"][np.minimum(frame + np.arange(16), end)]
-            assert np.array_equal(b["action"][i], want), (frame, end)
+            steps = frame + np.arange(16)
+            assert np.array_equal(b["action_is_pad"][i], steps > end), (frame, end)
+            assert np.array_equal(b["action"][i], a["action"][np.minimum(steps, end)]), (frame, end)
+            padded += b["action_is_pad"][i].any()
+    assert padded > 0                                             # the draws did reach episodes' ends
 
 
 @pytest.mark.parametrize("break_it, msg", [
@@ -187,3 +192,93 @@ def test_a_malformed_camera_or_stats_key_is_named(tmp_path, break_it, msg):
     break_it(frames)
     with pytest.raises(ValueError, match=msg):
         write_episodes(tmp_path / "bad.npz", frames)
+
+
+def test_any_action_and_state_size_the_model_takes_goes_in_a_file(tmp_path):
+    """A bimanual arm: 14-dim state and action (the file format once stopped at D_a = 8 and D_s = 16)."""
+    f = gripper_world(n_episodes=2, T=6)
+    f["observation.state"] = np.random.default_rng(0).normal(size=(12, 20)).astype(np.float32)
+    f["action"] = np.random.default_rng(1).normal(size=(12, 14)).astype(np.float32)
+    write_episodes(tmp_path / "arm.npz", f)
+    assert E.file_dims(load_episodes(tmp_path / "arm.npz"))["D_a"] == 14
+
+
+def test_a_task_longer_than_max_text_stops_the_run_before_the_first_step_naming_the_option(tmp_path):
+    f = gripper_world(n_episodes=2, T=6)
+    f["task"] = ["pick the ball"] * 6 + ["pick up the small red ball that lies on the left of the blue cube now"] * 6
+    write_episodes(tmp_path / "long.npz", f)
+    r = subprocess.run([sys.executable, "train.py", f"--dataset={tmp_path / 'long.npz'}", f"--out_dir={tmp_path}",
+                        "--max_iters=3", "--batch_size=4", "--d_model=32", "--n_layer=1", "--H_p=8", "--H_a=4"],
+                       cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "step " not in r.stdout
+    assert "is 16 words, more than the model's max_text=12; train with --max_text=16" in r.stderr, r.stderr[-500:]
+
+
+class FakeLeRobotDataset:
+    """LeRobot's dataset surface (v3: meta.episodes bounds; float [3, H, W] images in [0, 1]; a string task),
+    with a depth camera, recording which frames were read and the numpy memory in use when each was."""
+
+    def __init__(self, episodes=(5, 7, 4), size=(24, 40)):
+        import tracemalloc
+        self.tracemalloc = tracemalloc
+        ends = np.cumsum(episodes)
+        self.meta = type("Meta", (), {})()
+        self.meta.camera_keys = ["observation.images.top", "observation.images.wrist", "observation.images.depth"]
+        self.meta.features = {"observation.images.top": {"dtype": "video", "shape": (3, *size)},
+                              "observation.images.wrist": {"dtype": "video", "shape": (3, 16, 16)},
+                              "observation.images.depth": {"dtype": "video", "shape": (1, *size),
+                                                           "info": {"video.is_depth_map": True}}}
+        self.meta.episodes = {"dataset_from_index": list(ends - np.array(episodes)), "dataset_to_index": list(ends)}
+        self.meta.stats = {"observation.state": {"min": -np.ones(14), "max": np.ones(14)},
+                           "action": {"min": -2 * np.ones(7), "max": 2 * np.ones(7)}}
+        self.episode_of = np.repeat(np.arange(len(episodes)), episodes)
+        self.size = size
+        self.read = []
+
+    def __len__(self):
+        return len(self.episode_of)
+
+    def __getitem__(self, i):
+        self.read.append(i)
+        g = torch.Generator().manual_seed(i)
+        e = int(self.episode_of[i])
+        return {"observation.images.top": torch.rand(3, *self.size, generator=g),
+                "observation.images.wrist": torch.rand(3, 16, 16, generator=g),
+                "observation.images.depth": torch.rand(1, *self.size, generator=g),
+                "observation.state": torch.rand(14, generator=g) * 2 - 1, "action": torch.rand(7, generator=g) * 4 - 2,
+                "task": ["pick up the cube", "open the drawer"][e % 2], "episode_index": torch.tensor(e),
+                "frame_index": torch.tensor(i - self.meta.episodes["dataset_from_index"][e])}
+
+
+def test_a_lerobot_dataset_streams_to_a_file_episode_by_episode_without_its_depth_camera(tmp_path):
+    ds = FakeLeRobotDataset()
+    said = []
+    E.from_lerobot(ds, str(tmp_path / "robot.npz"), log=said.append)
+    assert ds.read == list(range(len(ds)))                          # every frame once, in order
+    assert any("skipping the depth camera 'observation.images.depth'" in m for m in said)
+    a = load_episodes(tmp_path / "robot.npz")
+    assert E.camera_keys(a) == ["observation.images.top", "observation.images.wrist"]
+    assert a["observation.images.top"].shape == (16, 24, 40, 3) and a["observation.images.top"].dtype == np.uint8
+    assert a["episode_index"].tolist() == ds.episode_of.tolist()
+    assert a["frame_index"].tolist() == [0, 1, 2, 3, 4, 0, 1, 2, 3, 4, 5, 6, 0, 1, 2, 3]
+    frame = ds[9]
+    np.testing.assert_array_equal(a["observation.images.top"][9],
+                                  (frame["observation.images.top"].permute(1, 2, 0).numpy() * 255).round())
+    np.testing.assert_allclose(a["action"][9], frame["action"].numpy())
+    assert a["task"][9] == "open the drawer" and a["stats.action.max"].tolist() == [2.0] * 7
+
+
+def test_the_converter_holds_one_episode_in_memory_not_the_dataset(tmp_path):
+    """Its peak numpy memory (tracemalloc) does not grow with the number of episodes: 24 episodes need no more
+    than 6 (a converter that gathered the dataset first would need 4 times as much)."""
+    import tracemalloc
+
+    def peak(n):
+        ds = FakeLeRobotDataset(episodes=(20,) * n, size=(128, 128))
+        tracemalloc.start()
+        E.from_lerobot(ds, str(tmp_path / f"big{n}.npz"), log=lambda m: None)
+        top = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        return top
+    few = peak(6)
+    assert peak(24) < 1.25 * few, few
