@@ -416,6 +416,56 @@ def plot_latency(results, path, size=(420, 300)):
 
 
 
+# ---- 2a. where real-time chunking loses: the executed actions against the expert, by position in the chunk ----
+def rtc_trace(model, seeds, latency, rtc, device):
+    """Closed loop on `seeds` with rtc at `latency`: each executed action's distance to the clean expert's
+    action from the same state, by how many steps after its chunk took over it ran, and each episode's end."""
+    envs = [reach2d.Reach2D(world=ARGS.world) for _ in seeds]
+    obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
+    policy = TBDPolicy(model, H_a=ARGS.latency_H_a, latency=latency, rtc=rtc, **ARGS.decode)
+    done = [False] * len(envs)
+    err = {}                                                # position in the chunk -> [distances]
+    ends = [None] * len(envs)
+    t = 0
+    while not all(done):
+        actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
+        pos = t % policy.H_a                    # every chunk runs H_a actions: 0 is a new chunk's first
+        for i, env in enumerate(envs):
+            if done[i]:
+                continue
+            err.setdefault(pos, []).append(float(np.linalg.norm(actions[i] - env.expert())))
+            obs[i], _, term, trunc, info = env.step(actions[i])
+            if term or trunc:
+                done[i] = True
+                ends[i] = "success" if info["is_success"] else "touched" if info["touched_distractor"] else "timeout"
+        t += 1
+    return err, ends
+
+
+def part_rtc_diagnosis(args):
+    """At each latency, naive switching against RTC on the same checkpoints and seeds: success, how failures
+    end, and the executed actions' distance to the expert by position in the chunk (0: the first action of a
+    new chunk, after the `latency` actions that ran while it was computed)."""
+    models = [m for m in (train_run(args, {}, args.budget, s)[0] for s in args.seeds) if m is not None]
+    H = args.latency_H_a
+    print(f"\n### Where RTC loses to naive switching ({args.world}, H_a = {H}, training seeds {args.seeds}, "
+          f"{args.episodes} episodes each; action error: mean distance to the expert's action, arena units)\n")
+    print("| latency | rule | success | timeouts / touched | error at chunk positions " + " ".join(map(str, range(H))) + " |")
+    print("|---|---|---|---|---|")
+    for L in [L for L in args.latencies if L > 0]:
+        for rtc in ("naive", "rtc"):
+            errs = {}
+            ends = []
+            for m in models:
+                e, en = rtc_trace(m, list(range(args.episodes)), L, rtc, args.device)
+                ends += en
+                for k, v in e.items():
+                    errs.setdefault(k, []).extend(v)
+            row = " ".join(f"{np.mean(errs[k]):.4f}" for k in range(H) if k in errs)
+            print(f"| {L} | {rtc} | {ends.count('success') / len(ends):.1%} | {ends.count('timeout')} / "
+                  f"{ends.count('touched')} | {row} |", flush=True)
+
+
 # ---- 3. speed breakdown -----------------------------------------------------------------------------
 def part_speed(args):
     model, _ = train_run(args, {}, args.budget)
@@ -919,7 +969,8 @@ DETOUR_ONLY = ("detour",)              # parts that need the obstacle
 PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, "detour": part_detour, "latency": part_latency, "speed": part_speed, "growth": part_growth,
          "training": part_training, "recipe": part_recipe, "variants": part_variants, "chain": part_chain,
          "robustness": part_robustness, "demos": part_demos, "step_cost": part_step_cost,
-         "step_profile": part_step_profile, "step_speed": part_step_speed, "paper_recipe": part_paper_recipe}
+         "step_profile": part_step_profile, "step_speed": part_step_speed, "paper_recipe": part_paper_recipe,
+         "rtc_diagnosis": part_rtc_diagnosis}
 
 
 def parse_decode(ap, text):

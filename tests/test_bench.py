@@ -10,7 +10,7 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
                         "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", f"--plot={tmp_path / 'lat.png'}",
                         "--seeds=0", "--demo_counts=4", "--part=design,modes,latency,speed,growth,training,recipe,variants,chain,robustness,demos,step_cost,"
-                        "paper_recipe"],
+                        "paper_recipe,rtc_diagnosis"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = r.stdout
@@ -36,6 +36,8 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     rows = [l for l in paper.splitlines() if l.startswith("| ") and "[" in l]
     assert [l.split("|")[1].strip() for l in rows] == [n for n, _, _ in PAPER_ROWS]
     assert all(len(l.strip("|").split("|")) == 7 and l.split("|")[-2].strip().isdigit() for l in rows)   # a time
+    rtc = out.split("### Where RTC loses to naive switching")[1].split("###")[0]
+    assert "| 4 | naive | " in rtc and "| 4 | rtc | " in rtc            # --quick's latencies are 0 and 4
 
 
 def test_bench_quick_runs_the_detour_parts(tmp_path):
