@@ -831,6 +831,8 @@ PAPER_ROWS = [  # (row, train.py overrides, seeds: 'all' or 'first')
     ("+ the block masking rule only", {"target_sigma": 0.0}, "all"),
     ("+ soft targets only", {"mask_rule": "token"}, "all"),
     ("both: this project's default", {}, "all"),
+    ("the default without block 0's extra full masking (p_full_first=0)", {"p_full_first": 0.0}, "all"),
+    ("the default without fully masked blocks but block 0's (p_full=0)", {"p_full": 0.0}, "all"),
     ("the paper's prompt (no grounding part), default training",
      {"colour_queries": False, "goal_query": False, "goal_offset": False, "agent_query": False}, "first"),
 ]
