@@ -292,8 +292,8 @@ def main():
             torch.cuda.set_rng_state(ckpt["cuda_rng"][rank], dev)
         log(f"resumed from {ckpt_path()} at iter {iter_num}")
     cfg = model.cfg
-    if dataset and episodes.longest_task(a)[0] > cfg.max_text:      # every task, before the first step
-        words, task = episodes.longest_task(a)
+    words, task = episodes.longest_task(a) if dataset else (0, "")   # every task, before the first step
+    if words > cfg.max_text:
         raise SystemExit(f"{dataset}: the task {task!r} is {words} words, more than the model's max_text="
                          f"{cfg.max_text}; train with --max_text={words} (one token per word)")
     data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac) if dataset else None
