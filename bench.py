@@ -950,20 +950,37 @@ def part_robustness(args):
 
 
 def part_demos(args):
-    """Training on recorded demonstrations (train.py --dataset): success against the number of episodes."""
+    """Training on recorded demonstrations (train.py --dataset): success against the number of episodes,
+    and the step at which the goal answer forms (the log's 'goal miss' first at or below 5%)."""
     from data.episodes import build_reach2d
     print("\n### Recorded demonstrations: success against the number of episodes (`--dataset`)\n")
-    print(f"| episodes | frames | training seeds | {block_headers(args)} |\n|---|---|---|---|---|")
+    print(f"| episodes | frames | repoint_frac | {block_headers(args)} | goal answer formed at step (each seed) |"
+          "\n|---|---|---|---|---|---|")
+    fracs = [None] + [0.0] * ("no_repoint" in args.rows)          # None: train.py's default
     for count in args.demo_counts:
         path = os.path.join(args.runs, f"demos{count}.npz")
         if not os.path.exists(path):
             build_reach2d(path, episodes=count)
-        seeds = args.seeds if count == args.demo_counts[-1] or len(args.demo_counts) == 1 else args.seeds[:1]
-        models = [train_run(args, {"dataset": path}, args.budget, s)[0] for s in seeds]
-        r = [pooled([run_eval(m, args.episodes, device=args.device, seed_offset=o) for m in models]) for o in (0, 10000)]
         with np.load(path) as z:                               # reads one key, not the whole file
             frames = len(z["episode_index"])
-        print(f"| {count} | {frames} | {', '.join(map(str, seeds))} | {r[0]} | {r[1]} |", flush=True)
+        for frac in fracs:
+            over = {"dataset": path, **({} if frac is None else {"repoint_frac": frac})}
+            runs = [train_run(args, over, args.budget, s) for s in args.seeds]
+            r = [pooled([run_eval(m, args.episodes, device=args.device, seed_offset=o) for m, _ in runs])
+                 for o in (0, 10000)]
+            formed = " / ".join(formed_at(os.path.join(args.runs, run_name(over, s), "train.log")) for s in args.seeds)
+            frac_text = "default" if frac is None else frac
+            print(f"| {count} | {frames} | {frac_text} | {r[0]} | {r[1]} | {formed} |", flush=True)
+
+
+def formed_at(log_path, miss=0.05):
+    """The first logged step whose goal miss (train.py's grounding probe) is at or below `miss`."""
+    for line in open(log_path):
+        if "goal miss" in line:
+            step = int(line.split()[1].split("/")[0])
+            if float(line.split("goal miss ")[1].split("%")[0]) <= 100 * miss:
+                return str(step)
+    return "never"
 
 
 ARGS = None                                   # the parsed arguments (run_eval reads the world from them)
@@ -998,7 +1015,7 @@ def main(argv=None):
     ap.add_argument("--retrain", action="store_true", help="train again even when a checkpoint exists")
     ap.add_argument("--reuse_only", action="store_true", help="train nothing: rows without checkpoints say so")
     ap.add_argument("--rows", default="", help="design, decoders and latency parts: only the rows whose name contains one of these "
-                    "comma-separated strings (latency: and the baselines)")
+                    "comma-separated strings (latency: and the baselines); demos: 'no_repoint' adds repoint_frac=0 rows")
     ap.add_argument("--episodes", type=int, default=None)
     ap.add_argument("--latency_H_a", type=int, default=8, help="latency part: steps executed per chunk, whatever the "
                     "checkpoint's H_a (a delay L needs L <= H_a; the paper's 8 lets the table go to L = 8)")
@@ -1011,7 +1028,7 @@ def main(argv=None):
     ap.add_argument("--seeds", default=None, help="(default 0,1,2; --quick: 0) training seeds for the design, decoders, modes, detour, latency, training, recipe and demos parts")
     ap.add_argument("--variant_seeds", default="0", help="training seeds for the variants part")
     ap.add_argument("--demo_counts", default=None,
-                    help="(default 500,1000,4000,8000,2000; --quick: 4) demos part: episode counts; the last is trained on every --seeds, the others on the first")
+                    help="(default 500,1000,2000,4000; --quick: 4) demos part: episode counts, each trained on every --seeds")
     ap.add_argument("--world", choices=reach2d.WORLDS, default="reach2d", help="the world every part trains and runs on")
     ap.add_argument("--decode", default="", help="decoding options for every evaluation, e.g. 'temperature=1.0,decoding=mode'")
     args = ap.parse_args(argv)
@@ -1031,7 +1048,7 @@ def main(argv=None):
     else:
         args.episodes = args.episodes or 200
         args.budget = []
-        args.seeds, args.demo_counts = args.seeds or "0,1,2", args.demo_counts or "500,1000,4000,8000,2000"
+        args.seeds, args.demo_counts = args.seeds or "0,1,2", args.demo_counts or "500,1000,2000,4000"
         args.repeats, args.image_sizes, args.eval_interval = 100, [32, 64, 96, 128], 500
         args.latencies = args.latencies or "0,1,2,4,6,8"
         args.levels, args.sigmas, args.chain_frames = [0, 1, 2, 3, 4, 5], [0.0, 0.5, 1.0, 2.0], 512

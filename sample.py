@@ -27,7 +27,7 @@ import torch
 from data import reach2d
 from data.perturb import TYPES, Perturbation
 from policy import FORMAT_VERSION, TBDPolicy, atomic_save, load_weights, model_inputs
-from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, denormalize
+from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, denormalize, ground
 
 
 # Checkpoints (train.py writes them, sample.py and bench.py read them): the model's config, weights
@@ -180,6 +180,31 @@ def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", 
             "touched": len(outcomes.get("touched", [])), "timeout": len(timeouts),        # how the failures ended
             "timeout_near": sum(d < 2 * reach2d.R_TARGET for d in timeouts), "world": world,
             "obstacle": len(outcomes.get("obstacle", [])), "side_switches": outcomes["side_switches"]}
+
+
+@torch.no_grad()
+def grounding_misses(model, seeds, device="cpu", world="reach2d", far=0.1):
+    """How often the goal query's answer misses, at the first frame of held-out scenes: ('goal', the
+    share more than `far` off the target the scene names; 'word', the same share over instructions
+    re-pointed at each target in the scene, "reach the <colour> target": a model that reads the image
+    and not the word misses two in three of those). None when the model has no goal query."""
+    if not model.cfg.goal_query:
+        return None
+    obs, named, targets = [], [], []
+    for seed in seeds:
+        env = reach2d.Reach2D(world=world)
+        o = env.reset(int(seed))
+        for colour, xy in zip(env.scene["colours"], env.scene["targets"]):
+            obs.append({**o, "task": reach2d.PHRASES[0].format(colour)})
+            named.append(bool(np.allclose(xy, env.goal)))
+            targets.append(xy)
+    was_training = model.training
+    model.eval()
+    images, state, tasks = model_inputs(model, to_batch(obs, device))
+    _, answer, _ = ground(model, model.embed_prefix(images, state, tasks), state.float())
+    model.train(was_training)
+    off = (answer[:, :2].cpu() - torch.tensor(np.stack(targets), dtype=torch.float32)).norm(dim=-1) > far
+    return {"goal": off[torch.tensor(named)].float().mean().item(), "word": off.float().mean().item()}
 
 
 def format_result(r):

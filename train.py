@@ -28,7 +28,7 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
 from policy import TBDPolicy, lerobot_ranges, task_words
-from sample import format_result, load_checkpoint, pick_device, run_eval, save_checkpoint
+from sample import format_result, grounding_misses, load_checkpoint, pick_device, run_eval, save_checkpoint
 from tbd_vla import TBDConfig, TBDVLA
 
 # ---- config ------------------------------------------------------------------------------------------
@@ -54,6 +54,7 @@ random_vel_frac = 0.3        # share of frames whose velocity is replaced by a r
 labels = "clean"             # 'clean': the expert's H_p actions from the frame; 'recorded': those of the noisy rollout
 colour_queries = True        # the toy's "where is the <colour> target?" queries in the prompt
 augment_frac = 0.5           # share of samples seen through a random camera, background and sensor (data/augment.py)
+repoint_frac = 0.3           # a file: share of instructions re-pointed at another target (grounding loss only)
 rephrase_frac = 0.5          # share of instructions re-drawn from the larger set of training phrasings
 filler_frac = 0.2            # share of instructions given one made-up word (so unseen words are skipped)
 stats_samples = 2048         # samples used for the MinMax normalization statistics
@@ -67,6 +68,7 @@ eval_episodes = 200
 eval_block2 = 10000          # the final evaluation also runs seeds eval_block2.. (a second held-out block; -1 = skip)
 dataset = ""                 # a .npz episode file (data/episodes.py); "" = fresh Reach2D scenes every batch
 world = "reach2d"            # 'reach2d', or 'detour': an obstacle on the way with two ways round it (data/detour.py)
+probe_scenes = 64             # log how often the goal answer misses on this many held-out scenes (0: never)
 eval_interval = 0            # also evaluate every this many steps (0: only at the end); bench.py's training curve
 # model: every TBDConfig field can be overridden too (--d_model=96, --mask_rule=token, ...)
 model_overrides = {}
@@ -296,7 +298,7 @@ def main():
     if words > cfg.max_text:
         raise SystemExit(f"{dataset}: the task {task!r} is {words} words, more than the model's max_text="
                          f"{cfg.max_text}; train with --max_text={words} (one token per word)")
-    data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac) if dataset else None
+    data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac, repoint_frac) if dataset else None
     if data is not None and any(v != getattr(cfg, k) for k, v in data.dims.items()):
         raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")
     policy = TBDPolicy(model)                                 # LeRobot's forward(batch) -> (loss, logs)
@@ -311,7 +313,9 @@ def main():
     loss_fn = torch.compile(loss_fn) if compile else loss_fn       # the uncompiled model is what is saved
     on = "cuda" if dev.startswith("cuda") else "cpu" if dev == "cpu" and cpu_bf16 else None
     autocast = torch.autocast(on, dtype=torch.bfloat16) if on else nullcontext()     # weights stay fp32
-    closed_loop = master and eval_episodes > 0 and (not dataset or str(a.get("world", "")) == "reach2d")
+    toy = not dataset or str(a.get("world", "")) == "reach2d"      # held-out scenes to test it on
+    closed_loop = master and eval_episodes > 0 and toy
+    probing = master and probe_scenes > 0 and toy
     t0, t_last, start_iter, eval_time = time.time(), time.time(), iter_num, 0.0   # eval_time: not training
 
     model.train()
@@ -330,10 +334,15 @@ def main():
             el = time.time() - t0
             eta = el / max(1, iter_num - start_iter) * (max_iters - iter_num)
             g = f" ground {logs['ground_loss']:.3f}" if "ground_loss" in logs else ""
+            ms = 1000 * (time.time() - t_last) / log_interval
+            t1 = time.time()
+            miss = grounding_misses(model, range(probe_scenes), dev, world) if probing else None
+            eval_time += time.time() - t1
+            probe = f" | goal miss {miss['goal']:.0%}, any word {miss['word']:.0%}" if miss else ""
             blocks = " ".join(f"{v:.2f}" for v in logs["block_loss"])
             log(f"step {iter_num:5d}/{max_iters} | loss {logs['loss']:.3f} (action "
                 f"{logs['action_loss']:.3f}{g}; per block {blocks}) | lr {lr_at(iter_num - 1):.2e} | "
-                f"{1000 * (time.time() - t_last) / log_interval:.0f} ms/step | elapsed {el:.0f}s | ETA {eta:.0f}s",
+                f"{ms:.0f} ms/step | elapsed {el:.0f}s | ETA {eta:.0f}s{probe}",
                 flush=True)
             t_last = time.time()
         if iter_num % ckpt_interval == 0 or iter_num == max_iters:

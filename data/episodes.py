@@ -166,8 +166,9 @@ def check(a, path="episodes"):
 class EpisodeDataset:
     """Random training samples from a loaded file: frames, and the chunk of the next `horizon` actions."""
 
-    def __init__(self, arrays, horizon, augment_frac=0.0, filler_frac=0.0):
+    def __init__(self, arrays, horizon, augment_frac=0.0, filler_frac=0.0, repoint_frac=0.0):
         self.a, self.horizon, self.augment_frac, self.filler_frac = arrays, horizon, augment_frac, filler_frac
+        self.repoint_frac = repoint_frac if all(k in arrays for k in COLOUR_KEYS + ("ground.goal",)) else 0.0
         _, first, inverse, counts = np.unique(arrays["episode_index"], return_index=True, return_inverse=True,
                                               return_counts=True)
         self.last = (first + counts - 1)[inverse]      # each frame's episode's last frame (episodes are contiguous)
@@ -203,9 +204,29 @@ class EpisodeDataset:
                 if key in out:
                     at = moved.reshape((-1,) + (1,) * (out[key].ndim - 2) + (2,))
                     out[key][aug] = np.clip(view(out[key][aug]) + at, -1, 1)
+        if self.repoint_frac > 0:
+            repoint(out, [str(c) for c in self.a["ground.colours"]], rng, self.repoint_frac)
         if self.filler_frac > 0:
             out["task"] = A.rephrase(out["task"], [None] * n, rng, 0.0, self.filler_frac)
         return out
+
+
+def repoint(batch, colours, rng, frac):
+    """Re-point a share `frac` of a batch's instructions at another target in the scene, in place: the
+    colour word becomes another present colour's, ground_goal that target's position, and every action
+    is marked padded (the recorded ones go to the old target). In a file each scene comes with one
+    instruction, so its image alone tells the goal, and a run can learn that instead of the word."""
+    for i in np.flatnonzero(rng.random(len(batch["task"])) < frac):
+        words = batch["task"][i].split()
+        named = [j for j, w in enumerate(words) if w in colours]
+        others = [c for c, on in zip(colours, batch["ground_present"][i]) if on and c not in words]
+        if len(named) != 1 or not others:
+            continue                                  # no single colour word, or no other target
+        new = others[int(rng.integers(len(others)))]
+        words[named[0]] = new
+        batch["task"][i] = " ".join(words)
+        batch["ground_goal"][i] = batch["ground_xy"][i, colours.index(new)]
+        batch["action_is_pad"][i] = True
 
 
 def longest_task(a):

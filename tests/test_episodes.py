@@ -282,3 +282,28 @@ def test_the_converter_holds_one_episode_in_memory_not_the_dataset(tmp_path):
         return top
     few = peak(6)
     assert peak(24) < 1.25 * few, few
+
+
+def test_a_repointed_instruction_names_another_target_in_the_scene_and_trains_only_the_grounding(tmp_path):
+    a = load_episodes(build_reach2d(tmp_path / "reach.npz", episodes=4))
+    colours = [str(c) for c in a["ground.colours"]]
+    rng = np.random.default_rng(0)
+    before = EpisodeDataset(a, horizon=16).batch(np.random.default_rng(3), 64)
+    after = {k: v.copy() if isinstance(v, np.ndarray) else list(v) for k, v in before.items()}
+    E.repoint(after, colours, rng, 0.5)
+    moved = [i for i in range(64) if after["task"][i] != before["task"][i]]
+    assert 16 < len(moved) < 48                                     # about half
+    for i in range(64):
+        if i not in moved:
+            assert np.array_equal(after["ground_goal"][i], before["ground_goal"][i])
+            assert not after["action_is_pad"][i].all()
+            continue
+        old = [w for w in before["task"][i].split() if w in colours]
+        new = [w for w in after["task"][i].split() if w in colours]
+        assert len(new) == 1 and new != old and after["ground_present"][i, colours.index(new[0])]
+        assert np.array_equal(after["ground_goal"][i], after["ground_xy"][i, colours.index(new[0])])
+        assert after["action_is_pad"][i].all()                      # its recorded actions go elsewhere
+    # the dataset applies it only where the file says where every colour is
+    no_colours = {k: v for k, v in a.items() if k not in E.COLOUR_KEYS}
+    assert EpisodeDataset(no_colours, 16, repoint_frac=0.5).repoint_frac == 0.0
+    assert EpisodeDataset(a, 16, repoint_frac=0.5).repoint_frac == 0.5

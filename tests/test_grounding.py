@@ -1,6 +1,8 @@
 """Grounding, the stand-in for VLM pre-training: the goal queries answer "where is the named target?" in
 the prompt, and the actions read the answer (a short chain of thought before acting)."""
 import zlib
+
+import numpy as np
 import pytest
 import torch
 
@@ -99,3 +101,27 @@ def test_bin_embeddings_are_tied_to_the_output_head_and_start_ordered():
     sim = torch.nn.functional.normalize(e, dim=1) @ torch.nn.functional.normalize(e, dim=1).T
     for i in (5, 32, 58):                       # similarity falls with the distance between bins
         assert sim[i, i] > sim[i, i + 1] > sim[i, i + 3] > sim[i, (i + 16) % 64]
+
+
+@torch.no_grad()
+def test_the_grounding_probe_counts_the_misses_the_decoder_makes():
+    """sample.grounding_misses against a simple oracle: decode each re-pointed instruction and measure."""
+    from data import reach2d as R
+    from sample import grounding_misses, to_batch
+    model = make_model(N_b=64, words=R.VOCAB, ground_colours=R.COLOUR_NAMES, agent_query=True, image_size=32)
+    seeds = range(4)
+    dist, named = [], []
+    for seed in seeds:
+        env = R.Reach2D()
+        obs = env.reset(seed)
+        for colour, xy in zip(env.scene["colours"], env.scene["targets"]):
+            o = {**obs, "task": f"reach the {colour} target"}
+            answer = decode(model, to_batch([o], "cpu"), horizon=4)["goal"][0, :2]
+            dist.append(float((answer - torch.tensor(xy, dtype=torch.float32)).norm()))
+            named.append(bool((xy == env.goal).all()))
+    far = float(np.median(dist))                        # splits them (an untrained model): the test can fail
+    off = [d > far for d in dist]
+    got = grounding_misses(model, seeds, far=far)
+    assert got["word"] == pytest.approx(sum(off) / len(off)) and 0 < got["word"] < 1
+    assert got["goal"] == pytest.approx(sum(o for o, n in zip(off, named) if n) / sum(named))
+    assert grounding_misses(make_model(goal_query=False, goal_offset=False), seeds) is None
