@@ -1,4 +1,5 @@
-"""Run a trained TBD-VLA policy: checkpoints and closed-loop evaluation (the policy, TBDPolicy, is in tbd_vla.py).
+"""Run a trained TBD-VLA policy: checkpoints and closed-loop evaluation (the policy, TBDPolicy, is in
+tbd_vla.py).
 
     python sample.py                                   # 200 episodes, paper defaults (n_d=2, expectation)
     python sample.py --latency=4 --rtc=rtc             # simulated inference latency with real-time chunking
@@ -84,11 +85,22 @@ def wilson_interval(successes, n, z=1.96):
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def to_torch(b, device):
+    """A numpy batch under LeRobot's keys (reach2d.training_batch, EpisodeDataset.batch) -> tensors on
+    `device`, as the model reads it; the RTC prefix only when training-time RTC gives one."""
+    out = {}
+    for key, value in b.items():
+        if key == "action.prefix_steps" and not value.any():
+            continue                               # off: the batch is the plain LeRobot one
+        out[key] = torch.from_numpy(value).to(device) if isinstance(value, np.ndarray) else value
+    return out
+
+
 def to_batch(obs_list, device):
-    """Stack a list of env observations into one batched observation of tensors."""
-    return {"observation.image": torch.from_numpy(np.stack([o["observation.image"] for o in obs_list])).to(device),
-            "observation.state": torch.from_numpy(np.stack([o["observation.state"] for o in obs_list])).to(device),
-            "task": [o["task"] for o in obs_list]}
+    """Stack a list of env observations (LeRobot's keys) into one batch of tensors."""
+    keys = ("observation.image", "observation.state")
+    return to_torch({**{k: np.stack([o[k] for o in obs_list]) for k in keys},
+                     "task": [o["task"] for o in obs_list]}, device)
 
 
 def chunk_side(env, actions):
@@ -104,12 +116,13 @@ def chunk_side(env, actions):
     return int(np.sign(lateral)) if abs(lateral) > detour.BAND else 0
 
 
-def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="reach2d", start_offset=0.0):
+def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="reach2d", start_offset=0.0,
+             max_steps=None):
     """Run one episode per seed, all in one batch, and return (successes, per-episode success list).
     `outcomes` (a dict) receives how each failure ended: 'touched' (a distractor), 'obstacle' (detour
     world) or 'timeout', with the final distance to the named target; and, on the detour world, under
     'side_switches', how often a new chunk passed the obstacle on the other side than the chunk before."""
-    envs = [reach2d.Reach2D(perturb=perturb, world=world, start_offset=start_offset) for _ in seeds]
+    envs = [reach2d.Reach2D(max_steps, perturb, world, start_offset) for _ in seeds]
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
     done, success = [False] * len(envs), [False] * len(envs)
     sides, switches = [0] * len(envs), 0
@@ -137,11 +150,14 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
     return sum(success), success
 
 
-def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0, world="reach2d",
+def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0,
+                     world="reach2d",
                      **decode):
     """Median wall time of one decode_chunk call at batch 1, after warm-up (with RTC, the first
     frozen_steps timesteps are in-painted, as the policy does, so a fully frozen block costs no pass)."""
-    frozen = torch.zeros(1, frozen_steps * model.cfg.D_a, dtype=torch.long, device=device) if frozen_steps else None
+    frozen = None
+    if frozen_steps:
+        frozen = torch.zeros(1, frozen_steps * model.cfg.D_a, dtype=torch.long, device=device)
     env = reach2d.Reach2D(world=world)
     obs = [to_batch([env.reset(int(s))], device) for s in seeds[: max(1, min(len(seeds), repeats))]]
     times = []
@@ -155,29 +171,34 @@ def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="c
 
 
 def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0, perturb=None,
-             freeze="executed", world="reach2d", start_offset=0.0, latency_repeats=50, **decode):
+             freeze="executed", world="reach2d", start_offset=0.0, latency_repeats=50, max_steps=None,
+             **decode):
     """Closed-loop success on the held-out seeds seed_offset..+episodes, with the decoding options `decode`
     (n_d, decoding, temperature, ...; default: the checkpoint's), and how the failures ended; the latency
-    per chunk is the median of latency_repeats calls."""
+    per chunk is the median of latency_repeats calls. max_steps: episodes end sooner (a smoke run)."""
     seeds = list(range(seed_offset, seed_offset + episodes))           # held-out: below TRAIN_SEED_MIN
     if max(seeds) >= reach2d.TRAIN_SEED_MIN:
         raise ValueError(f"evaluation seeds must stay below {reach2d.TRAIN_SEED_MIN} (training seeds)")
     decode = {k: v for k, v in decode.items() if v is not None}
     policy = TBDPolicy(model, H_a=H_a, latency=latency, rtc=rtc, freeze=freeze, **decode)
     outcomes = {}
-    wins, _ = evaluate(policy, seeds, device, perturb, outcomes, world, start_offset)
+    wins, _ = evaluate(policy, seeds, device, perturb, outcomes, world, start_offset, max_steps)
     lo, hi = wilson_interval(wins, len(seeds))
     timeouts = outcomes.get("timeout", [])
     horizon = policy.H_a + (latency if rtc != "none" else 0)
     return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
-            "latency_ms_median": chunk_latency_ms(model, seeds, horizon, device=device, repeats=latency_repeats,
-                                                  frozen_steps=latency if rtc == "rtc" else 0, world=world, **decode),
+            "latency_ms_median": chunk_latency_ms(model, seeds, horizon, device=device,
+                                                  repeats=latency_repeats,
+                                                  frozen_steps=latency if rtc == "rtc" else 0,
+                                                  world=world, **decode),
             "forward_passes_per_chunk": policy.passes / max(policy.chunks, 1),       # denoising passes
             "grounding_passes_per_chunk": policy.grounding_passes / max(policy.chunks, 1),
             **{k: decode.get(k, getattr(model.cfg, k)) for k in DECODE_KEYS}, "H_a": policy.H_a,
-            "latency": latency, "rtc": rtc, "freeze": freeze, "threads": torch.get_num_threads(), "device": device,
+            "latency": latency, "rtc": rtc, "freeze": freeze, "threads": torch.get_num_threads(),
+            "device": device,
             "perturb": None if perturb is None else [perturb.kind, perturb.level],
-            "touched": len(outcomes.get("touched", [])), "timeout": len(timeouts),        # how the failures ended
+            # how the failures ended
+            "touched": len(outcomes.get("touched", [])), "timeout": len(timeouts),
             "timeout_near": sum(d < 2 * reach2d.R_TARGET for d in timeouts), "world": world,
             "obstacle": len(outcomes.get("obstacle", [])), "side_switches": outcomes["side_switches"]}
 
@@ -208,9 +229,12 @@ def grounding_misses(model, seeds, device="cpu", world="reach2d", far=0.1):
 
 
 def format_result(r):
-    return (f"success {r['success_rate']:.1%} over {r['episodes']} episodes (95% CI {r['ci95'][0]:.1%}-{r['ci95'][1]:.1%}) | "
-            f"latency/chunk {r['latency_ms_median']:.1f} ms (median, batch 1, {r['threads']} threads, {r['device']}) | "
-            f"denoising passes/chunk {r['forward_passes_per_chunk']:.2f} (+{r['grounding_passes_per_chunk']:.0f} grounding)")
+    return (f"success {r['success_rate']:.1%} over {r['episodes']} episodes (95% CI "
+            f"{r['ci95'][0]:.1%}-{r['ci95'][1]:.1%}) | "
+            f"latency/chunk {r['latency_ms_median']:.1f} ms (median, batch 1, {r['threads']} threads, "
+            f"{r['device']}) | "
+            f"denoising passes/chunk {r['forward_passes_per_chunk']:.2f} "
+            f"(+{r['grounding_passes_per_chunk']:.0f} grounding)")
 
 
 def write_gif(model, path, seeds, scale=6, world="reach2d", **decode):
@@ -237,12 +261,15 @@ def write_gif(model, path, seeds, scale=6, world="reach2d", **decode):
                     if committed[t]:
                         x, y = to_px(p)
                         draw.ellipse([x - 2, y - 2, x + 2, y + 2], fill=block_rgb[(t // model.cfg.m) % 4])
-                draw.text((2, 2), f"{obs['task']}  block {step['block']} step {step['step'] + 1}", fill=(255, 255, 255))
+                draw.text((2, 2), f"{obs['task']}  block {step['block']} step {step['step'] + 1}",
+                          fill=(255, 255, 255))
                 frames.append(img)
             obs, _, terminated, truncated, info = env.step(action)
             done = terminated or truncated
             img = Image.fromarray(obs["observation.image"]).resize((size, size), Image.NEAREST)
-            ImageDraw.Draw(img).text((2, 2), f"{obs['task']}  t={env.t}" + ("  success" if info.get("is_success") else ""),
+            ImageDraw.Draw(img).text((2, 2),
+                                     f"{obs['task']}  t={env.t}" + ("  success"
+                                                                    if info.get("is_success") else ""),
                                      fill=(255, 255, 255))
             frames.append(img)
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=120, loop=0)
@@ -252,24 +279,31 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ckpt", default="out/ckpt.pt")
     ap.add_argument("--episodes", type=int, default=200)
-    ap.add_argument("--n_d", type=int, default=None, help="denoising steps per block (default: the checkpoint's)")
+    ap.add_argument("--n_d", type=int, default=None,
+                    help="denoising steps per block (default: the checkpoint's)")
     ap.add_argument("--decoding", choices=["expectation", "argmax", "mode"], default=None,
                     help="mode: the expectation over the bins near the committed bin only (mode-local)")
-    ap.add_argument("--temperature", type=float, default=None, help="> 0: sample the committed bins (0: the most likely)")
-    ap.add_argument("--mode_window", type=int, default=None, help="'mode': bins on either side of the committed one")
+    ap.add_argument("--temperature", type=float, default=None,
+                    help="> 0: sample the committed bins (0: the most likely)")
+    ap.add_argument("--mode_window", type=int, default=None,
+                    help="'mode': bins on either side of the committed one")
     ap.add_argument("--H_a", type=int, default=None, help="executed actions per chunk")
     ap.add_argument("--latency", type=int, default=0, help="simulated inference latency in env steps")
     ap.add_argument("--rtc", choices=["none", "naive", "rtc"], default="rtc", help="what to do with latency")
     ap.add_argument("--freeze", choices=["executed", "tokens"], default="executed",
-                    help="RTC: in-paint the bins of the executed actions, or the previous chunk's argmax tokens")
-    ap.add_argument("--seed_offset", type=int, default=0, help="first held-out episode seed (a second block: 10000)")
+                    help="RTC: in-paint the bins of the executed actions, or the previous chunk's "
+                    "argmax tokens")
+    ap.add_argument("--seed_offset", type=int, default=0,
+                    help="first held-out episode seed (a second block: 10000)")
     ap.add_argument("--json", default=None, help="write the results as JSON to this path")
     ap.add_argument("--gif", default=None, help="write an animated GIF of a few rollouts to this path")
     ap.add_argument("--gif_episodes", type=int, default=3)
     ap.add_argument("--device", default="auto")
-    ap.add_argument("--perturb", choices=TYPES, default=None, help="an evaluation-time perturbation (robustness)")
+    ap.add_argument("--perturb", choices=TYPES, default=None,
+                    help="an evaluation-time perturbation (robustness)")
     ap.add_argument("--level", type=int, default=1, choices=range(0, 6), help="its severity, 0 (none) to 5")
-    ap.add_argument("--world", choices=reach2d.WORLDS, default=None, help="default: the world it was trained on")
+    ap.add_argument("--world", choices=reach2d.WORLDS, default=None,
+                    help="default: the world it was trained on")
     args = ap.parse_args(argv)
     device = pick_device(args.device)
     model, ckpt = load_checkpoint(args.ckpt, device)
@@ -284,7 +318,8 @@ def main(argv=None):
         with open(args.json, "w") as f:
             json.dump(r, f, indent=2)
     if args.gif:
-        write_gif(model.cpu(), args.gif, list(range(args.gif_episodes)), world=world, **decode)   # None: the checkpoint's
+        # None: the checkpoint's
+        write_gif(model.cpu(), args.gif, list(range(args.gif_episodes)), world=world, **decode)
         print(f"wrote {args.gif}")
     return r
 

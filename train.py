@@ -28,61 +28,65 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
 from policy import TBDPolicy, lerobot_ranges, task_words
-from sample import format_result, grounding_misses, load_checkpoint, pick_device, run_eval, save_checkpoint
+from sample import (format_result, grounding_misses, load_checkpoint, pick_device, run_eval, save_checkpoint,
+                    to_torch)
 from tbd_vla import TBDConfig, TBDVLA
 
+_names_before_config = set(globals())
 # ---- config ------------------------------------------------------------------------------------------
 out_dir = "out"
 init_from = "scratch"        # 'scratch' or 'resume' (from out_dir/ckpt.pt)
 seed = 0
 device = "auto"              # 'auto' picks cuda, then mps, then cpu
-compile = False              # torch.compile the model for training (the uncompiled model is saved)
-cpu_bf16 = False             # bf16 autocast on a CPU too (CUDA always uses it): 1.1-1.2x per step on this AMX CPU
+torch_compile = False        # torch.compile the loss for training (the uncompiled model is saved)
+cpu_bf16 = False             # bf16 autocast on a CPU too (CUDA always uses it); pays only with AMX
 # optimisation (paper: AdamW, weight decay 0.01, warmup, cosine decay; lr sized for training from scratch)
 batch_size = 32
-max_iters = 3600             # 2000 reach 100% too, but not the camera robustness (docs/results.md, "Measured")
+max_iters = 3600             # 2000 reach 100% too, but not the camera robustness (docs/results.md)
 learning_rate = 2e-3
 min_lr = 1e-4
 warmup_iters = 200
-decay_iters = 1000           # lr holds at learning_rate, then decays (cosine) over the last decay_iters steps; 0 = all
+decay_iters = 1000           # lr holds, then decays (cosine) over the last decay_iters steps; 0 = all
 weight_decay = 0.01
 grad_clip = 1.0
 # data
 noise_frac = 0.6             # share of rollouts driven by a noisy expert (labels stay clean)
 noise_std = 0.02             # action noise, arena units per step
 random_vel_frac = 0.3        # share of frames whose velocity is replaced by a random one (labels follow it)
-labels = "clean"             # 'clean': the expert's H_p actions from the frame; 'recorded': those of the noisy rollout
+labels = "clean"             # 'clean': the expert's actions from the frame; 'recorded': the noisy rollout's
 colour_queries = True        # the toy's "where is the <colour> target?" queries in the prompt
-augment_frac = 0.5           # share of samples seen through a random camera, background and sensor (data/augment.py)
-repoint_frac = 0.3           # a file: share of instructions re-pointed at another target (grounding loss only)
+augment_frac = 0.5           # share of samples seen through a random camera, background, sensor (augment.py)
+repoint_frac = 0.3           # a file: share of tasks re-pointed at another target (grounding loss only)
 rephrase_frac = 0.5          # share of instructions re-drawn from the larger set of training phrasings
 filler_frac = 0.2            # share of instructions given one made-up word (so unseen words are skipped)
 stats_samples = 2048         # samples used for the MinMax normalization statistics
-prefix_frac = 0.0            # training-time RTC: share of samples whose first d ~ U{1..prefix_max} actions are given
+prefix_frac = 0.0            # training-time RTC: share of samples whose first d ~ U{1..prefix_max} are given
 prefix_max = 8               # the largest latency trained for (L <= H_p - H_a)
-prefix_noise = 0.0           # 0: the given prefix is the expert's; > 0: a perturbed expert's, labels correct it
+prefix_noise = 0.0           # 0: the expert's prefix; > 0: a perturbed expert's, which the labels correct
 # logging, checkpoints, evaluation
 log_interval = 100
 ckpt_interval = 1000
 eval_episodes = 200
-eval_block2 = 10000          # the final evaluation also runs seeds eval_block2.. (a second held-out block; -1 = skip)
+eval_block2 = 10000          # the final evaluation also runs seeds eval_block2.. (held-out block 2; -1: skip)
 dataset = ""                 # a .npz episode file (data/episodes.py); "" = fresh Reach2D scenes every batch
-world = "reach2d"            # 'reach2d', or 'detour': an obstacle on the way with two ways round it (data/detour.py)
-probe_scenes = 64             # log how often the goal answer misses on this many held-out scenes (0: never)
-eval_interval = 0            # also evaluate every this many steps (0: only at the end); bench.py's training curve
+world = "reach2d"            # 'reach2d', or 'detour': an obstacle with two ways round it (data/detour.py)
+probe_scenes = 64            # log how often the goal answer misses on this many held-out scenes (0: never)
+eval_interval = 0            # also evaluate every this many steps (0: only at the end)
 # model: every TBDConfig field can be overridden too (--d_model=96, --mask_rule=token, ...)
 model_overrides = {}
 # ------------------------------------------------------------------------------------------------------
+CONFIG_KEYS = [k for k in globals() if k not in _names_before_config | {"_names_before_config"}]   # its names
 MODEL_KEYS = [f for f in TBDConfig.__dataclass_fields__ if f not in ("words", "ground_colours")]
-MODEL_DEFAULTS = {**{f.name: f.default for f in TBDConfig.__dataclass_fields__.values()}, **reach2d.MODEL_OPTIONS}
+MODEL_DEFAULTS = {**{f.name: f.default for f in TBDConfig.__dataclass_fields__.values()},
+                  **reach2d.MODEL_OPTIONS}
 # what --world=X changes in the config above, unless the command line sets it too (its model options, such as
 # the obstacle query and the decoder, are reach2d.WORLD_OPTIONS[X])
-WORLD_DEFAULTS = {"reach2d": {}, "detour": {"max_iters": 7200}}   # the detour world learns slowly (docs/results.md)
+WORLD_DEFAULTS = {"reach2d": {}, "detour": {"max_iters": 7200}}   # the detour world learns slowly
 
 
 def configure(config, argv, extra_keys=()):
-    """Apply --key=value overrides to the dict `config`, then the world's defaults (WORLD_DEFAULTS) to the keys
-    the command line left alone; unknown keys and wrong types are errors."""
+    """Apply --key=value overrides to the dict `config`, then the world's defaults (WORLD_DEFAULTS) to
+    the keys the command line left alone; unknown keys and wrong types are errors."""
     valid = sorted(list(config) + list(extra_keys))
     given = set()
     for arg in argv:
@@ -114,25 +118,6 @@ def _coerce(key, default, val):
         raise SystemExit(f"--{key} expects {type(default).__name__} (default {default!r}), got {val!r}")
     return val
 
-def to_torch(b, device):
-    """numpy training batch -> the LeRobot-style batch the model reads."""
-    t = lambda x: torch.from_numpy(x).to(device)
-    out = {"observation.state": t(b["state"]), "task": b["task"], "action": t(b["action"])}
-    if "images" in b:                                               # several cameras (a dataset file)
-        out.update({f"observation.images.{c}": t(x) for c, x in b["images"].items()})
-    else:
-        out["observation.image"] = t(b["image"])
-    if "action_is_pad" in b:                                        # a file's steps past an episode's end
-        out["action_is_pad"] = t(b["action_is_pad"])
-    if "prefix_steps" in b and b["prefix_steps"].any():             # training-time RTC, when switched on
-        out["action.prefix_steps"] = t(b["prefix_steps"])
-    for src, dst in (("ground_xy", "ground.xy"), ("ground_present", "ground.present"), ("ground_goal", "ground.goal"),
-                     ("ground_agent", "ground.agent"), ("ground_obstacle", "ground.obstacle")):
-        if src in b:                                  # grounding labels are optional in a dataset file
-            out[dst] = t(b[src])
-    return out
-
-
 def lr_at(it):
     """Linear warmup, a constant phase, then cosine decay to min_lr at max_iters over the last decay_iters
     steps (warmup-stable-decay); decay_iters = 0 decays over all the steps after the warmup (plain cosine)."""
@@ -148,26 +133,29 @@ def setup_distributed():
     dev = pick_device(device)
     if "RANK" not in os.environ:
         return 0, 1, dev
-    rank, world, local = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ["LOCAL_RANK"])
+    rank = int(os.environ["RANK"])
+    world_size = int(os.environ["WORLD_SIZE"])
+    local = int(os.environ["LOCAL_RANK"])
     if dev == "cuda":
         dev = f"cuda:{local}"
         torch.cuda.set_device(dev)
     dist.init_process_group(backend="nccl" if dev.startswith("cuda") else "gloo")
-    if batch_size % world:
-        raise SystemExit(f"batch_size={batch_size} (the global batch) must be divisible by the {world} processes")
-    return rank, world, dev
+    if batch_size % world_size:
+        raise SystemExit(f"batch_size={batch_size} (the global batch) must be divisible by the {world_size} "
+                         "processes")
+    return rank, world_size, dev
 
 
-def rank_rng(seed, rank, world):
-    """An independent stream of training scenes for each of the `world` processes."""
-    return np.random.default_rng(np.random.SeedSequence(seed).spawn(world)[rank])
+def rank_rng(seed, rank, world_size):
+    """An independent stream of training scenes for each of the `world_size` processes."""
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(world_size)[rank])
 
 
-def gather(obj, world):
+def gather(obj, world_size):
     """Every rank's obj, as a list on every rank (RNG states, so a resumed DDP run continues each stream)."""
-    if world == 1:
+    if world_size == 1:
         return [obj]
-    out = [None] * world
+    out = [None] * world_size
     dist.all_gather_object(out, obj)
     return out
 
@@ -186,10 +174,12 @@ def build_model(dev, a):
     statistics from the dataset file `a`, or from a sample of the world's training scenes."""
     if init_from == "resume":
         if not os.path.exists(ckpt_path()):
-            raise SystemExit(f"--init_from=resume: no checkpoint at {ckpt_path()} (set --out_dir to the run's folder)")
+            raise SystemExit(f"--init_from=resume: no checkpoint at {ckpt_path()} (set --out_dir to the "
+                             "run's folder)")
         model, ckpt = load_checkpoint(ckpt_path(), dev)
         if not isinstance(ckpt.get("numpy_rng"), list) or "optimizer" not in ckpt:
-            raise SystemExit(f"{ckpt_path()} holds no training state to resume from (was it written by train.py?)")
+            raise SystemExit(f"{ckpt_path()} holds no training state to resume from (was it written by "
+                             "train.py?)")
         return model, ckpt, ckpt["iter_num"]
     if init_from != "scratch":
         raise SystemExit(f"init_from must be 'scratch' or 'resume', got {init_from!r}")
@@ -200,25 +190,31 @@ def build_model(dev, a):
         offset = has_goal and (agent or a["observation.state"].shape[1] >= 2)
         dims = {k: v for k, v in episodes.file_dims(a).items() if k not in ("D_a", "D_s")}
         cfg = TBDConfig.from_dict({"words": words, "ground_colours": colours, "goal_query": has_goal,
-                                   "goal_offset": offset, "agent_query": agent, "D_a": int(a["action"].shape[1]),
+                                   "goal_offset": offset, "agent_query": agent,
+                                   "D_a": int(a["action"].shape[1]),
                                    "D_s": int(a["observation.state"].shape[1]), **dims, **model_overrides})
         model = TBDVLA(cfg).to(dev)
         st, act = a["observation.state"], a["action"]
         stats = episodes.file_stats(a)                    # LeRobot's dataset stats if the file carries them
-        model.set_stats(*lerobot_ranges(stats)) if stats else model.set_stats(st.min(0), st.max(0), act.min(0), act.max(0))
+        if stats:
+            model.set_stats(*lerobot_ranges(stats))
+        else:
+            model.set_stats(st.min(0), st.max(0), act.min(0), act.max(0))
         if is_master():
             print(f"dataset {dataset}: {len(act)} frames, {len(np.unique(a['episode_index']))} episodes, "
                   f"D_a={cfg.D_a}, D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: "
                   f"{'yes' if has_goal else 'no'}{f', colour labels: {len(colours)}' if colours else ''}")
         return model, None, 0
-    cfg = TBDConfig.from_dict({**reach2d.WORLD_OPTIONS[world], **({} if colour_queries else {"ground_colours": ()}),
+    cfg = TBDConfig.from_dict({**reach2d.WORLD_OPTIONS[world],
+                               **({} if colour_queries else {"ground_colours": ()}),
                                **model_overrides})
     model = TBDVLA(cfg).to(dev)
     # MinMax statistics from the training data (a sample of training scenes, not the eval seeds)
     s = reach2d.training_batch(np.random.default_rng(seed + 1), stats_samples, cfg.H_p, noise_frac, noise_std,
                                world=world)
     act = s["action"].reshape(-1, cfg.D_a)
-    model.set_stats(s["state"].min(0), s["state"].max(0), act.min(0), act.max(0))
+    state = s["observation.state"]
+    model.set_stats(state.min(0), state.max(0), act.min(0), act.max(0))
     return model, None, 0
 
 
@@ -229,7 +225,8 @@ def save(model, opt, it, rng, dev, world_size):
     cuda_rng = gather(torch.cuda.get_rng_state(dev).cpu(), world_size) if dev.startswith("cuda") else []
     if is_master():
         save_checkpoint(ckpt_path(), model, optimizer=opt.state_dict(), iter_num=it, numpy_rng=rngs[0],
-                        torch_rng=rngs[1], cuda_rng=cuda_rng, world_size=world_size, train_config=config_snapshot())
+                        torch_rng=rngs[1], cuda_rng=cuda_rng, world_size=world_size,
+                        train_config=config_snapshot())
 
 
 def evaluate(model, it, train_seconds, dev):
@@ -237,8 +234,10 @@ def evaluate(model, it, train_seconds, dev):
     model.eval()
     r = run_eval(model, eval_episodes, device=dev, world=world)
     model.train()
-    keys = ["success_rate", "episodes", "touched", "timeout", "timeout_near"] + ["obstacle"] * (world == "detour")
-    print("EVAL " + json.dumps({"iter": it, "train_seconds": train_seconds, **{k: r[k] for k in keys}}), flush=True)
+    keys = ["success_rate", "episodes", "touched", "timeout",
+            "timeout_near"] + ["obstacle"] * (world == "detour")
+    print("EVAL " + json.dumps({"iter": it, "train_seconds": train_seconds, **{k: r[k] for k in keys}}),
+          flush=True)
     return r
 
 
@@ -258,8 +257,10 @@ def final_evaluation(model, it, train_seconds, dev):
 
 
 def make_optimizer(policy, ckpt):
-    """AdamW over the policy's groups (weight decay on the matrices only), resumed from the checkpoint if any."""
-    opt = torch.optim.AdamW(policy.get_optim_params(weight_decay), lr=learning_rate, betas=(0.9, 0.95), fused=True)
+    """AdamW over the policy's groups (weight decay on the matrices only), resumed from the checkpoint if
+    any."""
+    opt = torch.optim.AdamW(policy.get_optim_params(weight_decay), lr=learning_rate, betas=(0.9, 0.95),
+                            fused=True)
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
     return opt
@@ -286,7 +287,8 @@ def main():
     torch.manual_seed(seed + rank)                            # different masks per rank from here on
     if ckpt is not None:
         if len(ckpt["numpy_rng"]) != world_size:
-            raise SystemExit(f"{ckpt_path()} was written by {len(ckpt['numpy_rng'])} processes; resume it with "
+            raise SystemExit(f"{ckpt_path()} was written by {len(ckpt['numpy_rng'])} processes; resume it "
+                             "with "
                              f"as many, not {world_size}")
         rng.bit_generator.state = ckpt["numpy_rng"][rank]
         torch.set_rng_state(ckpt["torch_rng"][rank])
@@ -308,9 +310,10 @@ def main():
         f"N_b={cfg.N_b}, device={dev}, threads={torch.get_num_threads()}"
         + (f", {world_size} processes" if world_size > 1 else ""))
     loss_fn = policy
-    if world_size > 1:                                        # DDP averages the gradients in forward's backward
+    # DDP averages the gradients in forward's backward
+    if world_size > 1:
         loss_fn = DDP(policy, device_ids=[dev] if dev.startswith("cuda") else None)
-    loss_fn = torch.compile(loss_fn) if compile else loss_fn       # the uncompiled model is what is saved
+    loss_fn = torch.compile(loss_fn) if torch_compile else loss_fn    # the uncompiled model is saved
     on = "cuda" if dev.startswith("cuda") else "cpu" if dev == "cpu" and cpu_bf16 else None
     autocast = torch.autocast(on, dtype=torch.bfloat16) if on else nullcontext()     # weights stay fp32
     toy = not dataset or str(a.get("world", "")) == "reach2d"      # held-out scenes to test it on
@@ -363,9 +366,6 @@ def config_snapshot():
     g = globals()
     return {k: g[k] for k in CONFIG_KEYS}
 
-
-CONFIG_KEYS = [k for k, v in list(globals().items()) if not k.startswith("_") and isinstance(v, (int, float, bool, str, dict))
-               and k == k.lower()]                      # the config block's globals, not the module's constants
 
 if __name__ == "__main__":
     cfg_dict = {k: globals()[k] for k in CONFIG_KEYS}

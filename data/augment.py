@@ -19,33 +19,40 @@ ANGLE = np.deg2rad(12.0)       # camera rotation: U(-ANGLE, ANGLE)
 SHIFT = 0.1                    # camera shift per axis, arena units: U(-SHIFT, SHIFT)
 ZOOM = 0.12                    # camera zoom: U(1 - ZOOM, 1 + ZOOM)
 BACKGROUND_MIX = 0.6           # background: up to this far from the training colour towards a random one
-NOISE, BLUR, JPEG = 12.0, 0.6, (50, 95)   # sensor: noise std U(0, NOISE), blur U(0, BLUR), JPEG quality U(*JPEG)
+# sensor: noise std U(0, NOISE), blur U(0, BLUR), JPEG quality U(*JPEG)
+NOISE, BLUR, JPEG = 12.0, 0.6, (50, 95)
 
 # instructions: "{v}" a verb phrase, "{c}" the colour, "{n}" a noun (reach2d.PHRASES are among them)
-VERBS = ("reach", "go to", "move to", "touch", "head to", "get to", "drive to", "steer to", "navigate to", "go over to")
+VERBS = ("reach", "go to", "move to", "touch", "head to", "get to", "drive to", "steer to", "navigate to",
+         "go over to")
 NOUNS = ("target", "one", "dot", "disc", "circle", "spot")
 FORMS = ("{v} the {c} {n}", "{v} the {n} that is {c}", "please {v} the {c} {n}", "{v} the {c} {n} please",
          "the {c} {n}", "can you {v} the {c} {n}", "now {v} the {c} {n}", "{c}", "{v} {c}")
 # held out from training, for the evaluation suite's "phrasing" rows (perturb.py)
 HELD_OUT_VERBS = ("approach", "make your way to", "find", "stop at", "park on")
 HELD_OUT_NOUNS = ("marker", "ball", "blob", "mark")
-HELD_OUT_FORMS = ("i want you to {v} the {c} {n}", "{v} that {c} {n} over there", "could you {v} the {c} {n} for me",
+HELD_OUT_FORMS = ("i want you to {v} the {c} {n}", "{v} that {c} {n} over there",
+                  "could you {v} the {c} {n} for me",
                   "your goal is to {v} the {c} {n}", "{v} the {n} coloured {c}")
-WORDS = tuple(sorted({w for p in VERBS + NOUNS + FORMS for w in p.split() if "{" not in w}))   # the training words
+# the training words
+WORDS = tuple(sorted({w for p in VERBS + NOUNS + FORMS for w in p.split() if "{" not in w}))
 
 
 def random_views(rng, n):
     """(angle [n], shift [n, 2], zoom [n]) for reach2d.render(view=...)."""
-    return (rng.uniform(-ANGLE, ANGLE, n), rng.uniform(-SHIFT, SHIFT, (n, 2)), rng.uniform(1 - ZOOM, 1 + ZOOM, n))
+    return (rng.uniform(-ANGLE, ANGLE, n), rng.uniform(-SHIFT, SHIFT, (n, 2)),
+            rng.uniform(1 - ZOOM, 1 + ZOOM, n))
 
 
 def random_backgrounds(rng, n, base):
-    """RGB [n, 3]: the training colour `base` moved up to BACKGROUND_MIX of the way to a random dark colour."""
+    """RGB [n, 3]: the training colour `base` moved up to BACKGROUND_MIX of the way to a random dark
+    colour."""
     return base + rng.uniform(0, BACKGROUND_MIX, (n, 1)) * (rng.uniform(0, 160, (n, 3)) - np.asarray(base))
 
 
 def degrade(image, noise, blur, quality):
-    """What a camera adds: uint8 image [H, W, 3] + noise [H, W, 3], a Gaussian blur of radius `blur`, then JPEG
+    """What a camera adds: uint8 image [H, W, 3] + noise [H, W, 3], a Gaussian blur of radius `blur`, then
+    JPEG
     at `quality` -> uint8 [H, W, 3]. Shared by the training augmentation and the evaluation's sensor level."""
     from PIL import Image, ImageFilter
     pil = Image.fromarray(np.clip(np.round(image.astype(np.float32) + noise), 0, 255).astype(np.uint8))
@@ -77,7 +84,8 @@ def made_up_word(rng):
 
 
 def rephrase(tasks, colours, rng, rephrase_frac, filler_frac):
-    """The instructions of a batch, a share rephrase_frac re-drawn by phrase() and a share filler_frac with one
+    """The instructions of a batch, a share rephrase_frac re-drawn by phrase() and a share filler_frac with
+    one
     made-up word inserted at a random place."""
     out = []
     for task, colour in zip(tasks, colours):

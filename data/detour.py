@@ -20,7 +20,8 @@ from data.world import OBS_RGB, R_OBS  # noqa: F401  (the obstacle's look, drawn
 
 # The margins set how closely the expert shaves the obstacle: 0.14 / 0.05 left it 0.09 (1.4 pixels) at the
 # closest, less than a trained policy's drift over the first chunk, so flank hits were most of its failures.
-# 0.20 / 0.10 leave a median 0.15 (2.4 pixels, at least 0.11) at the same episode length (README: The detour world).
+# 0.20 / 0.10 leave a median 0.15 (2.4 pixels, at least 0.11) at the same episode length (README: The detour
+# world).
 WAYPOINT = R_OBS + 0.20       # the expert heads for the point this far to the side of the obstacle's centre
 CLEAR = 0.10                  # ... until the straight line to the goal passes the obstacle with this margin
 BAND = 0.03                   # within this lateral distance of the symmetric line the coin picks the side
@@ -52,7 +53,8 @@ def detour_action(pos, vel, goal, obstacle, coin):
     chosen side; after that, for the goal."""
     _, normal = geometry(obstacle, goal)
     side = side_of(pos, obstacle, goal, coin)
-    aim = np.where(blocked(pos, goal, obstacle)[..., None], obstacle + side[..., None] * normal * WAYPOINT, goal)
+    aim = np.where(blocked(pos, goal, obstacle)[..., None],
+                   obstacle + side[..., None] * normal * WAYPOINT, goal)
     return W.expert_action(pos, vel, aim)
 
 
@@ -111,7 +113,9 @@ def _candidate(rng, n_targets):
 
 def sample_scenes(seeds, n_targets=W.N_TARGETS):
     """sample_scene for many seeds at once, with the expert check vectorized: the same scenes, faster."""
-    rngs, out, todo = [np.random.default_rng(int(s)) for s in seeds], [None] * len(seeds), list(range(len(seeds)))
+    rngs = [np.random.default_rng(int(s)) for s in seeds]
+    out = [None] * len(seeds)
+    todo = list(range(len(seeds)))
     for _ in range(1000):
         cands = {}
         for i in todo:                                        # draw until the geometry passes (no expert yet)

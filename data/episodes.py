@@ -15,13 +15,16 @@ One `.npz` file holds every frame of every episode, in episode order, with LeRob
                                               the offset to the goal from the image, not from the state)
     ground.xy          float32 [F, C, 2]      optional, with the next two: where each of C colours' target is
     ground.present     bool    [F, C]         whether that colour's target is in the scene
-    ground.colours     str     [C]            the C colour words (they become "where is the <colour>?" queries)
+    ground.colours     str     [C]            the C colour words (they become "where is the <colour>?"
+    queries)
     world              str     []             optional: "reach2d" lets train.py evaluate in closed loop
     stats.<feature>.min / .max  float32 [D]   optional, for observation.state and action: the tokenizer's
-                                              MinMax ranges (LeRobot's dataset stats), instead of the file's own
+                                              MinMax ranges (LeRobot's dataset stats), instead of the file's
+                                              own
 
 A training sample is one frame and the chunk of the next H_p actions of its episode; the steps past the
-episode's end are marked in `action_is_pad` (LeRobot's key): they carry no loss and are never read. Without `ground.goal` the model trains
+episode's end are marked in `action_is_pad` (LeRobot's key): they carry no loss and are never read. Without
+`ground.goal` the model trains
 without the grounding objective (goal_query=False). Positions in the ground.* keys are image coordinates:
 x from -1 (left edge) to 1 (right edge), y from -1 (bottom) to 1 (top); in the toy world these are also
 the world's coordinates. Training-time augmentation of recorded frames (`augment_frac`) turns and zooms the
@@ -38,7 +41,8 @@ import numpy as np
 from data import augment as A
 from data import reach2d as R
 
-REQUIRED = {"observation.state": np.float32, "action": np.float32, "episode_index": np.int64, "frame_index": np.int64}
+REQUIRED = {"observation.state": np.float32, "action": np.float32, "episode_index": np.int64,
+            "frame_index": np.int64}
 STATS = ("observation.state", "action")
 COLOUR_KEYS = ("ground.xy", "ground.present", "ground.colours")
 SHIFT_PX = 2
@@ -48,13 +52,15 @@ def camera_keys(a):
     """The image keys of a file: ['observation.image'], or its 'observation.images.<name>' keys (sorted)."""
     many = sorted(k for k in a if k.startswith("observation.images."))
     if ("observation.image" in a) == bool(many):
-        raise ValueError("an episode file holds either 'observation.image' (one camera) or 'observation.images.<name>' "
+        raise ValueError("an episode file holds either 'observation.image' (one camera) or "
+                         "'observation.images.<name>' "
                          f"keys (several), not {'both' if many else 'neither'}")
     return many or ["observation.image"]
 
 
 def file_dims(a):
-    """What a model trained on the file must match: D_a, D_s, the camera names ((): the one at 'observation.image')
+    """What a model trained on the file must match: D_a, D_s, the camera names ((): the one at
+    'observation.image')
     and, for that one square camera only, image_size (other images are resized at the model's input)."""
     cameras = tuple(k[len("observation.images."):] for k in camera_keys(a) if k != "observation.image")
     d = {"D_a": a["action"].shape[1], "D_s": a["observation.state"].shape[1], "cameras": cameras}
@@ -92,7 +98,8 @@ def load_episodes(path):
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
     except ValueError as e:                   # an array of Python objects: allow_pickle=False refuses it
-        raise ValueError(f"{path}: holds pickled (object) arrays; store strings as numpy str arrays ({e})") from None
+        raise ValueError(f"{path}: holds pickled (object) arrays; store strings as numpy str arrays "
+                         f"({e})") from None
     except Exception as e:                    # not a zip, or cut short
         raise ValueError(f"{path} is not a readable .npz episode file (not an .npz, or truncated): "
                          f"{type(e).__name__}: {e}") from None
@@ -124,16 +131,20 @@ def check(a, path="episodes"):
             raise ValueError(f"{path}: {key!r} must be uint8 [F, H, W, 3], got {img.dtype} {list(img.shape)}")
     img = a[cams[0]]
     if cams == ["observation.image"] and (img.shape[1] != img.shape[2] or img.shape[1] % 8):
-        raise ValueError(f"{path}: 'observation.image' must be [F, H, H, 3] with H a multiple of 8, got {list(img.shape)}")
+        raise ValueError(f"{path}: 'observation.image' must be [F, H, H, 3] with H a multiple of 8, got "
+                         f"{list(img.shape)}")
     for f in STATS if has_stats(a) else ():
         for q in ("min", "max"):
             key, D = f"stats.{f}.{q}", a[f].shape[1] if a[f].ndim == 2 else -1
-            if key not in a or a[key].dtype != np.float32 or a[key].shape != (D,) or not np.isfinite(a[key]).all():
+            ok = key in a and a[key].dtype == np.float32 and a[key].shape == (D,)
+            if not ok or not np.isfinite(a[key]).all():
                 raise ValueError(f"{path}: stats need finite float32 [{D}] arrays under every one of "
-                                 f"{[f'stats.{g}.{r}' for g in STATS for r in ('min', 'max')]}; {key!r} is not one")
+                                 f"{[f'stats.{g}.{r}' for g in STATS for r in ('min', 'max')]}; "
+                                 f"{key!r} is not one")
     for key, name in (("observation.state", "D_s"), ("action", "D_a")):
         if a[key].ndim != 2 or a[key].shape[1] < 1:
-            raise ValueError(f"{path}: {key!r} must be [F, {name}] with {name} >= 1, got {list(a[key].shape)}")
+            raise ValueError(f"{path}: {key!r} must be [F, {name}] with {name} >= 1, got "
+                             f"{list(a[key].shape)}")
     for key in ("ground.goal", "ground.agent"):
         if key in a and (a[key].dtype != np.float32 or a[key].shape != (F, 2)):
             raise ValueError(f"{path}: {key!r} must be float32 [F, 2]")
@@ -141,12 +152,14 @@ def check(a, path="episodes"):
         raise ValueError(f"{path}: 'ground.agent' is used with 'ground.goal' only")
     if any(k in a for k in COLOUR_KEYS):
         if not all(k in a for k in COLOUR_KEYS):
-            raise ValueError(f"{path}: the colour labels need all of {COLOUR_KEYS}, got {[k for k in COLOUR_KEYS if k in a]}")
+            raise ValueError(f"{path}: the colour labels need all of {COLOUR_KEYS}, got "
+                             f"{[k for k in COLOUR_KEYS if k in a]}")
         C = len(a["ground.colours"])
         if a["ground.colours"].dtype.kind != "U" or a["ground.colours"].ndim != 1 or C < 1:
             raise ValueError(f"{path}: 'ground.colours' must be a list of C >= 1 words")
         if a["ground.xy"].dtype != np.float32 or a["ground.xy"].shape != (F, C, 2):
-            raise ValueError(f"{path}: 'ground.xy' must be float32 [F={F}, C={C}, 2], got {a['ground.xy'].dtype} {list(a['ground.xy'].shape)}")
+            raise ValueError(f"{path}: 'ground.xy' must be float32 [F={F}, C={C}, 2], got "
+                             f"{a['ground.xy'].dtype} {list(a['ground.xy'].shape)}")
         if a["ground.present"].dtype != bool or a["ground.present"].shape != (F, C):
             raise ValueError(f"{path}: 'ground.present' must be bool [F={F}, C={C}]")
     ep, fr = a["episode_index"], a["frame_index"]
@@ -156,7 +169,8 @@ def check(a, path="episodes"):
             raise ValueError(f"{path}: episode {e}: its frames are not contiguous")
         if not np.array_equal(fr[rows], np.arange(len(rows))):
             raise ValueError(f"{path}: episode {e}: 'frame_index' must run 0, 1, 2, ...")
-        for key in ("observation.state", "action") + tuple(k for k in ("ground.goal", "ground.agent", "ground.xy") if k in a):
+        labels = tuple(k for k in ("ground.goal", "ground.agent", "ground.xy") if k in a)
+        for key in ("observation.state", "action") + labels:
             if not np.isfinite(a[key][rows]).all():
                 raise ValueError(f"{path}: episode {e}: {key!r} contains NaN or inf")
         if len(set(a["task"][rows])) != 1:
@@ -171,36 +185,35 @@ class EpisodeDataset:
         self.repoint_frac = repoint_frac if all(k in arrays for k in COLOUR_KEYS + ("ground.goal",)) else 0.0
         _, first, inverse, counts = np.unique(arrays["episode_index"], return_index=True, return_inverse=True,
                                               return_counts=True)
-        self.last = (first + counts - 1)[inverse]      # each frame's episode's last frame (episodes are contiguous)
+        # each frame's episode's last frame (episodes are contiguous)
+        self.last = (first + counts - 1)[inverse]
         self.dims = file_dims(arrays)                  # what a model trained on it must match
         self.cameras = self.dims["cameras"]            # (): the one camera at 'observation.image'
 
     def batch(self, rng, n):
-        """The same dict as reach2d.training_batch (ground_* only when the file has them)."""
+        """The same dict as reach2d.training_batch, LeRobot's keys (ground.* only when the file has them)."""
         idx = rng.integers(0, len(self.a["action"]), size=n)
         steps = idx[:, None] + np.arange(self.horizon)[None]                     # [n, H_p]
         pad = steps > self.last[idx][:, None]                                    # past the episode's end
         steps = np.minimum(steps, self.last[idx][:, None])     # a filler from the same episode, never read
-        out = {"state": self.a["observation.state"][idx], "action": self.a["action"][steps],
+        out = {"observation.state": self.a["observation.state"][idx], "action": self.a["action"][steps],
                "action_is_pad": pad, "task": [str(t) for t in self.a["task"][idx]]}
-        if self.cameras:                                    # several cameras: {name: [n, H, W, 3]}
-            out["images"] = {c: self.a[f"observation.images.{c}"][idx] for c in self.cameras}
-        else:
-            out["image"] = self.a["observation.image"][idx]
-        for key in ("ground.goal", "ground.agent", "ground.xy", "ground.present"):
-            if key in self.a:
-                out[key.replace(".", "_")] = self.a[key][idx]       # indexing by an array copies: safe to change
+        cams = camera_keys(self.a)
+        for key in cams + [k for k in ("ground.goal", "ground.agent", "ground.xy", "ground.present")
+                           if k in self.a]:
+            out[key] = self.a[key][idx]                 # indexing by an array copies: safe to change
         aug = rng.random(n) < self.augment_frac if self.augment_frac > 0 else np.zeros(n, bool)
         if aug.any() and self.cameras:                      # several cameras: sensor effects only, no shift
-            for x in out["images"].values():                # (which camera would the ground.* positions follow?)
-                x[aug] = A.random_sensor(x[aug], rng)
+            for key in cams:                                # (which camera would ground.* follow?)
+                out[key][aug] = A.random_sensor(out[key][aug], rng)
         elif aug.any():
             angle, _, zoom = A.random_views(rng, int(aug.sum()))         # the fresh path's rotation and zoom
-            turned = turn_images(out["image"][aug], angle, zoom)
+            turned = turn_images(out["observation.image"][aug], angle, zoom)
             shifted, moved = shift_images(turned, rng, SHIFT_PX)
-            out["image"][aug] = A.random_sensor(shifted, rng)
+            out["observation.image"][aug] = A.random_sensor(shifted, rng)
             view = R.camera((angle, np.zeros((len(angle), 2)), zoom), len(angle))
-            for key in ("ground_goal", "ground_agent", "ground_xy"):      # the drawn positions move with the image
+            # the drawn positions move with the image
+            for key in ("ground.goal", "ground.agent", "ground.xy"):
                 if key in out:
                     at = moved.reshape((-1,) + (1,) * (out[key].ndim - 2) + (2,))
                     out[key][aug] = np.clip(view(out[key][aug]) + at, -1, 1)
@@ -213,19 +226,19 @@ class EpisodeDataset:
 
 def repoint(batch, colours, rng, frac):
     """Re-point a share `frac` of a batch's instructions at another target in the scene, in place: the
-    colour word becomes another present colour's, ground_goal that target's position, and every action
+    colour word becomes another present colour's, ground.goal that target's position, and every action
     is marked padded (the recorded ones go to the old target). In a file each scene comes with one
     instruction, so its image alone tells the goal, and a run can learn that instead of the word."""
     for i in np.flatnonzero(rng.random(len(batch["task"])) < frac):
         words = batch["task"][i].split()
         named = [j for j, w in enumerate(words) if w in colours]
-        others = [c for c, on in zip(colours, batch["ground_present"][i]) if on and c not in words]
+        others = [c for c, on in zip(colours, batch["ground.present"][i]) if on and c not in words]
         if len(named) != 1 or not others:
             continue                                  # no single colour word, or no other target
         new = others[int(rng.integers(len(others)))]
         words[named[0]] = new
         batch["task"][i] = " ".join(words)
-        batch["ground_goal"][i] = batch["ground_xy"][i, colours.index(new)]
+        batch["ground.goal"][i] = batch["ground.xy"][i, colours.index(new)]
         batch["action_is_pad"][i] = True
 
 
@@ -304,7 +317,8 @@ def turn_images(images, angle, zoom):
     n, H, W = images.shape[:3]
     gx, gy = np.meshgrid((np.arange(W) + 0.5) / W * 2 - 1, 1 - (np.arange(H) + 0.5) / H * 2)   # pixel centres
     c, s = np.cos(angle)[:, None, None], np.sin(angle)[:, None, None]
-    x = (c * gx + s * gy) / zoom[:, None, None]                       # where each pixel looks: the inverse map
+    # where each pixel looks: the inverse map
+    x = (c * gx + s * gy) / zoom[:, None, None]
     y = (-s * gx + c * gy) / zoom[:, None, None]
     col = np.clip((x + 1) / 2 * W - 0.5, 0, W - 1)
     row = np.clip((1 - y) / 2 * H - 0.5, 0, H - 1)
@@ -324,12 +338,15 @@ def shift_images(images, rng, k):
     pad = np.pad(images, ((0, 0), (k, k), (k, k), (0, 0)), mode="edge")
     dy, dx = rng.integers(0, 2 * k + 1, (2, len(images)))
     out = np.stack([p[y: y + H, x: x + W] for p, y, x in zip(pad, dy, dx)])
-    return out, np.stack([(k - dx) * 2 / W, (dy - k) * 2 / H], -1).astype(np.float32)   # a crop further right moves it left
+    # a crop further right moves it left
+    return out, np.stack([(k - dx) * 2 / W, (dy - k) * 2 / H], -1).astype(np.float32)
 
 
 def build_reach2d(path, episodes=400, noise_frac=0.6, noise_std=0.02, seed=0, colour_labels=True):
-    """The toy world's demonstrations in this format: expert rollouts from training seeds (colour_labels=False:
-    without the optional ground.agent, ground.xy, ground.present and ground.colours, as the file was before)."""
+    """The toy world's demonstrations in this format: expert rollouts from training seeds
+    (colour_labels=False:
+    without the optional ground.agent, ground.xy, ground.present and ground.colours, as the file was
+    before)."""
     rng = np.random.default_rng(seed)
     cols = {k: [] for k in ("observation.image", "observation.state", "action", "task", "episode_index",
                             "frame_index", "ground.goal", "ground.agent", "ground.xy", "ground.present")}
@@ -340,10 +357,12 @@ def build_reach2d(path, episodes=400, noise_frac=0.6, noise_std=0.02, seed=0, co
         for t in range(R.MAX_STEPS):
             a = env.expert()                                        # the label: the clean expert's action
             xy, present = R.grounding_labels(env.scene["targets"][None], [env.scene["colours"]])
-            for k, v in (("observation.image", obs["observation.image"]), ("observation.state", obs["observation.state"]),
+            for k, v in (("observation.image", obs["observation.image"]),
+                         ("observation.state", obs["observation.state"]),
                          ("action", a.astype(np.float32)), ("task", obs["task"]), ("episode_index", e),
                          ("frame_index", t), ("ground.goal", env.goal.astype(np.float32)),
-                         ("ground.agent", env.pos.astype(np.float32)), ("ground.xy", xy[0]), ("ground.present", present[0])):
+                         ("ground.agent", env.pos.astype(np.float32)), ("ground.xy", xy[0]),
+                         ("ground.present", present[0])):
                 cols[k].append(v)
             obs, _, term, trunc, _ = env.step(a + noisy * rng.normal(0, noise_std, 2))
             if term or trunc:

@@ -30,7 +30,8 @@ def camera_view(level):
 
 
 def push_start(start, level):
-    """Move the start outwards, away from the centre: beyond the training starts ([-0.9, 0.9]^2) from level 2."""
+    """Move the start outwards, away from the centre: beyond the training starts ([-0.9, 0.9]^2) from level
+    2."""
     return np.clip(start * (1 + 0.06 * level), -0.99, 0.99)
 
 
@@ -46,7 +47,8 @@ def perturb_task(task, colour, level, seed):
         return task
     rng = np.random.default_rng(seed)
     phrase = UNSEEN_PHRASES[int(rng.integers(len(UNSEEN_PHRASES)))]
-    word = {1: colour, 2: SYNONYMS[colour], 3: _typo(colour, rng), 4: SYNONYMS[colour], 5: _typo(colour, rng)}[level]
+    word = {1: colour, 2: SYNONYMS[colour], 3: _typo(colour, rng), 4: SYNONYMS[colour],
+            5: _typo(colour, rng)}[level]
     return task.replace(colour, word) if level in (2, 3) else phrase.format(word)
 
 
@@ -56,11 +58,14 @@ def held_out_task(colour, level, seed):
     in the colour."""
     rng = np.random.default_rng(seed)
     held = {"verbs": A.HELD_OUT_VERBS, "nouns": A.HELD_OUT_NOUNS}
-    with_both = tuple(f for f in A.FORMS if "{v}" in f and "{n}" in f)        # forms that use a verb and a noun
-    parts = {1: {"forms": A.HELD_OUT_FORMS}, 2: dict(held, forms=with_both)}.get(level, dict(held, forms=A.HELD_OUT_FORMS))
+    # forms that use a verb and a noun
+    with_both = tuple(f for f in A.FORMS if "{v}" in f and "{n}" in f)
+    parts = {1: {"forms": A.HELD_OUT_FORMS}, 2: dict(held, forms=with_both)}
+    parts = parts.get(level, dict(held, forms=A.HELD_OUT_FORMS))
     task = A.phrase(_typo(colour, rng) if level == 5 else colour, rng, **parts)
     if level == 4:                              # as typed: "Hey, could you find the RED marker for me?"
-        task = "Hey, " + " ".join(w.upper() if w == colour else w for w in task.split()) + "?!."[int(rng.integers(3))]
+        shouted = " ".join(w.upper() if w == colour else w for w in task.split())
+        task = "Hey, " + shouted + "?!."[int(rng.integers(3))]
     return task
 
 

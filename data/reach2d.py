@@ -19,20 +19,24 @@ import numpy as np
 from data import augment, detour
 from data.world import (  # noqa: F401  (the shared part, re-exported: R.IMG, R.render, ...)
     AGENT_RGB, AMAX, BACKGROUND, COLOUR_NAMES, COLOURS, HOLD, IMG, MAX_STEPS, N_TARGETS, PHRASES, R_AGENT,
-    R_TARGET, TRAIN_SEED_MIN, V_STOP, VMAX, camera, camera_zoom, clip_speed, expert_action, render, sample_scene, seg_dist)
+    R_TARGET, TRAIN_SEED_MIN, V_STOP, VMAX, camera, camera_zoom, clip_speed, expert_action, render,
+    sample_scene, seg_dist)
 
 # instruction words: the scenes' phrases, the training-time phrasings (data/augment.py) and the colours
-VOCAB = tuple(sorted({w for p in PHRASES for w in p.format("").split()} | set(augment.WORDS) | set(COLOUR_NAMES)))
+PHRASE_WORDS = {w for p in PHRASES for w in p.format("").split()}
+VOCAB = tuple(sorted(PHRASE_WORDS | set(augment.WORDS) | set(COLOUR_NAMES)))
 WORLDS = ("reach2d", "detour")
 # the model options this world trains with: its words, and the optional grounding part of the prompt
 # (agent_query: the offset to the goal is taken from where the image shows the agent, not from the state)
-MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True, agent_query=True)
+MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True,
+                     agent_query=True)
 # the detour world also asks "where is the obstacle?" (and states its offset from the agent), uses a wider and
 # deeper model, decodes each token's most likely bin, one token per step, and executes one block (H_a = m = 4)
 # before it re-plans: there each beats the Reach2D choice (docs/results.md, the detour world; on Reach2D
 # H_a = 4 gains nothing clean and loses background robustness, docs/results.md, "One block per chunk")
 WORLD_OPTIONS = {"reach2d": MODEL_OPTIONS,
-                 "detour": dict(MODEL_OPTIONS, obstacle_query=True, d_model=96, n_layer=4, decoding="argmax", n_d=8,
+                 "detour": dict(MODEL_OPTIONS, obstacle_query=True, d_model=96, n_layer=4,
+                                decoding="argmax", n_d=8,
                                 H_a=4)}
 
 
@@ -50,7 +54,8 @@ class Reach2D:
         if world != "reach2d" and perturb is not None:
             raise ValueError("the perturbation suite runs on the default world only")
         if start_offset and world != "detour":
-            raise ValueError("start_offset moves the start off the detour world's symmetric line; world must be 'detour'")
+            raise ValueError("start_offset moves the start off the detour world's symmetric line; world must "
+                             "be 'detour'")
         self.world, self.perturb, self.scene, self.start_offset = world, perturb, None, start_offset
         self.max_steps = max_steps or (detour.MAX_STEPS if world == "detour" else MAX_STEPS)
 
@@ -60,7 +65,8 @@ class Reach2D:
             self.scene = s = detour.sample_scene(seed)
             if self.start_offset:
                 _, normal = detour.geometry(s["obstacle"], s["targets"][s["goal"]])
-                self.scene = dict(s, start=np.clip(s["start"] + s["coin"] * self.start_offset * normal, -1, 1))
+                self.scene = dict(s,
+                                  start=np.clip(s["start"] + s["coin"] * self.start_offset * normal, -1, 1))
         else:
             self.scene = sample_scene(seed) if p is None else p.scene(seed)
         self.seed = seed
@@ -87,7 +93,8 @@ class Reach2D:
 
     def expert(self):
         if "obstacle" in self.scene:
-            return detour.detour_action(self.pos, self.vel, self.goal, self.scene["obstacle"], self.scene["coin"])
+            return detour.detour_action(self.pos, self.vel, self.goal, self.scene["obstacle"],
+                                        self.scene["coin"])
         return expert_action(self.pos, self.vel, self.goal)
 
     def step(self, action):
@@ -105,7 +112,8 @@ class Reach2D:
         d = np.linalg.norm(self.scene["targets"] - self.pos, axis=-1)
         touched = any(d[j] < R_TARGET for j in range(len(d)) if j != self.scene["goal"])
         hit = False
-        if "obstacle" in self.scene:                               # the whole step, so no step jumps across it
+        # the whole step, so no step jumps across it
+        if "obstacle" in self.scene:
             hit = bool(seg_dist(self.scene["obstacle"], prev, self.pos) < detour.R_OBS)
             touched = touched or hit
         at_rest = d[self.scene["goal"]] < R_TARGET and np.linalg.norm(self.vel) < V_STOP
@@ -113,7 +121,8 @@ class Reach2D:
         success = self.rest >= HOLD and not touched
         terminated = success or touched
         truncated = not terminated and self.t >= self.max_steps
-        info = {"is_success": bool(success), "touched_distractor": bool(touched and not hit), "hit_obstacle": hit}
+        info = {"is_success": bool(success), "touched_distractor": bool(touched and not hit),
+                "hit_obstacle": hit}
         return self._obs(), float(success), bool(terminated), bool(truncated), info
 
 
@@ -130,19 +139,23 @@ def grounding_labels(targets, colours):
 
 
 def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_frac=0.3, rest_steps=4,
-                   prefix_frac=0.0, prefix_max=8, prefix_noise=0.0, world="reach2d", labels="clean", augment_frac=0.0,
+                   prefix_frac=0.0, prefix_max=8, prefix_noise=0.0, world="reach2d", labels="clean",
+                   augment_frac=0.0,
                    rephrase_frac=0.0, filler_frac=0.0):
     """`n` fresh training samples from training seeds: one random frame of one rollout per scene.
 
     The frame's time is uniform over the scene's approach time plus `rest_steps`, so frames of an agent
     already parked on the target stay rare (a fixed window of 40 steps made half the frames "at rest",
-    and the policy learned to stand still). A fraction `noise_frac` of the rollouts are driven by the expert plus Gaussian action noise, so the
+    and the policy learned to stand still). A fraction `noise_frac` of the rollouts are driven by the expert
+    plus Gaussian action noise, so the
     policy sees states off the expert's path; in a fraction `random_vel_frac` of the frames the velocity
     is replaced by a random one, so that the velocity alone never tells the next action (without it the
-    policy learned to continue its own velocity: the copycat shortcut of behaviour cloning). The labels are always the clean expert's next `horizon`
+    policy learned to continue its own velocity: the copycat shortcut of behaviour cloning). The labels are
+    always the clean expert's next `horizon`
     actions from the frame's state.
 
-    Training-time real-time chunking: in a fraction `prefix_frac` of the samples the first d ~ U{1..prefix_max}
+    Training-time real-time chunking: in a fraction `prefix_frac` of the samples the first d ~
+    U{1..prefix_max}
     timesteps of the chunk are a given prefix (`prefix_steps` = d; 0 elsewhere), as the frozen, already
     executed actions are at inference. With prefix_noise = 0 the prefix is the expert's own; with
     prefix_noise > 0 it comes from a perturbed expert (a constant offset and per-step noise, each with a
@@ -152,11 +165,12 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
     of the next `horizon` states the rollout itself (noise included) goes through.
     augment_frac: the share of samples seen through a random camera, background and sensor; rephrase_frac and
     filler_frac: the shares of instructions re-drawn and given a made-up word (data/augment.py).
-    Returns numpy arrays: image [n, IMG, IMG, 3] uint8, state [n, 4], action [n, horizon, 2], and the
-    grounding answers as the image shows them (in the camera's coordinates; the world's without a view):
-    ground_xy [n, C, 2] per palette colour, ground_present [n, C], ground_goal [n, 2] for the named target,
-    ground_agent [n, 2] for the agent (and, on the detour world, ground_obstacle [n, 2]); goal [n, 2] is the
-    named target in the world, task the instructions.
+    Returns numpy arrays under LeRobot's keys (the model's batch, before torch): observation.image
+    [n, IMG, IMG, 3] uint8, observation.state [n, 4], action [n, horizon, 2], task (the instructions),
+    action.prefix_steps [n], and the grounding answers as the image shows them (in the camera's
+    coordinates; the world's without a view): ground.xy [n, C, 2] per palette colour, ground.present
+    [n, C], ground.goal [n, 2] for the named target, ground.agent [n, 2] for the agent (and, on the detour
+    world, ground.obstacle [n, 2]); goal [n, 2] is the named target in the world (for analyses).
     world="detour": detour scenes, each rolled out and labelled by the expert
     on its own scene's side (data/detour.py).
     """
@@ -202,7 +216,8 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
         image[aug] = augment.random_sensor(image[aug], rng)
     tasks = [s["task"] for s in scenes]
     if rephrase_frac > 0 or filler_frac > 0:
-        tasks = augment.rephrase(tasks, [s["colours"][s["goal"]] for s in scenes], rng, rephrase_frac, filler_frac)
+        tasks = augment.rephrase(tasks, [s["colours"][s["goal"]] for s in scenes], rng, rephrase_frac,
+                                 filler_frac)
     prefix, offset, jitter = np.zeros(n, np.int64), np.zeros((n, 2)), np.zeros((n, 1))
     if prefix_frac > 0:                         # no extra draws otherwise: the default stream stays as it was
         prefix = np.where(rng.random(n) < prefix_frac, rng.integers(1, prefix_max + 1, n), 0)
@@ -215,13 +230,19 @@ def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_f
             a = a + (t < prefix)[:, None] * (offset + jitter * rng.normal(size=(n, 2)))
         a = clip_speed(a)
         actions.append(a)
-        if labels == "recorded":                # the rollout goes on with its own noise; the label stays clean
+        # the rollout goes on with its own noise; the label stays clean
+        if labels == "recorded":
             a = clip_speed(a + noisy * rng.normal(0, noise_std, size=a.shape))
         p, v = np.clip(p + a, -1, 1), a
     xy, present = grounding_labels(targets, colours)
-    drawn = lambda p: np.clip(p if view is None else camera(view, n)(p), -1, 1).astype(np.float32)   # as the image shows
-    return dict(image=image, state=state.astype(np.float32), action=np.stack(actions, 1).astype(np.float32),
-                ground_xy=np.where(present[..., None], drawn(xy), 0.0).astype(np.float32), ground_present=present,
-                ground_goal=drawn(goal), ground_agent=drawn(pos), goal=goal.astype(np.float32), task=tasks,
-                prefix_steps=prefix, **({} if obstacles is None else {"ground_obstacle": drawn(obstacles)}))
+    # as the image shows
+    drawn = lambda p: np.clip(p if view is None else camera(view, n)(p), -1, 1).astype(np.float32)
+    out = {"observation.image": image, "observation.state": state.astype(np.float32),
+           "action": np.stack(actions, 1).astype(np.float32), "task": tasks, "action.prefix_steps": prefix,
+           "ground.xy": np.where(present[..., None], drawn(xy), 0.0).astype(np.float32),
+           "ground.present": present, "ground.goal": drawn(goal), "ground.agent": drawn(pos),
+           "goal": goal.astype(np.float32)}
+    if obstacles is not None:
+        out["ground.obstacle"] = drawn(obstacles)
+    return out
 

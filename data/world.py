@@ -106,7 +106,8 @@ def render(pos, targets, colours, background=BACKGROUND, view=None, obstacles=No
     """
     pos, targets = np.asarray(pos, np.float32), np.asarray(targets, np.float32)
     n = pos.shape[0]
-    px = ((np.arange(IMG) + 0.5) / IMG * 2 - 1).astype(np.float32)                     # pixel centres in arena units
+    # pixel centres in arena units
+    px = ((np.arange(IMG) + 0.5) / IMG * 2 - 1).astype(np.float32)
     gx, gy = np.meshgrid(px, -px)                                  # image row 0 is the top (y = +1)
     img = np.empty((n, IMG, IMG, 3), np.float32)
     img[:] = np.asarray(background, np.float32).reshape(-1, 1, 1, 3)
@@ -139,5 +140,6 @@ def camera(view, n):
     angle = np.broadcast_to(np.asarray(view[0], np.float32), (n,))
     shift = np.broadcast_to(np.asarray(view[1], np.float32), (n, 2))
     c, s = np.cos(angle), np.sin(angle)
-    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2) * camera_zoom(view, n)[:, None, None]  # [N, 2, 2]
+    # [N, 2, 2]
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2) * camera_zoom(view, n)[:, None, None]
     return lambda p: np.einsum("nij,n...j->n...i", rot, p) + shift.reshape((n,) + (1,) * (p.ndim - 2) + (2,))

@@ -3,6 +3,7 @@
     python docs/figures.py            # writes docs/mask.png (the default config's layout)
     python docs/figures.py --P=6 --K=3 --B=2 --out=/tmp/mask.png   # a small layout, easier to read
     python docs/figures.py --curve=runs/s0.log,runs/s1.log,runs/s2.log   # docs/training_curve.png
+    python docs/figures.py --latency_table=runs/latency.json      # docs/latency.png (bench.py --part=latency)
 
 A curve is read from the EVAL lines of `python train.py --eval_interval=500` logs (success on the held-out
 seeds against seconds of training, evaluations excluded). The rollout GIFs come from `sample.py --gif`;
@@ -15,10 +16,20 @@ import json
 import os
 import sys
 
-from PIL import Image, ImageDraw
+from PIL import Image, ImageDraw, ImageFont
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from tbd_vla import TBDConfig, block_diffusion_mask, prompt_layout  # noqa: E402
+
+FONT = ImageFont.load_default(size=13)      # the default size runs words together
+
+
+def draw_on(img):
+    """An ImageDraw whose text uses FONT."""
+    d = ImageDraw.Draw(img)
+    d.font = FONT
+    return d
+
 
 REGIONS = (("prefix", (70, 110, 170)), ("clean", (60, 150, 90)), ("noisy", (200, 110, 50)))
 
@@ -31,7 +42,7 @@ def draw_mask(P, K, B, path, cell=None):
     cell = cell or max(3, 600 // L)
     margin = 70
     img = Image.new("RGB", (margin + L * cell + 10, margin + L * cell + 10), "white")
-    d = ImageDraw.Draw(img)
+    d = draw_on(img)
     region = lambda i: 0 if i < P else 1 if i < P + K * B else 2
     for q in range(L):
         for k in range(L):
@@ -48,11 +59,12 @@ def draw_mask(P, K, B, path, cell=None):
         mid = margin + (a + b) * cell // 2
         d.text((mid - 3 * len(name), margin - 30), name, fill=rgb)      # key regions, along the top
         d.text((4, mid - 5), name, fill=rgb)                            # query regions, down the side
-    names = ["anchor"] + [f"x0[{j}]" for j in range(K - 1)] + [f"xt[{j}]" for j in range(K)]
+    names = ["s"] + [f"x0[{j}]" for j in range(K - 1)] + [f"xt[{j}]" for j in range(K)]
     for j, name in enumerate(names):                  # what each block slot holds (temporal_shift)
         d.text((margin + (P + j * B) * cell + 2, margin - 14), name, fill="black")
-    d.text((margin, 8), f"block_diffusion_mask(P={P}, K={K}, B={B}): row = query, column = key, "
-                        "filled = may attend", fill="black")
+    d.text((margin, 4), f"block_diffusion_mask(P={P}, K={K}, B={B}): row = query, column = key,",
+           fill="black")
+    d.text((margin, 20), "filled = may attend; s = the anchor block", fill="black")
     img.save(path)
     return L
 
@@ -67,7 +79,7 @@ def draw_curve(logs, path, W=640, H=400):
         runs.append([(0.0, 0.0)] + [(e["train_seconds"], e["success_rate"]) for e in evals])
     x_max = max(t for run in runs for t, _ in run) * 1.05
     img = Image.new("RGB", (W, H), "white")
-    d = ImageDraw.Draw(img)
+    d = draw_on(img)
     x0, y0, x1, y1 = 60, 30, W - 20, H - 50
     px = lambda t: x0 + (x1 - x0) * t / x_max
     py = lambda s: y1 - (y1 - y0) * s
@@ -83,7 +95,8 @@ def draw_curve(logs, path, W=640, H=400):
         rgb = colours[i % len(colours)]
         d.line([(px(t), py(s)) for t, s in run], fill=rgb, width=2)
         d.text((x0 + 10, y0 + 10 + 14 * i), os.path.splitext(os.path.basename(log))[0], fill=rgb)
-    d.text((x0, 8), "success on held-out seeds 0-199 against seconds of training (evaluations excluded)", fill="black")
+    d.text((x0, 8), "success on held-out seeds 0-199 against seconds of training (evaluations excluded)",
+           fill="black")
     img.save(path)
 
 
@@ -91,10 +104,13 @@ def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
     """Naive switching (left) and RTC (right) under `latency` steps of delay, the same episodes side by side,
     one frame per environment step. White: the path so far. A new chunk is planned `latency` steps before the
     queue runs out, and drawn from where the agent is then: grey, its first `latency` timesteps, which the
-    agent executes from the previous chunk meanwhile; orange, the H_a timesteps it executes after them. Under RTC the grey
-    dots are in-painted (hard-frozen to the executed actions, paper Sec. on real-time chunking), so they lie on
+    agent executes from the previous chunk meanwhile; orange, the H_a timesteps it executes after them. Under
+    RTC the grey
+    dots are in-painted (hard-frozen to the executed actions, paper Sec. on real-time chunking), so they lie
+    on
     the white path and the new plan starts where the agent is; under naive switching they were decoded freely.
-    Returns, per rule, the largest distance between a grey dot and the position the agent actually had then."""
+    Returns, per rule, the largest distance between a grey dot and the position the agent actually had
+    then."""
     import numpy as np
     from data import reach2d
     from policy import TBDPolicy
@@ -108,7 +124,8 @@ def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
         runs = []
         for mode in ("naive", "rtc"):
             env = reach2d.Reach2D(world=world)
-            runs.append(dict(mode=mode, env=env, obs=env.reset(int(seed)), done=False, status="", trail=[env.pos.copy()],
+            runs.append(dict(mode=mode, env=env, obs=env.reset(int(seed)), done=False, status="",
+                             trail=[env.pos.copy()],
                              policy=TBDPolicy(model, latency=latency, rtc=mode), plan=None))
         while not all(r["done"] for r in runs):
             panels = []
@@ -119,21 +136,24 @@ def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
                     action = pol.select_action(to_batch([r["obs"]], "cpu"))[0].numpy()
                     if pol.chunks > chunks:                  # a new chunk, planned where the agent is now
                         start = pol.last["start"]
-                        plan = r["trail"][-1] + np.cumsum(pol.last["actions"][0].float().numpy(), 0)   # [H, D_a]
+                        # [H, D_a]
+                        plan = r["trail"][-1] + np.cumsum(pol.last["actions"][0].float().numpy(), 0)
                         r["plan"] = (plan[:start], plan[start: start + pol.H_a])
                         r["check"] = (len(r["trail"]), plan[:start])
                     r["obs"], _, terminated, truncated, info = env.step(action)
                     r["trail"].append(env.pos.copy())
                     t1, prefix = r.get("check", (0, []))
-                    if len(prefix) and len(r["trail"]) == t1 + len(prefix):   # the queued prefix has been walked
+                    # the queued prefix has been walked
+                    if len(prefix) and len(r["trail"]) == t1 + len(prefix):
                         walked = np.array(r["trail"][t1:])                      # [start, D_a]
                         gaps[r["mode"]] = max(gaps[r["mode"]], float(np.abs(prefix - walked).max()))
                     r["done"] = terminated or truncated
                     if r["done"]:
-                        r["status"] = ("success" if info["is_success"] else "obstacle hit" if info.get("hit_obstacle")
-                                       else "touched a distractor" if info["touched_distractor"] else "timeout")
+                        failed = "touched a distractor" if info["touched_distractor"] else "timeout"
+                        failed = "obstacle hit" if info.get("hit_obstacle") else failed
+                        r["status"] = "success" if info["is_success"] else failed
                 img = Image.fromarray(r["obs"]["observation.image"]).resize((size, size), Image.NEAREST)
-                d = ImageDraw.Draw(img)
+                d = draw_on(img)
                 for xy in r["trail"]:
                     x, y = to_px(xy)
                     d.ellipse([x - 1, y - 1, x + 1, y + 1], fill=(255, 255, 255))
@@ -142,7 +162,9 @@ def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
                         for xy in part:
                             x, y = to_px(xy)
                             d.ellipse([x - 2, y - 2, x + 2, y + 2], outline=rgb)
-                d.text((2, 2), f"{'RTC' if r['mode'] == 'rtc' else 'naive'}, latency {latency}  t={env.t}  {r['status']}",
+                d.text((2, 2),
+                       f"{'RTC' if r['mode'] == 'rtc' else 'naive'}, latency {latency}  t={env.t}  "
+                       f"{r['status']}",
                        fill=(255, 255, 255))
                 panels.append(img)
             frame = Image.new("RGB", (2 * size + 4, size), "white")
@@ -151,7 +173,32 @@ def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
             frames.append(frame)
         frames.extend([frames[-1]] * 8)                      # hold each episode's end
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=150, loop=0)
-    return gaps     # per rule: the largest distance of a re-plan's first `latency` planned positions from the path
+    # per rule: the largest distance of a re-plan's first `latency` planned positions from the path
+    return gaps
+
+
+def draw_latency(results, path, size=(420, 300)):
+    """Success against latency, one line per mode: results {latency: [no RTC, naive, RTC]} (the table
+    that `python bench.py --part=latency` writes)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    img = Image.new("RGB", size, "white")
+    d = draw_on(img)
+    x0, y0, x1, y1 = 50, 20, size[0] - 20, size[1] - 40
+    d.rectangle([x0, y0, x1, y1], outline="black")
+    Ls = sorted(results)
+    px = lambda L: x0 + (x1 - x0) * (L - Ls[0]) / max(1, Ls[-1] - Ls[0])
+    py = lambda s: y1 - (y1 - y0) * s
+    for s in (0, 0.5, 1):
+        d.text((8, py(s) - 6), f"{s:.0%}", fill="black")
+    for L in Ls:
+        d.text((px(L) - 3, y1 + 6), str(L), fill="black")
+    d.text(((x0 + x1) // 2 - 40, size[1] - 18), "latency (steps)", fill="black")
+    for i, (name,
+            rgb) in enumerate((("no RTC", (200, 40, 40)), ("naive", (230, 150, 0)), ("RTC", (30, 120, 220)))):
+        pts = [(px(L), py(results[L][i])) for L in Ls]
+        d.line(pts, fill=rgb, width=2)
+        d.text((x0 + 8, y1 - 48 + 14 * i), name, fill=rgb)               # legend, bottom left
+    img.save(path)
 
 
 def main(argv=None):
@@ -160,17 +207,28 @@ def main(argv=None):
     ap.add_argument("--P", type=int, default=prompt_layout(cfg)["placeholders"].stop)
     ap.add_argument("--K", type=int, default=cfg.H_p // cfg.m)
     ap.add_argument("--B", type=int, default=cfg.m * cfg.D_a)
-    ap.add_argument("--out", default=None, help="default: docs/mask.png, or docs/training_curve.png with --curve")
-    ap.add_argument("--curve", default="", help="comma-separated train.py logs: draw the training curve instead")
-    ap.add_argument("--latency_gif", default="", help="a checkpoint: draw docs/latency.gif (naive against RTC) instead")
+    ap.add_argument("--out", default=None,
+                    help="default: docs/mask.png, or docs/training_curve.png with --curve")
+    ap.add_argument("--curve", default="",
+                    help="comma-separated train.py logs: draw the training curve instead")
+    ap.add_argument("--latency_gif", default="",
+                    help="a checkpoint: draw docs/latency.gif (naive against RTC) instead")
     ap.add_argument("--world", default="detour", help="--latency_gif: the world")
     ap.add_argument("--latency", type=int, default=4, help="--latency_gif: the delay, in environment steps")
-    ap.add_argument("--gif_seeds", default="0,1", help="--latency_gif: comma-separated held-out episode seeds")
+    ap.add_argument("--latency_table", default="",
+                    help="bench.py --part=latency's table (runs/latency.json): draw docs/latency.png instead")
+    ap.add_argument("--gif_seeds", default="0,1",
+                    help="--latency_gif: comma-separated held-out episode seeds")
     a = ap.parse_args(argv)
     here = os.path.dirname(os.path.abspath(__file__))
     if a.latency_gif:
         out = a.out or os.path.join(here, "latency.gif")
         draw_latency_gif(a.latency_gif, out, [int(x) for x in a.gif_seeds.split(",")], a.latency, a.world)
+        print(f"wrote {out}")
+        return
+    if a.latency_table:
+        out = a.out or os.path.join(here, "latency.png")
+        draw_latency({int(k): v for k, v in json.load(open(a.latency_table)).items()}, out)
         print(f"wrote {out}")
         return
     if a.curve:

@@ -48,15 +48,18 @@ def make_model(seed=0, **kw):
     # Non-trivial normalization statistics, different for state and actions, so that a dropped
     # denormalize or the state's ranges used for actions show up in every model-level test.
     c = model.cfg
-    model.set_stats([-1.5] * c.D_s, [2.0] * c.D_s, [-0.3 - 0.1 * i for i in range(c.D_a)], [0.2 + 0.1 * i for i in range(c.D_a)])
+    model.set_stats([-1.5] * c.D_s, [2.0] * c.D_s, [-0.3 - 0.1 * i for i in range(c.D_a)],
+                    [0.2 + 0.1 * i for i in range(c.D_a)])
     return model
 
 
 def make_obs(cfg, n=3, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return {"observation.image": torch.randint(0, 256, (n, cfg.image_size, cfg.image_size, 3), generator=g, dtype=torch.uint8),
+    return {"observation.image": torch.randint(0, 256, (n, cfg.image_size, cfg.image_size, 3), generator=g,
+                                               dtype=torch.uint8),
             "observation.state": torch.rand(n, cfg.D_s, generator=g) * 2 - 1,
-            "task": ["reach the red target", "reach the blue target", "reach the 红 target"][:n] + ["reach"] * max(0, n - 3)}
+            "task": ["reach the red target", "reach the blue target",
+                     "reach the 红 target"][:n] + ["reach"] * max(0, n - 3)}
 
 
 @pytest.fixture

@@ -11,8 +11,10 @@ def test_images_in_neither_convention_or_out_of_range_are_refused_by_name(model,
     chw = img.permute(0, 3, 1, 2).float() / 255                         # float [N, 3, H, W] in [0, 1]
     nan = chw.clone()
     nan[0, 0, 0, 0] = float("nan")
-    for image, msg in ((img[0], "must be a tensor"), (img.float() / 255, "channels-first"), (img[..., :1], "must be RGB"),
-                       (chw * 255, r"must lie in \[0, 1\]"), (nan, "NaN or inf"), (img.int(), "uint8 or floating point"),
+    for image, msg in ((img[0], "must be a tensor"), (img.float() / 255, "channels-first"),
+                       (img[..., :1], "must be RGB"),
+                       (chw * 255, r"must lie in \[0, 1\]"), (nan, "NaN or inf"),
+                       (img.int(), "uint8 or floating point"),
                        (img.numpy(), "must be a tensor")):
         with pytest.raises(ValueError, match=msg):
             decode(model, {**obs, "observation.image": image})
@@ -47,7 +49,8 @@ def test_empty_or_too_long_instruction(model, obs):
 
 
 @pytest.mark.parametrize("kw, msg", [(dict(H_p=15), "not divisible by m"), (dict(H_a=17), "H_a=17"),
-                                     (dict(n_d=9), "n_d=9"), (dict(decoding="median"), "decoding"), (dict(mode_window=-1), "mode_window"),
+                                     (dict(n_d=9), "n_d=9"), (dict(decoding="median"), "decoding"),
+                                     (dict(mode_window=-1), "mode_window"),
                                      (dict(unknown_buckets=0), "unknown_buckets"),
                                      (dict(mask_rule="sometimes"), "mask_rule")])
 def test_configs_that_do_not_fit_are_refused(kw, msg):
@@ -85,7 +88,9 @@ def test_the_computed_offset_needs_a_position_in_the_state():
         make_model(D_s=1)
     plain = make_model(D_s=1, goal_offset=False)                     # without the offset, D_s = 1 is fine
     obs = make_obs(plain.cfg)
-    assert torch.isfinite(batch_loss(plain, {**obs, "action": torch.zeros(3, 16, 2), "ground.goal": torch.zeros(3, 2)})["loss"])
+    assert torch.isfinite(batch_loss(plain,
+                                     {**obs, "action": torch.zeros(3, 16, 2),
+                                      "ground.goal": torch.zeros(3, 2)})["loss"])
 
 
 def test_an_offset_without_the_goal_query_it_is_computed_from_is_refused():
@@ -93,7 +98,8 @@ def test_an_offset_without_the_goal_query_it_is_computed_from_is_refused():
         TBDConfig(goal_offset=True)
 
 
-@pytest.mark.parametrize("kw, msg", [(dict(horizon=0), "horizon=0"), (dict(n_d=0), "n_d=0"), (dict(n_d=-1), "n_d=-1"),
+@pytest.mark.parametrize("kw, msg",
+                         [(dict(horizon=0), "horizon=0"), (dict(n_d=0), "n_d=0"), (dict(n_d=-1), "n_d=-1"),
                                      (dict(decoding="expectaton"), "expectaton")])
 def test_decoder_settings_that_would_silently_change_meaning_are_refused(model, obs, kw, msg):
     with pytest.raises(ValueError, match=msg):

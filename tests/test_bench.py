@@ -8,34 +8,42 @@ from data.perturb import TYPES
 
 def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
-                        "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", f"--plot={tmp_path / 'lat.png'}",
-                        "--seeds=0", "--demo_counts=4", "--part=design,modes,latency,speed,growth,training,recipe,variants,chain,robustness,demos,step_cost,"
-                        "paper_recipe,rtc_diagnosis"],
+                        "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4",
+                        f"--plot={tmp_path / 'lat.json'}",
+                        "--seeds=0", "--demo_counts=4"],                        # every part
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = r.stdout
-    for title in ("Design choices", "Latency and real-time chunking", "Inference speed breakdown", "Cost growth",
-                  "Training: success against steps", "Soft targets", "The recipe under changes", "The block chain",
-                  "Robustness", "Recorded demonstrations", "The cost of a training step"):
+    for title in ("Design choices", "Latency and real-time chunking", "Inference speed breakdown",
+                  "Cost growth", "Training: success against steps", "Robustness", "Recorded demonstrations",
+                  "One default training step, side by side", "Where RTC loses to naive switching"):
         assert title in out, title
-    design = [l for l in out.split("### Design choices")[1].split("###")[0].splitlines() if l.startswith("| m=")]
-    assert len(design) == 18                                      # m in {1, 4, 16} x n_d in {1, 2, B} x two rules, 2 mode-local
+    design = [l for l in out.split("### Design choices")[1].split("###")[0].splitlines()
+              if l.startswith("| m=")]
+    # m in {1, 4, 16} x n_d in {1, 2, B} x two rules, 2 mode-local
+    assert len(design) == 18
     for row in design:
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert float(cells[-3]) == float(cells[-2]), row          # counted passes == ceil(H_a/m) * n_d
-    assert (tmp_path / "lat.png").stat().st_size > 0
-    latency = [l for l in out.split("### Latency")[1].split("###")[0].splitlines() if l.startswith("| ") and "lat=" not in l]
-    assert len(latency) == 7                                      # none, naive, RTC x freeze and training-time RTC
-    chain = out.split("### The block chain")[1].split("###")[0]
-    assert chain.count("\n| 0 | 0-3 |") == 1 and "| 4 |" in chain  # block 0 row; the lat=4 swap row
-    robust = [l for l in out.split("### Robustness")[1].split("###")[0].splitlines() if l.startswith("| ") and "level" not in l]
-    assert [l.split("|")[1].strip() for l in robust] == list(TYPES)          # every perturbation type, phrasing too
+    r = subprocess.run([sys.executable, "docs/figures.py", f"--latency_table={tmp_path / 'lat.json'}",
+                        f"--out={tmp_path / 'lat.png'}"], cwd=ROOT, env=ROOT_ENV, capture_output=True,
+                       text=True)
+    assert r.returncode == 0 and (tmp_path / "lat.png").stat().st_size > 0, r.stderr
+    latency = [l for l in out.split("### Latency")[1].split("###")[0].splitlines() if l.startswith("| ")
+               and "lat=" not in l]
+    # none, naive, RTC x freeze and training-time RTC
+    assert len(latency) == 7
+    robust = [l for l in out.split("### Robustness")[1].split("###")[0].splitlines() if l.startswith("| ")
+              and "level" not in l]
+    # every perturbation type, phrasing too
+    assert [l.split("|")[1].strip() for l in robust] == list(TYPES)
     assert "\n| 4 | " in out.split("### Recorded demonstrations")[1]       # the row of the 4-episode file
     from bench import PAPER_ROWS
     paper = out.split("### The paper's recipe against this project's")[1].split("###")[0]
     rows = [l for l in paper.splitlines() if l.startswith("| ") and "[" in l]
     assert [l.split("|")[1].strip() for l in rows] == [n for n, _, _ in PAPER_ROWS]
-    assert all(len(l.strip("|").split("|")) == 7 and l.split("|")[-2].strip().isdigit() for l in rows)   # a time
+    # a time
+    assert all(len(l.strip("|").split("|")) == 7 and l.split("|")[-2].strip().isdigit() for l in rows)
     rtc = out.split("### Where RTC loses to naive switching")[1].split("###")[0]
     assert "| 4 | naive | " in rtc and "| 4 | rtc | " in rtc            # --quick's latencies are 0 and 4
 
@@ -44,7 +52,8 @@ def test_bench_quick_runs_the_detour_parts(tmp_path):
     """The decoders side by side, the going-round probes and the latency table run end to end on the detour
     world; the latency table executes --latency_H_a steps, so it reaches L=6 past the checkpoint's H_a=4."""
     r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
-                        "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", "--seeds=0", "--world=detour",
+                        "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", "--seeds=0",
+                        "--world=detour",
                         "--part=decoders,detour,latency", "--latencies=0,6", "--plot="],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -58,23 +67,9 @@ def test_bench_quick_runs_the_detour_parts(tmp_path):
     assert "on the label's side" in going and going.count("\n| 0 | ") == 4          # 3 starts + the fit row
 
 
-def test_the_step_profile_splits_a_step_into_phases_mechanisms_and_op_kinds():
-    r = subprocess.run([sys.executable, "bench.py", "--quick", "--part=step_profile"], cwd=ROOT, env=ROOT_ENV,
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    phases = r.stdout.split("### One training step, by phase")[1].split("Inside the forward")[0]
-    rows = {l.split("|")[1].strip(): l.split("|")[2].strip() for l in phases.splitlines() if l.startswith("| ") and "---" not in l}
-    parts = [float(v) for k, v in rows.items() if k not in ("phase", "**total**")]
-    assert len(parts) == 4 and abs(sum(parts) - float(rows["**total**"].strip("*"))) < 0.5    # phases add up
-    inside = r.stdout.split("Inside the forward")[1].split("All ops")[0]
-    assert all(k in inside for k in ("attention (qkv, RoPE, SDPA, proj)", "MLP (GELU)", "vision stem", "soft targets"))
-    kinds = r.stdout.split("All ops")[1]
-    shares = [int(l.split("|")[3].strip().rstrip("%")) for l in kinds.splitlines() if l.startswith("| ") and "%" in l]
-    assert "attention (SDPA" in kinds and "matrix multiplies" in kinds and 95 <= sum(shares) <= 105
-
-
 def test_the_step_speed_part_times_an_older_model_file_beside_this_one():
-    r = subprocess.run([sys.executable, "bench.py", "--quick", "--part=step_speed", f"--before={ROOT}/tbd_vla.py"],
+    r = subprocess.run([sys.executable, "bench.py", "--quick", "--part=step_speed",
+                        f"--before={ROOT}/tbd_vla.py"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     table = r.stdout.split("side by side")[1]

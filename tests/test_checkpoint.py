@@ -44,7 +44,8 @@ class Evil:
 
 def test_a_checkpoint_carrying_a_pickled_object_is_refused(tmp_path, model):
     path = str(tmp_path / "evil.pt")
-    torch.save({"format_version": FORMAT_VERSION, "model_args": model.cfg.to_dict(), "model": model.state_dict(),
+    torch.save({"format_version": FORMAT_VERSION, "model_args": model.cfg.to_dict(),
+                "model": model.state_dict(),
                 "payload": Evil()}, path)
     with pytest.raises(ValueError, match="plain"):
         load_checkpoint(path)
@@ -102,12 +103,15 @@ def test_the_checkpoint_holds_plain_types_only(tmp_path, model):
     path = str(tmp_path / "ckpt.pt")
     save_checkpoint(path, model)
     ckpt = torch.load(path, weights_only=True)
-    assert isinstance(ckpt["model_args"], dict) and all(isinstance(v, (int, float, str, list)) for v in ckpt["model_args"].values())
+    assert isinstance(ckpt["model_args"],
+                      dict) and all(isinstance(v,
+                                               (int, float, str, list)) for v in ckpt["model_args"].values())
     assert TBDConfig.from_dict(ckpt["model_args"]) == model.cfg
 
 
 def test_a_checkpoint_of_the_previous_format_still_loads_and_decodes_the_same(tmp_path, obs):
-    """Format 2 had two decoder options (at 0 in every checkpoint train.py wrote) and no stats_set; it loads as a
+    """Format 2 had two decoder options (at 0 in every checkpoint train.py wrote) and no stats_set; it loads
+    as a
     model whose statistics count as set. One of those options at a value this decoder lacks is refused."""
     torch.manual_seed(0)
     model = TBDVLA(make_model().cfg).eval()                 # tied head, as train.py builds it

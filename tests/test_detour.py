@@ -1,4 +1,5 @@
-"""The detour world: an obstacle on the way, two equally good ways around it, and a hidden coin that picks one."""
+"""The detour world: an obstacle on the way, two equally good ways around it, and a hidden coin that picks
+one."""
 import numpy as np
 import pytest
 
@@ -49,7 +50,8 @@ def test_the_two_ways_are_really_different_and_the_coin_picks_the_way(scenes):
 def test_the_mean_of_the_two_ways_runs_into_the_obstacle(scenes):
     for s in scenes[:60]:
         goal = s["targets"][s["goal"]]
-        mean = lambda p, v: 0.5 * (D.detour_action(p, v, goal, s["obstacle"], -1.0) + D.detour_action(p, v, goal, s["obstacle"], 1.0))
+        way = lambda p, v, coin: D.detour_action(p, v, goal, s["obstacle"], coin)
+        mean = lambda p, v: 0.5 * (way(p, v, -1.0) + way(p, v, 1.0))
         assert D.rollout(s, 1.0, policy=mean)[1] == "obstacle"
 
 
@@ -92,7 +94,8 @@ def test_touching_the_obstacle_fails_the_episode():
         done = terminated or truncated
     assert info["hit_obstacle"] and not info["is_success"] and not info["touched_distractor"]
     assert not truncated and env.t < env.max_steps                      # it ended the episode, there and then
-    assert R.seg_dist(env.scene["obstacle"], prev, env.pos) < D.R_OBS <= np.linalg.norm(prev - env.scene["obstacle"])
+    assert R.seg_dist(env.scene["obstacle"], prev,
+                      env.pos) < D.R_OBS <= np.linalg.norm(prev - env.scene["obstacle"])
 
 
 def test_training_labels_are_the_clean_experts_way_around_on_the_scenes_side():
@@ -101,11 +104,15 @@ def test_training_labels_are_the_clean_experts_way_around_on_the_scenes_side():
     for i, s in enumerate(D.sample_scenes(seeds)):
         goal = s["targets"][s["goal"]]
         assert np.allclose(goal, b["goal"][i])
-        np.testing.assert_allclose(b["ground_goal"][i], goal, atol=1e-6)             # no camera: as drawn = world
-        np.testing.assert_allclose(b["ground_agent"][i], b["state"][i, :2], atol=1e-6)
-        p, v = b["state"][i, :2].astype(np.float64), b["state"][i, 2:].astype(np.float64)
+        # no camera: as drawn = world
+        np.testing.assert_allclose(b["ground.goal"][i], goal, atol=1e-6)
+        np.testing.assert_allclose(b["ground.agent"][i], b["observation.state"][i, :2], atol=1e-6)
+        p = b["observation.state"][i, :2].astype(np.float64)
+        v = b["observation.state"][i, 2:].astype(np.float64)
         for a in b["action"][i].astype(np.float64):
-            np.testing.assert_allclose(a, R.clip_speed(D.detour_action(p, v, goal, s["obstacle"], s["coin"])), atol=1e-5)
+            np.testing.assert_allclose(a,
+                                       R.clip_speed(D.detour_action(p, v, goal, s["obstacle"],
+                                                                    s["coin"])), atol=1e-5)
             p, v = np.clip(p + a, -1, 1), a
 
 
@@ -126,7 +133,8 @@ def test_a_chunk_is_read_as_the_side_it_passes_the_obstacle_on():
         assert chunk_side(env, np.diff(path[:17], axis=0)) == coin          # the expert's first 16 steps
     axis, _ = D.geometry(s["obstacle"], env.goal)
     assert chunk_side(env, np.tile(axis * 0.05, (16, 1))) == 0              # straight ahead: no side yet
-    env.pos = s["obstacle"] + axis * 0.2                                     # past the obstacle: no side to pick
+    # past the obstacle: no side to pick
+    env.pos = s["obstacle"] + axis * 0.2
     assert chunk_side(env, np.diff(path[:17], axis=0)) == 0
 
 
@@ -136,18 +144,22 @@ def test_the_obstacle_answer_is_where_the_image_shows_the_obstacle(monkeypatch, 
     from test_augment import centroid
     monkeypatch.setattr(A, "random_sensor", lambda images, rng: images)     # clean pixels, to find the disc
     b = R.training_batch(np.random.default_rng(4), 16, 16, world="detour", augment_frac=augment_frac)
-    assert b["ground_obstacle"].shape == (16, 2) and "ground_obstacle" not in R.training_batch(np.random.default_rng(4), 2, 16)
+    assert b["ground.obstacle"].shape == (16, 2)
+    assert "ground.obstacle" not in R.training_batch(np.random.default_rng(4), 2, 16)
     checked = 0
     for i in range(16):
-        image = b["image"][i].copy()
+        image = b["observation.image"][i].copy()
         px = (np.arange(R.IMG) + 0.5) / R.IMG * 2 - 1
         gx, gy = np.meshgrid(px, -px)
-        near_agent = np.hypot(gx - b["ground_agent"][i][0], gy - b["ground_agent"][i][1]) < R.R_AGENT + 4 / R.IMG
+        near_agent = np.hypot(gx - b["ground.agent"][i][0],
+                              gy - b["ground.agent"][i][1]) < R.R_AGENT + 4 / R.IMG
         image[near_agent] = 0                                            # the agent's blended rim is grey too
         seen = centroid(image, D.OBS_RGB)
-        if np.abs(seen).max() > 0.75 or np.linalg.norm(b["ground_agent"][i] - seen) < D.R_OBS + R.R_AGENT + 0.05:
-            continue                                                     # cut by the border, or the agent on it
-        np.testing.assert_allclose(b["ground_obstacle"][i], seen, atol=0.05)   # within a pixel (0.0625)
+        near_agent = np.linalg.norm(b["ground.agent"][i] - seen) < D.R_OBS + R.R_AGENT + 0.05
+        if np.abs(seen).max() > 0.75 or near_agent:
+            # cut by the border, or the agent on it
+            continue
+        np.testing.assert_allclose(b["ground.obstacle"][i], seen, atol=0.05)   # within a pixel (0.0625)
         checked += 1
     assert checked >= 8
 
@@ -158,14 +170,17 @@ def test_the_detour_prompt_asks_where_the_obstacle_is_and_states_its_offset_from
     from tbd_vla import answer_bins
     model = make_model(agent_query=True, obstacle_query=True)
     spans, c = model.spans, model.centres
-    assert spans["goal_queries"].stop - spans["goal_queries"].start == 6      # target, agent, obstacle: x y each
-    assert spans["answer"].stop - spans["answer"].start == 10                 # their answers, then two offsets
+    # target, agent, obstacle: x y each
+    assert spans["goal_queries"].stop - spans["goal_queries"].start == 6
+    # their answers, then two offsets
+    assert spans["answer"].stop - spans["answer"].start == 10
     answer = torch.tensor([[0.3, 0.2, -0.4, 0.6, 0.5, -0.5]])
     bins = answer_bins(model, answer, torch.zeros(1, 4))[0]
     agent, obstacle = c[bins[2:4]], c[bins[4:6]]
     assert ((c[bins[6:8]] - (c[bins[:2]] - agent) / 2).abs() <= 1 / model.cfg.N_b + 1e-6).all()
     assert ((c[bins[8:10]] - (obstacle - agent) / 2).abs() <= 1 / model.cfg.N_b + 1e-6).all()
-    batch = {"observation.image": torch.zeros(1, 32, 32, 3, dtype=torch.uint8), "observation.state": torch.zeros(1, 4),
+    batch = {"observation.image": torch.zeros(1, 32, 32, 3, dtype=torch.uint8),
+             "observation.state": torch.zeros(1, 4),
              "task": ["reach the red target"], "action": torch.zeros(1, 16, 2), "ground.goal": answer[:, :2],
              "ground.agent": answer[:, 2:4]}
     with pytest.raises(ValueError, match="ground.obstacle"):
@@ -177,9 +192,12 @@ def test_the_detour_prompt_asks_where_the_obstacle_is_and_states_its_offset_from
 
 def test_the_detour_world_trains_with_its_own_defaults_unless_the_command_line_says_otherwise():
     import train
-    config = lambda *argv: train.configure(c := {k: getattr(train, k) for k in train.CONFIG_KEYS}, list(argv)) or c
-    assert config("--world=detour")["max_iters"] == train.WORLD_DEFAULTS["detour"]["max_iters"] != train.max_iters
+    config = lambda *argv: train.configure(c := {k: getattr(train, k) for k in train.CONFIG_KEYS},
+                                           list(argv)) or c
+    detour_iters = train.WORLD_DEFAULTS["detour"]["max_iters"]
+    assert config("--world=detour")["max_iters"] == detour_iters != train.max_iters
     assert config("--world=detour", "--max_iters=5")["max_iters"] == 5
     assert config()["max_iters"] == train.max_iters
-    assert R.WORLD_OPTIONS["detour"]["obstacle_query"] and not R.WORLD_OPTIONS["reach2d"].get("obstacle_query")
+    assert R.WORLD_OPTIONS["detour"]["obstacle_query"]
+    assert not R.WORLD_OPTIONS["reach2d"].get("obstacle_query")
     assert "MODEL_DEFAULTS" not in train.CONFIG_KEYS and "WORLD_DEFAULTS" not in train.CONFIG_KEYS

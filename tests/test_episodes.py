@@ -14,13 +14,15 @@ from sample import load_checkpoint
 
 
 def gripper_world(n_episodes=4, T=10, seed=0):
-    """A second world: 16x16 images, D_s=3, D_a=3 (dx, dy, and a gripper that closes half way), no grounding."""
+    """A second world: 16x16 images, D_s=3, D_a=3 (dx, dy, and a gripper that closes half way), no
+    grounding."""
     rng = np.random.default_rng(seed)
     F = n_episodes * T
     grip = np.where(np.arange(T) < T // 2, 1.0, -1.0)
     return {"observation.image": rng.integers(0, 256, (F, 16, 16, 3), dtype=np.uint8),
             "observation.state": rng.normal(size=(F, 3)).astype(np.float32),
-            "action": np.concatenate([np.c_[rng.normal(0, 0.1, (T, 2)), grip] for _ in range(n_episodes)]).astype(np.float32),
+            "action": np.concatenate([np.c_[rng.normal(0, 0.1, (T, 2)),
+                                            grip] for _ in range(n_episodes)]).astype(np.float32),
             "task": [f"pick the {'cube' if e % 2 else 'ball'}" for e in range(n_episodes) for _ in range(T)],
             "episode_index": np.repeat(np.arange(n_episodes), T).astype(np.int64),
             "frame_index": np.tile(np.arange(T), n_episodes).astype(np.int64)}
@@ -30,7 +32,8 @@ def test_training_on_a_file_with_three_action_dims_works_end_to_end(tmp_path):
     path, out = tmp_path / "grip.npz", tmp_path / "run"
     write_episodes(path, gripper_world())
     r = subprocess.run([sys.executable, "train.py", f"--dataset={path}", f"--out_dir={out}", "--max_iters=3",
-                        "--batch_size=4", "--d_model=32", "--n_layer=1", "--H_p=8", "--H_a=4", "--log_interval=1"],
+                        "--batch_size=4", "--d_model=32", "--n_layer=1", "--H_p=8", "--H_a=4",
+                        "--log_interval=1"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "D_a=3, D_s=3, image 16px, grounding labels: no" in r.stdout and "success" not in r.stdout
@@ -38,8 +41,8 @@ def test_training_on_a_file_with_three_action_dims_works_end_to_end(tmp_path):
     assert (model.cfg.D_a, model.cfg.D_s, model.cfg.image_size, model.cfg.goal_query) == (3, 3, 16, False)
     a = load_episodes(path)
     chunk = decode(model.eval(), {"observation.image": torch.from_numpy(a["observation.image"][:1]),
-                                               "observation.state": torch.from_numpy(a["observation.state"][:1]),
-                                               "task": "pick the cube"})
+                                  "observation.state": torch.from_numpy(a["observation.state"][:1]),
+                                  "task": "pick the cube"})
     assert chunk["actions"].shape == (1, 4, 3) and chunk["grounding_passes"] == 0
     lo, hi = model.action_lo.numpy(), model.action_hi.numpy()
     assert np.allclose(lo, a["action"].min(0)) and np.allclose(hi, a["action"].max(0))  # stats from the file
@@ -48,10 +51,11 @@ def test_training_on_a_file_with_three_action_dims_works_end_to_end(tmp_path):
 def test_the_toy_worlds_demos_use_the_same_format(tmp_path):
     path = build_reach2d(tmp_path / "reach.npz", episodes=3)
     a = load_episodes(path)
-    assert str(a["world"]) == "reach2d" and a["observation.image"].shape[1:] == (32, 32, 3) and "ground.goal" in a
+    assert str(a["world"]) == "reach2d" and a["observation.image"].shape[1:] == (32, 32,
+                                                                                 3) and "ground.goal" in a
     ds = EpisodeDataset(a, horizon=16)
     b = ds.batch(np.random.default_rng(0), 8)
-    assert b["action"].shape == (8, 16, 2) and b["ground_goal"].shape == (8, 2)
+    assert b["action"].shape == (8, 16, 2) and b["ground.goal"].shape == (8, 2)
     # a chunk drawn near an episode's end marks the steps past it in action_is_pad, and never reads the next
     # episode (its filler is the episode's own last action, which the loss never sees)
     ends = {e: np.flatnonzero(a["episode_index"] == e)[-1] for e in np.unique(a["episode_index"])}
@@ -60,7 +64,7 @@ def test_the_toy_worlds_demos_use_the_same_format(tmp_path):
     for _ in range(20):
         b = ds.batch(rng, 16)
         for i in range(16):
-            frame = int(np.flatnonzero((a["observation.state"] == b["state"][i]).all(1))[0])
+            frame = int(np.flatnonzero((a["observation.state"] == b["observation.state"][i]).all(1))[0])
             end = ends[a["episode_index"][frame]]
             steps = frame + np.arange(16)
             assert np.array_equal(b["action_is_pad"][i], steps > end), (frame, end)
@@ -72,10 +76,12 @@ def test_the_toy_worlds_demos_use_the_same_format(tmp_path):
 @pytest.mark.parametrize("break_it, msg", [
     (lambda f: f.pop("action"), "missing key 'action'"),
     (lambda f: f.update(action=f["action"][:-1]), "'action' has"),
-    (lambda f: f.update({"observation.state": f["observation.state"].astype(np.float64)}), "'observation.state' must be float32"),
+    (lambda f: f.update({"observation.state": f["observation.state"].astype(np.float64)}),
+     "'observation.state' must be float32"),
     (lambda f: f.update(frame_index=f["frame_index"][::-1].copy()), "episode 0: 'frame_index'"),
     (lambda f: f["action"].__setitem__((12, 1), np.nan), "episode 1: 'action' contains NaN"),
-    (lambda f: f.update({"observation.image": f["observation.image"][:, :12]}), "'observation.image' must be"),
+    (lambda f: f.update({"observation.image": f["observation.image"][:, :12]}),
+     "'observation.image' must be"),
 ])
 def test_a_malformed_file_is_refused_naming_the_key_and_episode(tmp_path, break_it, msg):
     frames = gripper_world()
@@ -123,23 +129,26 @@ def test_an_augmented_file_frame_shows_its_discs_where_its_grounding_labels_say(
     from data import augment as A
     from test_augment import centroid
     monkeypatch.setattr(A, "random_sensor", lambda images, rng: images)     # clean pixels, to find the discs
-    data = EpisodeDataset(load_episodes(build_reach2d(tmp_path / "toy.npz", episodes=6)), 16, augment_frac=1.0)
+    data = EpisodeDataset(load_episodes(build_reach2d(tmp_path / "toy.npz", episodes=6)), 16,
+                          augment_frac=1.0)
     b, checked = data.batch(np.random.default_rng(0), 48), 0
     plain = EpisodeDataset(data.a, 16).batch(np.random.default_rng(0), 48)
-    assert not np.allclose(b["ground_agent"], plain["ground_agent"], atol=0.01)   # the positions moved
+    assert not np.allclose(b["ground.agent"], plain["ground.agent"], atol=0.01)   # the positions moved
     for i in range(48):
         with np.errstate(invalid="ignore"):
-            agent = centroid(b["image"][i], R.AGENT_RGB)
+            agent = centroid(b["observation.image"][i], R.AGENT_RGB)
         for k, colour in enumerate(R.COLOUR_NAMES):
-            if not b["ground_present"][i, k]:
+            if not b["ground.present"][i, k]:
                 continue
-            target = centroid(b["image"][i], R.COLOURS[colour])
-            near = np.linalg.norm(target - b["ground_agent"][i]) < 2 * (R.R_TARGET + R.R_AGENT)
-            if np.abs(target).max() > 0.75 or np.abs(b["ground_agent"][i]).max() > 0.75 or near:
-                continue                                                     # a disc cut by the border, or overlapping
-            np.testing.assert_allclose(b["ground_xy"][i, k], target, atol=0.05)   # within a pixel (0.0625)
-            if np.isfinite(agent).all():                         # the small agent disc can blur below the match
-                np.testing.assert_allclose(b["ground_agent"][i], agent, atol=0.05)
+            target = centroid(b["observation.image"][i], R.COLOURS[colour])
+            near = np.linalg.norm(target - b["ground.agent"][i]) < 2 * (R.R_TARGET + R.R_AGENT)
+            if np.abs(target).max() > 0.75 or np.abs(b["ground.agent"][i]).max() > 0.75 or near:
+                # a disc cut by the border, or overlapping
+                continue
+            np.testing.assert_allclose(b["ground.xy"][i, k], target, atol=0.05)   # within a pixel (0.0625)
+            # the small agent disc can blur below the match
+            if np.isfinite(agent).all():
+                np.testing.assert_allclose(b["ground.agent"][i], agent, atol=0.05)
             checked += 1
     assert checked > 30
 
@@ -161,8 +170,10 @@ def two_camera_file(tmp_path, with_stats=True):
     frames["observation.images.top"] = rng.integers(0, 256, (F, 24, 40, 3), dtype=np.uint8)
     frames["observation.images.wrist"] = rng.integers(0, 256, (F, 48, 48, 3), dtype=np.uint8)
     if with_stats:
-        frames.update({"stats.observation.state.min": np.full(3, -5, np.float32), "stats.observation.state.max": np.full(3, 5, np.float32),
-                       "stats.action.min": np.full(3, -2, np.float32), "stats.action.max": np.full(3, 2, np.float32)})
+        frames.update({"stats.observation.state.min": np.full(3, -5, np.float32),
+                       "stats.observation.state.max": np.full(3, 5, np.float32),
+                       "stats.action.min": np.full(3, -2, np.float32),
+                       "stats.action.max": np.full(3, 2, np.float32)})
     write_episodes(tmp_path / "cams.npz", frames)
     return tmp_path / "cams.npz", frames
 
@@ -171,21 +182,25 @@ def test_a_file_with_two_cameras_and_stats_trains_a_two_camera_model(tmp_path):
     path, frames = two_camera_file(tmp_path)
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "train.py", f"--dataset={path}", f"--out_dir={out}", "--max_iters=2",
-                        "--batch_size=4", "--d_model=32", "--n_layer=1", "--H_p=8", "--H_a=4", "--image_size=16"],
+                        "--batch_size=4", "--d_model=32", "--n_layer=1", "--H_p=8", "--H_a=4",
+                        "--image_size=16"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     model, _ = load_checkpoint(str(out / "ckpt.pt"))
     assert model.cfg.cameras == ("top", "wrist") and model.cfg.image_size == 16
     assert model.action_lo.tolist() == [-2] * 3 and model.state_hi.tolist() == [5] * 3      # the file's stats
     b = EpisodeDataset(load_episodes(path), 8).batch(np.random.default_rng(0), 2)
-    assert set(b["images"]) == {"top", "wrist"} and b["images"]["top"].shape == (2, 24, 40, 3)
+    cams = {k for k in b if k.startswith("observation.image")}
+    assert cams == {"observation.images.top", "observation.images.wrist"}
+    assert b["observation.images.top"].shape == (2, 24, 40, 3)
 
 
 @pytest.mark.parametrize("break_it, msg", [
     (lambda f: f.update({"observation.image": f["observation.images.top"]}), "not both"),
     (lambda f: f.pop("stats.action.max"), "'stats.action.max' is not one"),
     (lambda f: f.update({"stats.action.min": np.zeros(2, np.float32)}), "'stats.action.min' is not one"),
-    (lambda f: f.update({"observation.images.top": f["observation.images.top"][..., :1]}), "'observation.images.top' must be uint8"),
+    (lambda f: f.update({"observation.images.top": f["observation.images.top"][..., :1]}),
+     "'observation.images.top' must be uint8"),
 ])
 def test_a_malformed_camera_or_stats_key_is_named(tmp_path, break_it, msg):
     _, frames = two_camera_file(tmp_path)
@@ -205,13 +220,17 @@ def test_any_action_and_state_size_the_model_takes_goes_in_a_file(tmp_path):
 
 def test_a_task_longer_than_max_text_stops_the_run_before_the_first_step_naming_the_option(tmp_path):
     f = gripper_world(n_episodes=2, T=6)
-    f["task"] = ["pick the ball"] * 6 + ["pick up the small red ball that lies on the left of the blue cube now"] * 6
+    f["task"] = ["pick the ball"] * 6 + ["pick up the small red ball that lies on the left of the blue cube "
+                                         "now"] * 6
     write_episodes(tmp_path / "long.npz", f)
-    r = subprocess.run([sys.executable, "train.py", f"--dataset={tmp_path / 'long.npz'}", f"--out_dir={tmp_path}",
-                        "--max_iters=3", "--batch_size=4", "--d_model=32", "--n_layer=1", "--H_p=8", "--H_a=4"],
+    r = subprocess.run([sys.executable, "train.py", f"--dataset={tmp_path / 'long.npz'}",
+                        f"--out_dir={tmp_path}",
+                        "--max_iters=3", "--batch_size=4", "--d_model=32", "--n_layer=1", "--H_p=8",
+                        "--H_a=4"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "step " not in r.stdout
-    assert "is 16 words, more than the model's max_text=12; train with --max_text=16" in r.stderr, r.stderr[-500:]
+    message = "is 16 words, more than the model's max_text=12; train with --max_text=16"
+    assert message in r.stderr, r.stderr[-500:]
 
 
 class FakeLeRobotDataset:
@@ -223,12 +242,14 @@ class FakeLeRobotDataset:
         self.tracemalloc = tracemalloc
         ends = np.cumsum(episodes)
         self.meta = type("Meta", (), {})()
-        self.meta.camera_keys = ["observation.images.top", "observation.images.wrist", "observation.images.depth"]
+        self.meta.camera_keys = ["observation.images.top", "observation.images.wrist",
+                                 "observation.images.depth"]
         self.meta.features = {"observation.images.top": {"dtype": "video", "shape": (3, *size)},
                               "observation.images.wrist": {"dtype": "video", "shape": (3, 16, 16)},
                               "observation.images.depth": {"dtype": "video", "shape": (1, *size),
                                                            "info": {"video.is_depth_map": True}}}
-        self.meta.episodes = {"dataset_from_index": list(ends - np.array(episodes)), "dataset_to_index": list(ends)}
+        self.meta.episodes = {"dataset_from_index": list(ends - np.array(episodes)),
+                              "dataset_to_index": list(ends)}
         self.meta.stats = {"observation.state": {"min": -np.ones(14), "max": np.ones(14)},
                            "action": {"min": -2 * np.ones(7), "max": 2 * np.ones(7)}}
         self.episode_of = np.repeat(np.arange(len(episodes)), episodes)
@@ -245,7 +266,8 @@ class FakeLeRobotDataset:
         return {"observation.images.top": torch.rand(3, *self.size, generator=g),
                 "observation.images.wrist": torch.rand(3, 16, 16, generator=g),
                 "observation.images.depth": torch.rand(1, *self.size, generator=g),
-                "observation.state": torch.rand(14, generator=g) * 2 - 1, "action": torch.rand(7, generator=g) * 4 - 2,
+                "observation.state": torch.rand(14, generator=g) * 2 - 1,
+                "action": torch.rand(7, generator=g) * 4 - 2,
                 "task": ["pick up the cube", "open the drawer"][e % 2], "episode_index": torch.tensor(e),
                 "frame_index": torch.tensor(i - self.meta.episodes["dataset_from_index"][e])}
 
@@ -258,7 +280,8 @@ def test_a_lerobot_dataset_streams_to_a_file_episode_by_episode_without_its_dept
     assert any("skipping the depth camera 'observation.images.depth'" in m for m in said)
     a = load_episodes(tmp_path / "robot.npz")
     assert E.camera_keys(a) == ["observation.images.top", "observation.images.wrist"]
-    assert a["observation.images.top"].shape == (16, 24, 40, 3) and a["observation.images.top"].dtype == np.uint8
+    assert a["observation.images.top"].shape == (16, 24, 40,
+                                                 3) and a["observation.images.top"].dtype == np.uint8
     assert a["episode_index"].tolist() == ds.episode_of.tolist()
     assert a["frame_index"].tolist() == [0, 1, 2, 3, 4, 0, 1, 2, 3, 4, 5, 6, 0, 1, 2, 3]
     frame = ds[9]
@@ -295,13 +318,13 @@ def test_a_repointed_instruction_names_another_target_in_the_scene_and_trains_on
     assert 16 < len(moved) < 48                                     # about half
     for i in range(64):
         if i not in moved:
-            assert np.array_equal(after["ground_goal"][i], before["ground_goal"][i])
+            assert np.array_equal(after["ground.goal"][i], before["ground.goal"][i])
             assert not after["action_is_pad"][i].all()
             continue
         old = [w for w in before["task"][i].split() if w in colours]
         new = [w for w in after["task"][i].split() if w in colours]
-        assert len(new) == 1 and new != old and after["ground_present"][i, colours.index(new[0])]
-        assert np.array_equal(after["ground_goal"][i], after["ground_xy"][i, colours.index(new[0])])
+        assert len(new) == 1 and new != old and after["ground.present"][i, colours.index(new[0])]
+        assert np.array_equal(after["ground.goal"][i], after["ground.xy"][i, colours.index(new[0])])
         assert after["action_is_pad"][i].all()                      # its recorded actions go elsewhere
     # the dataset applies it only where the file says where every colour is
     no_colours = {k: v for k, v in a.items() if k not in E.COLOUR_KEYS}

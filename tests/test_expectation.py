@@ -83,6 +83,9 @@ def test_each_decoding_rule_decodes_the_committed_distributions_the_decoder_retu
     obs = make_obs(model.cfg)
     for decoding, window in (("expectation", None), ("argmax", 0), ("mode", model.cfg.mode_window)):
         out = decode(model, obs, horizon=8, decoding=decoding)
-        u = expectation_decode(out["probs"], model.centres, window).view(3, 8, 2)   # [N, K_exec*B] -> [N, K_exec*m, D_a]
-        torch.testing.assert_close(out["actions"], (u + 1) / 2 * (model.action_hi - model.action_lo) + model.action_lo)
-        assert torch.equal(out["probs"].argmax(-1), out["tokens"])     # each token is its distribution's argmax
+        # [N, K_exec*B] -> [N, K_exec*m, D_a]
+        u = expectation_decode(out["probs"], model.centres, window).view(3, 8, 2)
+        torch.testing.assert_close(out["actions"],
+                                   (u + 1) / 2 * (model.action_hi - model.action_lo) + model.action_lo)
+        # each token is its distribution's argmax
+        assert torch.equal(out["probs"].argmax(-1), out["tokens"])

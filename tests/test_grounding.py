@@ -79,13 +79,17 @@ def test_the_default_config_is_the_papers_prompt_and_trains_on_plain_lerobot_bat
     """TBDConfig() has no grounding part: the prompt is `State: s , Task: text , Actions: PH..`, and a batch
     of observation.image, observation.state, task and action is all it needs."""
     torch.manual_seed(0)
-    plain = TBDVLA(TBDConfig(d_model=32, n_layer=1, n_head=2, N_b=16, words=("reach", "the", "red", "blue", "target")))
+    plain = TBDVLA(TBDConfig(d_model=32, n_layer=1, n_head=2, N_b=16,
+                             words=("reach", "the", "red", "blue", "target")))
     c, tok = plain.cfg, plain.tok
-    assert [k for k, s in plain.spans.items() if s.stop > s.start] == ["visual", "State:", "state", ", Task:", "task",
+    assert [k for k, s in plain.spans.items() if s.stop > s.start] == ["visual", "State:", "state",
+                                                                       ", Task:", "task",
                                                                        ", Actions:", "placeholders"]
     ids = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["go"])[0].tolist()
-    go = zlib.crc32(b"go") % c.unknown_buckets                              # an unknown word: one hashed token
-    assert ids == ([tok.word_id["State:"]] + [tok.bin0 + b for b in (1, 2, 3, 4)] + [tok.word_id[","], tok.word_id["Task:"]]
+    # an unknown word: one hashed token
+    go = zlib.crc32(b"go") % c.unknown_buckets
+    assert ids == ([tok.word_id["State:"]] + [tok.bin0 + b for b in (1, 2, 3, 4)] + [tok.word_id[","],
+                                                                                     tok.word_id["Task:"]]
                    + [go] + [tok.PAD] * (c.max_text - 1) + [tok.word_id[","], tok.word_id["Actions:"]]
                    + [tok.PH] * (c.H_p // c.m))
     obs = make_obs(c)

@@ -1,5 +1,6 @@
 """The prefix KV cache is exact: the same tokens and logits as recomputing the whole sequence every pass
-(decode_chunk(use_cache=False), which runs [prefix | anchor, committed blocks < k | noisy block k] each pass)."""
+(decode_chunk(use_cache=False), which runs [prefix | anchor, committed blocks < k | noisy block k] each
+pass)."""
 import torch
 from hypothesis import given, settings, strategies as st
 

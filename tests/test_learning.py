@@ -1,4 +1,5 @@
-"""Learning: the loss of a tiny config falls within a few dozen steps; train.py then sample.py run end to end."""
+"""Learning: the loss of a tiny config falls within a few dozen steps; train.py then sample.py run end to
+end."""
 import json
 import os
 import subprocess
@@ -10,6 +11,7 @@ import torch
 
 from conftest import batch_loss, tiny_config
 from data import reach2d as R
+from sample import to_torch
 from tbd_vla import TBDVLA, mask_tokens, normalize, soft_bin_targets, to_bins
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -17,10 +19,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def batch(n, seed):
     b = R.training_batch(np.random.default_rng(seed), n, 16)
-    return {"observation.image": torch.from_numpy(b["image"]), "observation.state": torch.from_numpy(b["state"]),
-            "task": b["task"], "action": torch.from_numpy(b["action"]),
-            "ground.xy": torch.from_numpy(b["ground_xy"]), "ground.present": torch.from_numpy(b["ground_present"]),
-            "ground.goal": torch.from_numpy(b["ground_goal"])}
+    keep = ("observation.image", "observation.state", "task", "action", "ground.xy", "ground.present",
+            "ground.goal")
+    return to_torch({k: b[k] for k in keep}, "cpu")
 
 
 @pytest.mark.parametrize("sigma", [0.0, 1.0])
@@ -52,13 +53,15 @@ def test_train_then_sample_end_to_end(tmp_path):
     env = {**os.environ, "PYTHONPATH": ROOT}
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "train.py", f"--out_dir={out}", "--max_iters=6", "--batch_size=4",
-                        "--log_interval=3", "--eval_episodes=4", "--stats_samples=64", "--d_model=32", "--n_layer=1"],
+                        "--log_interval=3", "--eval_episodes=4", "--stats_samples=64", "--d_model=32",
+                        "--n_layer=1"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "step     6/6" in r.stdout and "success" in r.stdout and "ETA" in r.stdout
     assert (out / "ckpt.pt").exists() and not (out / "ckpt.pt.tmp").exists()
     js, gif = tmp_path / "eval.json", tmp_path / "roll.gif"
-    r = subprocess.run([sys.executable, "sample.py", f"--ckpt={out / 'ckpt.pt'}", "--episodes=3", f"--json={js}",
+    r = subprocess.run([sys.executable, "sample.py", f"--ckpt={out / 'ckpt.pt'}", "--episodes=3",
+                        f"--json={js}",
                         f"--gif={gif}", "--gif_episodes=1", "--latency=2", "--rtc=rtc"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
@@ -70,9 +73,11 @@ def test_train_then_sample_end_to_end(tmp_path):
 
 def test_unknown_or_mistyped_config_keys_are_refused_with_the_valid_keys():
     env = {**os.environ, "PYTHONPATH": ROOT}
-    for arg, msg, lists_keys in (("--max_iter=5", "unknown config key 'max_iter'", True), ("--lr 3", "use --key=value", True),
+    for arg, msg, lists_keys in (("--max_iter=5", "unknown config key 'max_iter'", True),
+                                 ("--lr 3", "use --key=value", True),
                                  ("--batch_size=big", "--batch_size expects int", False),
                                  ("--n_layer=2.5", "--n_layer expects int", False)):
-        r = subprocess.run([sys.executable, "train.py", arg], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+        r = subprocess.run([sys.executable, "train.py", arg], cwd=ROOT, env=env, capture_output=True,
+                           text=True, timeout=120)
         assert r.returncode != 0 and msg in r.stderr, (arg, r.stderr)
         assert ("max_iters" in r.stderr) == lists_keys, r.stderr   # an unknown key lists the valid ones

@@ -21,7 +21,8 @@ def lerobot_model(cameras=CAMS):
 
 
 def lerobot_batch(cfg, n=3, size=(96, 96), seed=0, cameras=CAMS):
-    """A batch as LeRobot builds it: float [N, 3, H, W] images in [0, 1] per camera, a chunk of actions with the
+    """A batch as LeRobot builds it: float [N, 3, H, W] images in [0, 1] per camera, a chunk of actions with
+    the
     steps past the episode's end marked in action_is_pad, and task strings."""
     g = torch.Generator().manual_seed(seed)
     pad = torch.arange(cfg.H_p)[None] >= torch.tensor([cfg.H_p, 5, 11][:n])[:, None]     # episodes end early
@@ -55,7 +56,8 @@ def robot_batch(cfg, n=4, seed=0):
 
 def robot_policy(seed=0, **kw):
     torch.manual_seed(seed)
-    cfg = TBDConfig(D_s=14, D_a=7, cameras=CAMS, words=task_words(TASKS), d_model=32, n_layer=2, n_head=2, N_b=32)
+    cfg = TBDConfig(D_s=14, D_a=7, cameras=CAMS, words=task_words(TASKS), d_model=32, n_layer=2,
+                    n_head=2, N_b=32)
     policy = TBDPolicy(TBDVLA(cfg), **kw)
     policy.set_stats(robot_stats())
     return policy
@@ -65,7 +67,8 @@ def observation(batch):
     return {k: v for k, v in batch.items() if k.startswith("observation.") or k == "task"}
 
 
-# ---- images and cameras -------------------------------------------------------------------------------------
+# ---- images and cameras
+# -------------------------------------------------------------------------------------
 def test_uint8_channels_last_uint8_channels_first_and_float_images_give_the_same_chunk(model, obs):
     chw = obs["observation.image"].permute(0, 3, 1, 2)
     a = decode(model, obs, horizon=16)
@@ -77,7 +80,8 @@ def test_uint8_channels_last_uint8_channels_first_and_float_images_give_the_same
 @settings(deadline=None, max_examples=10)
 @given(st.integers(1, 3), st.integers(0, 100))
 def test_an_image_of_another_size_is_resized_at_the_input(factor, seed):
-    """A 32 x 32 image blown up factor times (each pixel a factor x factor square) is resized back to itself."""
+    """A 32 x 32 image blown up factor times (each pixel a factor x factor square) is resized back to
+    itself."""
     x = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(seed))
     big = x.repeat_interleave(factor, 2).repeat_interleave(factor, 3)
     torch.testing.assert_close(prepare_image(big, 32), x, atol=1e-5, rtol=0)
@@ -110,7 +114,8 @@ def test_the_cache_is_exact_with_one_or_two_cameras(cameras):
 
 
 def test_each_camera_is_told_apart_by_its_embedding():
-    """Swapping the two cameras' images changes the prefix: the shared encoder alone could not tell them apart."""
+    """Swapping the two cameras' images changes the prefix: the shared encoder alone could not tell them
+    apart."""
     model = lerobot_model()
     batch = lerobot_batch(model.cfg)
     swapped = {**batch, "observation.images.top": batch["observation.images.wrist"],
@@ -130,29 +135,35 @@ def test_a_missing_camera_is_named():
         batch_loss(model, batch)
 
 
-# ---- statistics ---------------------------------------------------------------------------------------------
+# ---- statistics
+# ---------------------------------------------------------------------------------------------
 def test_dataset_stats_set_the_min_and_max_of_each_feature():
     policy = TBDPolicy(make_model())
     s_lo, s_hi, a_lo, a_hi = [-1.0, -2, -3, -4], [1.0, 2, 3, 4], [-0.5, -0.4], [0.5, 0.6]
-    policy.set_stats({"observation.state": {"min": torch.tensor(s_lo), "max": torch.tensor(s_hi), "mean": 0, "std": 1},
+    policy.set_stats({"observation.state": {"min": torch.tensor(s_lo), "max": torch.tensor(s_hi),
+                                            "mean": 0, "std": 1},
                       "action": {"min": a_lo, "max": a_hi}})
     for name, want in zip(("state_lo", "state_hi", "action_lo", "action_hi"), (s_lo, s_hi, a_lo, a_hi)):
         assert getattr(policy.model, name).tolist() == pytest.approx(want)
     for bad, msg in (({"action": {"min": a_lo, "max": a_hi}}, "observation.state"),
-                     ({"observation.state": {"min": s_lo[:2], "max": s_hi[:2]}, "action": {"min": a_lo, "max": a_hi}},
+                     ({"observation.state": {"min": s_lo[:2], "max": s_hi[:2]},
+                       "action": {"min": a_lo, "max": a_hi}},
                       "shape"),
-                     ({"observation.state": {"min": s_hi, "max": s_lo}, "action": {"min": a_lo, "max": a_hi}}, "exceeds")):
+                     ({"observation.state": {"min": s_hi, "max": s_lo}, "action": {"min": a_lo, "max": a_hi}},
+                      "exceeds")):
         with pytest.raises(ValueError, match=msg):
             policy.set_stats(bad)
     with pytest.raises(ValueError, match="mean"):                       # MEAN_STD needs the mean and std
-        policy.set_stats({"observation.state": {"min": s_lo, "max": s_hi}, "action": {"min": a_lo, "max": a_hi}},
+        policy.set_stats({"observation.state": {"min": s_lo, "max": s_hi},
+                          "action": {"min": a_lo, "max": a_hi}},
                          normalized_by="MEAN_STD")
 
 
 @settings(deadline=None, max_examples=20)
 @given(st.integers(0, 1000), st.sampled_from(["MEAN_STD", "MIN_MAX"]))
 def test_behind_lerobots_normalizer_the_tokens_are_those_of_the_raw_values(seed, mode):
-    """Oracle: LeRobot's normalizer maps x to (x - mean) / (std + eps) or to 2 (x - min) / (max - min) - 1. With
+    """Oracle: LeRobot's normalizer maps x to (x - mean) / (std + eps) or to 2 (x - min) / (max - min) - 1.
+    With
     normalized_by=mode the model's MinMax of the normalized x is its MinMax of the raw x under raw stats."""
     g = torch.Generator().manual_seed(seed)
     lo = torch.rand(5, generator=g) * -100
@@ -197,11 +208,13 @@ def test_raw_values_behind_raw_statistics_train_silently_and_mismatches_do_not()
         policy(z)
 
 
-# ---- the batch, and messages that name the fix --------------------------------------------------------------
+# ---- the batch, and messages that name the fix
+# --------------------------------------------------------------
 def test_a_batch_without_an_action_chunk_names_delta_timestamps():
     policy = robot_policy()
     batch = robot_batch(policy.model.cfg)
-    with pytest.raises(ValueError, match=r"no 'action'.*delta_timestamps=\{'action': \[i / fps for i in range\(16\)\]\}"):
+    with pytest.raises(ValueError,
+                       match=r"no 'action'.*delta_timestamps=\{'action': \[i / fps for i in range\(16\)\]\}"):
         policy(observation(batch))
     with pytest.raises(ValueError, match=r"action is \[4, 7\], not a chunk.*delta_timestamps"):
         policy({**batch, "action": batch["action"][:, 0]})
@@ -218,10 +231,12 @@ def test_a_task_longer_than_max_text_names_the_option():
 def test_task_words_is_the_vocabulary_of_the_tasks():
     assert task_words(TASKS) == ("cube", "drawer", "in", "open", "pick", "put", "red", "the", "up")
     model = TBDVLA(TBDConfig(words=task_words(TASKS)))
-    assert all(i >= model.cfg.unknown_buckets for t in TASKS for i in model.tok.encode_text(t))   # none unknown
+    # none unknown
+    assert all(i >= model.cfg.unknown_buckets for t in TASKS for i in model.tok.encode_text(t))
 
 
-# ---- PreTrainedPolicy's methods -----------------------------------------------------------------------------
+# ---- PreTrainedPolicy's methods
+# -----------------------------------------------------------------------------
 def test_forward_select_action_and_predict_action_chunk_have_lerobots_shapes():
     policy = robot_policy()
     batch = robot_batch(policy.model.cfg)
@@ -245,7 +260,8 @@ def test_reduction_none_gives_each_samples_own_loss():
     """Sample i's loss under reduction='none' is the loss of a batch of sample i alone (same masks)."""
     model = lerobot_model().train()
     batch = lerobot_batch(model.cfg)
-    per_sample = batch_loss(model, batch, reduction="none", generator=torch.Generator().manual_seed(4))["loss"]
+    per_sample = batch_loss(model, batch, reduction="none",
+                            generator=torch.Generator().manual_seed(4))["loss"]
     g = torch.Generator().manual_seed(4)
     mean = batch_loss(model, batch, generator=g)["loss"]
     assert per_sample.shape == (3,) and per_sample.min() < mean < per_sample.max()
@@ -290,7 +306,8 @@ def test_from_pretrained_refuses_weights_that_do_not_match_the_config(tmp_path):
 
 
 def test_training_on_a_robots_batches_lowers_the_loss():
-    """End to end, as a LeRobot user trains: 2 cameras of different sizes, 14-dim state, 7-dim action in degrees,
+    """End to end, as a LeRobot user trains: 2 cameras of different sizes, 14-dim state, 7-dim action in
+    degrees,
     padded steps, 3 tasks; 50 AdamW steps over the policy's own groups lower the loss."""
     policy = robot_policy().train()
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
@@ -316,10 +333,13 @@ def test_padded_steps_carry_no_loss_and_are_never_read():
     other = batch["action"].masked_fill(batch["action_is_pad"][..., None], 0.19)
     loss = lambda b: batch_loss(model, b, generator=torch.Generator().manual_seed(3))["loss"]
     base = loss(batch)
-    assert torch.equal(base, loss({**batch, "action": garbage})) and torch.equal(base, loss({**batch, "action": other}))
+    assert torch.equal(base, loss({**batch, "action": garbage})) and torch.equal(base,
+                                                                                 loss({**batch,
+                                                                                       "action": other}))
     unpadded = {k: v for k, v in batch.items() if k != "action_is_pad"}
     assert not torch.equal(loss(unpadded), loss({**unpadded, "action": other}))
-    ends = {**batch, "action_is_pad": (torch.arange(model.cfg.H_p) >= model.cfg.m).expand(3, -1)}   # only block 0 real
+    # only block 0 real
+    ends = {**batch, "action_is_pad": (torch.arange(model.cfg.H_p) >= model.cfg.m).expand(3, -1)}
     per_block = batch_loss(model, ends, generator=torch.Generator().manual_seed(3))["block_loss"]
     assert per_block[0] > 0 and (per_block[1:] == 0).all()
     with pytest.raises(ValueError, match="action_is_pad"):

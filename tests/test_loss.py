@@ -26,7 +26,8 @@ def test_loss_is_the_mean_over_masked_tokens():
 
 def test_loss_is_guarded_when_nothing_is_masked():
     logits = torch.randn(2, 4, 3, requires_grad=True)
-    loss = masked_cross_entropy(logits, torch.zeros(2, 4, dtype=torch.long), torch.zeros(2, 4, dtype=torch.bool))
+    loss = masked_cross_entropy(logits, torch.zeros(2, 4, dtype=torch.long),
+                                torch.zeros(2, 4, dtype=torch.bool))
     loss.backward()
     assert loss.item() == 0.0 and torch.isfinite(logits.grad).all()
 
@@ -49,7 +50,8 @@ def test_token_rule_masks_half_of_the_tokens_and_rarely_a_whole_block():
 
 def test_block_rule_masks_whole_blocks_often_block_zero_most():
     x0 = torch.zeros(4000, 32, dtype=torch.long)
-    _, masked = mask_tokens(x0, 8, MASK, "block", p_full=0.25, p_full_first=0.5, generator=torch.Generator().manual_seed(0))
+    _, masked = mask_tokens(x0, 8, MASK, "block", p_full=0.25, p_full_first=0.5,
+                            generator=torch.Generator().manual_seed(0))
     full = masked.view(-1, 4, 8).all(-1).float().mean(0)
     assert 0.25 <= full[1].item() <= 0.4                 # p_full plus the t ~ 1 tail
     assert full[0].item() > 0.6                          # 1 - (1 - 0.25)(1 - 0.5) = 0.625
@@ -60,7 +62,8 @@ def test_bf16_autocast_on_a_cpu_keeps_attention_and_the_loss_in_fp32(model, obs,
     attention backward is slower), and the loss is computed in fp32."""
     import torch.nn.functional as F
     seen, sdpa = [], F.scaled_dot_product_attention
-    monkeypatch.setattr(F, "scaled_dot_product_attention", lambda q, k, v, **kw: seen.append(q.dtype) or sdpa(q, k, v, **kw))
+    monkeypatch.setattr(F, "scaled_dot_product_attention", lambda q, k, v,
+                        **kw: seen.append(q.dtype) or sdpa(q, k, v, **kw))
     g = torch.Generator().manual_seed(0)
     N = obs["observation.image"].shape[0]
     batch = {**obs, "action": torch.rand(N, model.cfg.H_p, model.cfg.D_a, generator=g) * 0.4 - 0.2,

@@ -77,7 +77,8 @@ def mask_grid(prefix_len, num_blocks, block_len):
     """The mask as text: one row per query, '#' = may attend. Row labels: p prefix, cK clean, nK noisy."""
     M, P, K, B = block_diffusion_mask(prefix_len, num_blocks, block_len), prefix_len, num_blocks, block_len
     labels = ["p "] * P + [f"c{(i // B)}" for i in range(K * B)] + [f"n{(i // B)}" for i in range(K * B)]
-    return "\n".join(f"{labels[r]} " + "".join("#" if x else "." for x in row.tolist()) for r, row in enumerate(M))
+    return "\n".join(f"{labels[r]} " + "".join("#" if x else "." for x in row.tolist()) for r,
+                     row in enumerate(M))
 
 
 def test_mask_grid_draws_one_row_per_query():

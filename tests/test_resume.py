@@ -15,7 +15,8 @@ ARGS = ["--d_model=32", "--n_layer=1", "--batch_size=4", "--stats_samples=64", "
 
 
 def train(out, *extra, timeout=300):
-    r = subprocess.run([sys.executable, "train.py", f"--out_dir={out}", *ARGS, *extra], cwd=ROOT, env=ROOT_ENV,
+    r = subprocess.run([sys.executable, "train.py", f"--out_dir={out}", *ARGS, *extra], cwd=ROOT,
+                       env=ROOT_ENV,
                        capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stderr[-3000:]
     return r.stdout
@@ -36,7 +37,8 @@ def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_run(tmp_path):
     time.sleep(0.05)
     p.send_signal(signal.SIGKILL)
     p.wait()
-    killed_at = weights(cut)["iter_num"]                      # the last checkpoint is whole, even after a kill
+    # the last checkpoint is whole, even after a kill
+    killed_at = weights(cut)["iter_num"]
     assert 1 <= killed_at < 120, killed_at
     out = train(cut, "--init_from=resume")
     assert f"resumed from {cut / 'ckpt.pt'} at iter {killed_at}" in out
@@ -49,14 +51,16 @@ def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_run(tmp_path):
 
 def losses(log):
     """{step: the loss part of its log line}; timings differ from run to run, losses must not."""
-    return {int(l.split()[1].split("/")[0]): l.split("|")[1] for l in log.splitlines() if l.startswith("step")}
+    return {int(l.split()[1].split("/")[0]): l.split("|")[1] for l in log.splitlines()
+            if l.startswith("step")}
 
 
 def test_resume_restores_step_schedule_and_rng(tmp_path):
     """Steps 6-8 after a resume at step 5 log exactly the losses of an uninterrupted 8-step run: the same
     data (numpy RNG), the same masks (torch RNG) and the same learning rates."""
     ref = losses(train(tmp_path / "ref", "--max_iters=8", "--log_interval=1"))
-    train(tmp_path / "cut", "--max_iters=5")                      # warmup: the lr does not depend on max_iters
+    # warmup: the lr does not depend on max_iters
+    train(tmp_path / "cut", "--max_iters=5")
     ck = weights(tmp_path / "cut")
     assert ck["iter_num"] == 5 and ck["world_size"] == 1 and len(ck["numpy_rng"]) == len(ck["torch_rng"]) == 1
     assert ck["cuda_rng"] == []                                    # CPU: nothing to restore on a device

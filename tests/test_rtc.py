@@ -123,11 +123,14 @@ def test_policy_queue_replans_every_H_a_steps_and_reset_clears_it():
 
 def test_single_observation_gives_a_single_action(model):
     o = make_obs(model.cfg, n=1)
-    single = {"observation.image": o["observation.image"][0], "observation.state": o["observation.state"][0], "task": o["task"][0]}
+    single = {"observation.image": o["observation.image"][0], "observation.state": o["observation.state"][0],
+              "task": o["task"][0]}
     assert TBDPolicy(model).select_action(single).shape == (model.cfg.D_a,)
 
 
-@pytest.mark.parametrize("kw", [dict(H_a=14, latency=4), dict(latency=9), dict(rtc="sometimes"), dict(freeze="argmax")])
+@pytest.mark.parametrize("kw",
+                         [dict(H_a=14, latency=4), dict(latency=9), dict(rtc="sometimes"),
+                          dict(freeze="argmax")])
 def test_impossible_latency_settings_are_refused(model, kw):
     with pytest.raises(ValueError):
         TBDPolicy(model, **kw)
@@ -137,7 +140,8 @@ def test_impossible_latency_settings_are_refused(model, kw):
 @given(st.integers(1, 4), st.integers(1, 8), st.data())
 def test_training_time_rtc_gives_the_prefix_and_fully_masks_the_rest_of_its_block(K, B, data):
     N = 6
-    masked = torch.rand(N, K * B, generator=torch.Generator().manual_seed(data.draw(st.integers(0, 99)))) < 0.5
+    masked = torch.rand(N, K * B,
+                        generator=torch.Generator().manual_seed(data.draw(st.integers(0, 99)))) < 0.5
     n = torch.tensor(data.draw(st.lists(st.integers(0, K * B), min_size=N, max_size=N)))
     out = in_paint_prefix(masked, n, B)
     for i in range(N):
@@ -146,9 +150,11 @@ def test_training_time_rtc_gives_the_prefix_and_fully_masks_the_rest_of_its_bloc
             assert torch.equal(out[i], masked[i]); continue
         assert not out[i, : n[i]].any()                                    # given: never masked, no loss
         boundary = (j >= n[i]) & (j // B == n[i] // B)
-        assert out[i, boundary].all()                                      # the rest of its block starts from [MASK]
+        # the rest of its block starts from [MASK]
+        assert out[i, boundary].all()
         later = j // B > n[i] // B
-        assert torch.equal(out[i, later], masked[i, later])                # later blocks follow the usual rule
+        # later blocks follow the usual rule
+        assert torch.equal(out[i, later], masked[i, later])
 
 
 def test_the_loss_never_counts_a_given_prefix(model, obs):
@@ -175,7 +181,8 @@ def test_latency_gif_shows_rtc_replans_retracing_the_executed_path(tmp_path):
     c = model.cfg            # slow actions, so that no step is cut by the speed limit or the arena's walls
     model.set_stats([-1.0] * c.D_s, [1.0] * c.D_s, [-0.02] * c.D_a, [0.02] * c.D_a)
     save_checkpoint(tmp_path / "ckpt.pt", model)
-    gaps = figures.draw_latency_gif(tmp_path / "ckpt.pt", tmp_path / "lat.gif", [0], latency=2, world="reach2d")
+    gaps = figures.draw_latency_gif(tmp_path / "ckpt.pt", tmp_path / "lat.gif", [0], latency=2,
+                                    world="reach2d")
     gif = Image.open(tmp_path / "lat.gif")
     assert gif.size[0] == 2 * gif.size[1] + 4 and gif.n_frames > 8          # two panels, one frame a step
     bin_width = max(h - l for l, h in zip(model.action_lo.tolist(), model.action_hi.tolist())) / model.cfg.N_b

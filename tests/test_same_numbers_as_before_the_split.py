@@ -1,4 +1,5 @@
-"""The split into tbd_vla.py (the method) and policy.py (the runtime) changed no number: the losses of the toy's
+"""The split into tbd_vla.py (the method) and policy.py (the runtime) changed no number: the losses of the
+toy's
 default model over its first training steps and the tokens a small model decodes are those recorded with the
 single-file tbd_vla.py of commit 04e0b64 (tests/fixtures/before_split.json)."""
 import json
@@ -11,7 +12,7 @@ from conftest import ROOT, decode, make_model, make_obs
 from data import reach2d
 from policy import model_loss
 from tbd_vla import TBDConfig, TBDVLA
-from train import to_torch
+from sample import to_torch
 
 BEFORE = json.load(open(os.path.join(ROOT, "tests", "fixtures", "before_split.json")))
 
@@ -21,7 +22,7 @@ def test_the_default_models_first_training_steps_give_the_recorded_losses():
     model = TBDVLA(TBDConfig.from_dict(reach2d.WORLD_OPTIONS["reach2d"]))
     s = reach2d.training_batch(np.random.default_rng(1), 256, 16, 0.6, 0.02)
     act = s["action"].reshape(-1, 2)
-    model.set_stats(s["state"].min(0), s["state"].max(0), act.min(0), act.max(0))
+    model.set_stats(s["observation.state"].min(0), s["observation.state"].max(0), act.min(0), act.max(0))
     batch = to_torch(reach2d.training_batch(np.random.default_rng(0), 8, 16, prefix_frac=0.5), "cpu")
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
     losses = []
@@ -35,7 +36,8 @@ def test_the_default_models_first_training_steps_give_the_recorded_losses():
 
 
 def test_a_small_model_decodes_the_recorded_tokens_and_actions():
-    """Tokens exactly (the recorded decode's closest confidence tie is 6e-5 apart), actions and the first pass's
+    """Tokens exactly (the recorded decode's closest confidence tie is 6e-5 apart), actions and the first
+    pass's
     logits to float tolerance."""
     model = make_model(seed=4)
     out = decode(model, make_obs(model.cfg, seed=5), horizon=16)

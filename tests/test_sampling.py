@@ -9,7 +9,8 @@ from tbd_vla import bin_centres, confidence_commit, expectation_decode
 
 
 def test_sampling_with_a_fixed_generator_repeats_exactly(model, obs):
-    run = lambda seed: decode(model, obs, horizon=16, temperature=1.0, generator=torch.Generator().manual_seed(seed))
+    run = lambda seed: decode(model, obs, horizon=16, temperature=1.0,
+                              generator=torch.Generator().manual_seed(seed))
     a, b, other = run(5), run(5), run(6)
     assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
     assert not torch.equal(a["tokens"], other["tokens"])               # the draws come from the generator
@@ -31,7 +32,8 @@ def test_sampled_tokens_follow_the_distribution():
     assert abs((tokens == 2).float().mean().item() - 0.7) < 0.03
     _, hot = confidence_commit(probs, torch.ones(4000, 1, dtype=torch.bool), 1, temperature=4.0,
                                generator=torch.Generator().manual_seed(0))
-    assert 0.5 < (hot == 2).float().mean().item() < 0.62                # (0.7^.25) / (0.7^.25 + 0.3^.25) = 0.553
+    # (0.7^.25) / (0.7^.25 + 0.3^.25) = 0.553
+    assert 0.5 < (hot == 2).float().mean().item() < 0.62
 
 
 @settings(deadline=None, max_examples=40)
@@ -51,14 +53,16 @@ def test_the_local_expectation_stays_inside_the_committed_bins_window(seed, wind
 
 def test_a_window_without_mass_decodes_to_the_committed_bins_centre():
     probs = torch.tensor([[0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
-    assert expectation_decode(probs, bin_centres(8), 1, torch.tensor([6])).item() == pytest.approx(bin_centres(8)[6].item())
+    assert expectation_decode(probs, bin_centres(8), 1,
+                              torch.tensor([6])).item() == pytest.approx(bin_centres(8)[6].item())
 
 
 @pytest.mark.parametrize("decoding,window", [("argmax", 0), ("mode", 3)])
 def test_a_sampled_chunks_actions_lie_in_the_bins_it_committed(model, obs, decoding, window):
     """The action of each token is read near the token the decoder committed: a decoder that drew the action's
     bin independently of the commit (or averaged over both modes) fails this on an untrained, spread model."""
-    out = decode(model, obs, horizon=16, temperature=1.0, decoding=decoding, generator=torch.Generator().manual_seed(0))
+    out = decode(model, obs, horizon=16, temperature=1.0, decoding=decoding,
+                 generator=torch.Generator().manual_seed(0))
     c, lo, hi = model.centres, model.action_lo, model.action_hi
     u = 2 * (out["actions"] - lo) / (hi - lo) - 1                       # back to [-1, 1]
     tokens = out["tokens"].view(u.shape)                               # [N, K_exec*B] -> [N, K_exec*m, D_a]

@@ -55,12 +55,14 @@ def test_with_sigma_zero_the_loss_is_the_one_hot_cross_entropy():
     model = make_model(target_sigma=0.0)
     obs = make_obs(model.cfg)
     g = torch.Generator().manual_seed(0)
-    batch = {**obs, "action": torch.rand(3, 16, 2, generator=g) * 2 - 1, "ground.goal": torch.rand(3, 2, generator=g) * 2 - 1}
+    batch = {**obs, "action": torch.rand(3, 16, 2, generator=g) * 2 - 1,
+             "ground.goal": torch.rand(3, 2, generator=g) * 2 - 1}
     a = batch_loss(model, batch, generator=torch.Generator().manual_seed(1))["action_loss"]
     from tbd_vla import masked_cross_entropy, mask_tokens, normalize, temporal_shift
     u = normalize(batch["action"], model.action_lo, model.action_hi).reshape(3, -1)
     x0 = to_bins(u, 16)
-    _, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, generator=torch.Generator().manual_seed(1))
+    _, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK,
+                            generator=torch.Generator().manual_seed(1))
     prefix = prefix_of(model, obs, batch["ground.goal"])
     x = torch.cat([prefix, model.embed(temporal_shift(x0 + model.tok.bin0, model.B, model.tok.MASK)),
                    model.embed(torch.where(masked, model.tok.MASK, x0 + model.tok.bin0))], 1)
@@ -75,7 +77,8 @@ def test_a_negative_or_non_finite_sigma_is_refused(sigma):
 
 
 @settings(deadline=None, max_examples=30)
-@given(st.lists(st.floats(-0.7, 0.7, allow_nan=False), min_size=1, max_size=16), st.sampled_from([0.5, 1.0, 2.0]))
+@given(st.lists(st.floats(-0.7, 0.7, allow_nan=False), min_size=1, max_size=16),
+       st.sampled_from([0.5, 1.0, 2.0]))
 def test_its_expectation_is_the_exact_value_not_the_bin_centre(u, sigma):
     """Centred on the value itself, so a model that fits the target perfectly gives back, by expectation
     decoding, the exact action and not its bin's centre (away from the ends, where the tail is cut)."""

@@ -13,7 +13,8 @@ lo, hi = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 10.0])
 
 
 @settings(deadline=None, max_examples=50)
-@given(st.lists(st.floats(-1, 1, allow_nan=False), min_size=1, max_size=20), st.sampled_from([4, 16, 64, 512]))
+@given(st.lists(st.floats(-1, 1, allow_nan=False), min_size=1, max_size=20),
+       st.sampled_from([4, 16, 64, 512]))
 def test_round_trip_is_within_half_a_bin(us, N_b):
     u = torch.tensor(us, dtype=torch.float32)
     back = bin_centres(N_b)[to_bins(u, N_b)]
@@ -29,7 +30,8 @@ def test_bins_are_monotone_and_values_outside_are_clipped(xs):
     b = to_bins(u, 64)
     order = x[:, 0].argsort()
     assert (b[order, 0].diff() >= 0).all()                         # monotone
-    assert to_bins(normalize(torch.tensor([[-1e6, 1e6]]), lo, hi), 64).tolist() == [[0, 63]]   # clipped, not wrapped
+    # clipped, not wrapped
+    assert to_bins(normalize(torch.tensor([[-1e6, 1e6]]), lo, hi), 64).tolist() == [[0, 63]]
 
 
 def test_denormalize_inverts_normalize_inside_the_range():
@@ -52,8 +54,10 @@ def words_of(tok, ids):
 def brute_one_edit(a, b):
     """The oracle for one_edit: every string one drop, insertion, change or neighbour swap away from a."""
     letters = set(a + b)
-    near = {a[:i] + a[i + 1:] for i in range(len(a))} | {a[:i] + x + a[i:] for i in range(len(a) + 1) for x in letters}
-    near |= {a[:i] + x + a[i + 1:] for i in range(len(a)) for x in letters} | {a[:i] + a[i + 1] + a[i] + a[i + 2:] for i in range(len(a) - 1)}
+    near = {a[:i] + a[i + 1:] for i in range(len(a))} | {a[:i] + x
+                                                         + a[i:] for i in range(len(a) + 1) for x in letters}
+    near |= {a[:i] + x + a[i + 1:] for i in range(len(a)) for x in letters}
+    near |= {a[:i] + a[i + 1] + a[i] + a[i + 2:] for i in range(len(a) - 1)}
     return b in near - {a}
 
 
@@ -76,7 +80,8 @@ def test_any_text_is_one_token_per_word_and_never_a_bin_or_special(words):
 def test_known_words_typos_and_case_read_as_the_word_and_others_hash_stably():
     tok = Tokenizer(tiny_config())
     assert words_of(tok, tok.encode_text("Reach the RED target!")) == "reach the red target"
-    assert words_of(tok, tok.encode_text("reach teh rde targte")) == "reach the red target"     # neighbour swaps
+    # neighbour swaps
+    assert words_of(tok, tok.encode_text("reach teh rde targte")) == "reach the red target"
     assert words_of(tok, tok.encode_text("reach the redd blu target")) == "reach the red blue target"
     assert words_of(tok, tok.encode_text("please reach the ruby target")) == "? reach the ? target"
     ruby = tok.encode_text("ruby")[0]
@@ -86,7 +91,8 @@ def test_known_words_typos_and_case_read_as_the_word_and_others_hash_stably():
 
 def test_a_typo_close_to_two_known_words_is_not_guessed():
     tok = Tokenizer(tiny_config(words=("red", "rod", "target")))
-    assert tok.encode_text("rid")[0] < tok.cfg.unknown_buckets                    # one edit from red and from rod
+    # one edit from red and from rod
+    assert tok.encode_text("rid")[0] < tok.cfg.unknown_buckets
 
 
 def test_twelve_word_instructions_fit_the_default_prompt():
@@ -112,9 +118,13 @@ def test_prompt_follows_the_paper_template():
     assert body[0] == tok.word_id["State:"] and body[1:5] == [tok.bin0 + b for b in (1, 2, 3, 4)]
     assert body[5:7] == [tok.word_id[","], tok.word_id["Task:"]]
     assert words_of(tok, body[7: 7 + cfg.max_text]) == "reach the red target"
-    assert body[7 + cfg.max_text: 9 + cfg.max_text] == [tok.goal0, tok.goal0 + 1]   # "where is the named target?"
-    assert body[9 + cfg.max_text: 13 + cfg.max_text] == [tok.MASK] * 4               # its answer and offset, not yet known
+    # "where is the named target?"
+    assert body[7 + cfg.max_text: 9 + cfg.max_text] == [tok.goal0, tok.goal0 + 1]
+    # its answer and offset, not yet known
+    assert body[9 + cfg.max_text: 13 + cfg.max_text] == [tok.MASK] * 4
     assert body[13 + cfg.max_text: 15 + cfg.max_text] == [tok.word_id[","], tok.word_id["Actions:"]]
     assert body[15 + cfg.max_text:] == [tok.PH] * (cfg.H_p // cfg.m)
-    answered = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["reach the red target"], torch.tensor([[5, 6, 7, 8]]))[0]
-    assert answered[G + 9 + cfg.max_text: G + 13 + cfg.max_text].tolist() == [tok.bin0 + b for b in (5, 6, 7, 8)]
+    answered = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["reach the red target"],
+                              torch.tensor([[5, 6, 7, 8]]))[0]
+    assert answered[G + 9 + cfg.max_text: G + 13 + cfg.max_text].tolist() == [tok.bin0
+                                                                              + b for b in (5, 6, 7, 8)]

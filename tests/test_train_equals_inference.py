@@ -1,10 +1,32 @@
 """The central test: one pass over the doubled layout gives what K separate inference passes give."""
 import torch
 
-from bench import cached_block_losses
-from tbd_vla import mask_tokens, normalize, soft_bin_targets, temporal_shift, to_bins
 from conftest import batch_loss, decode, prefix_of
+from policy import model_inputs
+from tbd_vla import (KVCache, goal_label, mask_tokens, masked_cross_entropy, normalize, soft_bin_targets,
+                     temporal_shift, to_bins)
 from test_no_leakage import layout_logits
+
+
+def cached_block_losses(model, obs, x0, xt, masked, target=None):
+    """The loss computed the inference way: prefill, then for each block a query pass on the KV cache
+    followed by writing the clean block. K separate passes instead of one. target: the soft targets
+    [N, K*B, N_b] (default: one-hot on x0)."""
+    tok = model.tok
+    B = model.B
+    cache = KVCache(len(model.blocks))
+    prefix = model.embed_prefix(*model_inputs(model, obs), goal_label(model, obs))
+    anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
+    idx = list(range(model.P)) + model.slot(0)
+    model.forward(torch.cat([prefix, anchor], 1), idx, cache, len(idx))        # prefill: prefix and anchor
+    logits = []
+    for k in range(model.K):
+        query = model.embed(xt[:, k * B: (k + 1) * B])
+        logits.append(model.bin_logits(model.forward(query, model.slot(k, noisy=True), cache)))
+        if k + 1 < model.K:                                        # block k enters the cache at slot k+1
+            clean = model.embed(tok.bin_token(x0[:, k * B: (k + 1) * B]))
+            model.forward(clean, model.slot(k + 1), cache, B)
+    return masked_cross_entropy(torch.cat(logits, 1), x0 if target is None else target, masked)
 
 
 @torch.no_grad()
@@ -13,7 +35,8 @@ def test_layout_logits_equal_the_cached_block_by_block_decoder(model, obs):
     (committed blocks in the clean stream, the pass's query in noisy slot k) gives the same logits: with
     the answer the decoder grounded itself, and with a raw teacher-forced goal that is no bin centre (the
     training path must quantize it as inference does before it computes the offset)."""
-    state, offset_bins = obs["observation.state"][:, :2], lambda goal: to_bins((goal - state) / 2, model.cfg.N_b)
+    state, offset_bins = obs["observation.state"][:, :2], lambda goal: to_bins((goal - state) / 2,
+                                                                               model.cfg.N_b)
     for seed in range(100):                  # a raw goal whose unquantized offset would land in other bins
         raw = torch.rand(3, 2, generator=torch.Generator().manual_seed(seed)) * 1.6 - 0.8
         if not torch.equal(offset_bins(raw), offset_bins(model.centres[to_bins(raw, model.cfg.N_b)])):
@@ -46,9 +69,11 @@ def test_doubled_layout_loss_equals_k_separate_cached_passes(model, obs):
     x0, target = to_bins(u, model.cfg.N_b), soft_bin_targets(u, model.cfg.N_b, model.cfg.target_sigma)
     for rule in ("token", "block"):
         model.cfg.mask_rule = rule
-        xt, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, rule, generator=torch.Generator().manual_seed(2))
+        xt, masked = mask_tokens(x0 + model.tok.bin0, model.B, model.tok.MASK, rule,
+                                 generator=torch.Generator().manual_seed(2))
         one_pass = batch_loss(model, batch, generator=torch.Generator().manual_seed(2))["action_loss"]
-        torch.testing.assert_close(one_pass, cached_block_losses(model, obs, x0, xt, masked, target), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(one_pass, cached_block_losses(model, obs, x0, xt, masked, target),
+                                   atol=1e-5, rtol=1e-5)
 
 
 @torch.no_grad()

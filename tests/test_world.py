@@ -71,7 +71,7 @@ def test_everything_is_deterministic_for_a_seed():
     assert np.array_equal(a["observation.image"], b["observation.image"]) and a["task"] == b["task"]
     x = R.training_batch(np.random.default_rng(4), 8, 16)
     y = R.training_batch(np.random.default_rng(4), 8, 16)
-    assert all(np.array_equal(x[k], y[k]) for k in ("image", "state", "action"))
+    assert all(np.array_equal(x[k], y[k]) for k in ("observation.image", "observation.state", "action"))
 
 
 def test_targets_appear_in_the_image_only_not_in_the_state():
@@ -85,7 +85,8 @@ def test_targets_appear_in_the_image_only_not_in_the_state():
     assert np.allclose(obs["observation.state"][:2], env.scene["start"])
 
 
-@pytest.mark.parametrize("action, msg", [([np.nan, 0.0], "finite"), ([0.1, 0.2, 0.3], "shape"), ([[0.1, 0.2]], "shape")])
+@pytest.mark.parametrize("action, msg",
+                         [([np.nan, 0.0], "finite"), ([0.1, 0.2, 0.3], "shape"), ([[0.1, 0.2]], "shape")])
 def test_a_bad_action_raises_a_clear_error(action, msg):
     env = R.Reach2D()
     env.reset(0)
@@ -104,7 +105,7 @@ def test_training_labels_are_the_clean_experts_next_actions():
     """Even when every rollout is driven by a noisy expert, each of the 16 labels is the clean expert's action
     from the state that the labels before it reach."""
     b = R.training_batch(np.random.default_rng(0), 8, 16, noise_frac=1.0)
-    assert b["action"].shape == (8, 16, 2) and b["image"].dtype == np.uint8
+    assert b["action"].shape == (8, 16, 2) and b["observation.image"].dtype == np.uint8
     for i in range(8):
         for t, a, expert in _replay(b, i, b["goal"][i].astype(np.float64)):
             np.testing.assert_allclose(a, expert, atol=1e-5)
@@ -112,7 +113,7 @@ def test_training_labels_are_the_clean_experts_next_actions():
 
 def _replay(b, i, goal):
     """Yield (t, label, the clipped expert action from the state the labels have reached)."""
-    p, v = b["state"][i, :2].astype(np.float64), b["state"][i, 2:].astype(np.float64)
+    p, v = b["observation.state"][i, :2].astype(np.float64), b["observation.state"][i, 2:].astype(np.float64)
     for t, a in enumerate(b["action"][i].astype(np.float64)):
         yield t, a, R.clip_speed(R.expert_action(p, v, goal))
         p, v = np.clip(p + a, -1, 1), a
@@ -121,12 +122,13 @@ def _replay(b, i, goal):
 @pytest.mark.parametrize("noise", [0.0, 0.03])
 def test_a_training_prefix_is_given_and_the_labels_after_it_are_the_experts_correction(noise):
     b = R.training_batch(np.random.default_rng(1), 32, 16, prefix_frac=1.0, prefix_max=8, prefix_noise=noise)
-    d = b["prefix_steps"]
+    d = b["action.prefix_steps"]
     assert ((d >= 1) & (d <= 8)).all() and len(set(d.tolist())) > 3
     off_expert = 0
     for i in range(32):
         for t, a, expert in _replay(b, i, b["goal"][i].astype(np.float64)):
-            if t >= d[i] or noise == 0:                          # after the prefix: the expert, from where it got to
+            # after the prefix: the expert, from where it got to
+            if t >= d[i] or noise == 0:
                 np.testing.assert_allclose(a, expert, atol=1e-5)
             else:
                 off_expert += not np.allclose(a, expert, atol=1e-5)
@@ -136,7 +138,8 @@ def test_a_training_prefix_is_given_and_the_labels_after_it_are_the_experts_corr
 def test_without_training_prefixes_the_batch_stream_is_unchanged():
     a = R.training_batch(np.random.default_rng(3), 8, 16)
     b = R.training_batch(np.random.default_rng(3), 8, 16, prefix_frac=0.0, prefix_noise=0.0)
-    assert all(np.array_equal(a[k], b[k]) for k in ("image", "state", "action")) and not b["prefix_steps"].any()
+    assert all(np.array_equal(a[k], b[k]) for k in ("observation.image", "observation.state", "action"))
+    assert not b["action.prefix_steps"].any()
 
 
 def numpy_sample_scene(seed, n_targets=R.N_TARGETS, min_sep=0.45):
@@ -144,13 +147,15 @@ def numpy_sample_scene(seed, n_targets=R.N_TARGETS, min_sep=0.45):
     rng = np.random.default_rng(seed)
     while True:
         targets = rng.uniform(-0.8, 0.8, size=(n_targets, 2))
-        if (np.linalg.norm(targets[:, None] - targets[None], axis=-1) + np.eye(n_targets) * 9).min() < min_sep:
+        if (np.linalg.norm(targets[:, None] - targets[None],
+                           axis=-1) + np.eye(n_targets) * 9).min() < min_sep:
             continue
         start = rng.uniform(-0.9, 0.9, size=2)
         if np.linalg.norm(targets - start, axis=-1).min() < 0.4:
             continue
         goal = int(rng.integers(n_targets))
-        if not all(R.seg_dist(targets[j], start, targets[goal]) > R.R_TARGET + 0.13 for j in range(n_targets) if j != goal):
+        if not all(R.seg_dist(targets[j], start,
+                              targets[goal]) > R.R_TARGET + 0.13 for j in range(n_targets) if j != goal):
             continue
         colours = [R.COLOUR_NAMES[i] for i in rng.permutation(len(R.COLOUR_NAMES))[:n_targets]]
         return dict(start=start, targets=targets, colours=colours, goal=goal,
@@ -164,5 +169,6 @@ def test_a_scene_is_the_numpy_oracles_scene_to_the_last_bit(n_targets, min_sep):
     seeds = list(range(300)) + list(range(R.TRAIN_SEED_MIN, R.TRAIN_SEED_MIN + 300))
     for seed in seeds:
         a, b = R.sample_scene(seed, n_targets, min_sep), numpy_sample_scene(seed, n_targets, min_sep)
-        assert a["start"].tobytes() == b["start"].tobytes() and a["targets"].tobytes() == b["targets"].tobytes()
+        assert a["start"].tobytes() == b["start"].tobytes()
+        assert a["targets"].tobytes() == b["targets"].tobytes()
         assert (a["colours"], a["goal"], a["task"]) == (b["colours"], b["goal"], b["task"])
