@@ -15,3 +15,14 @@ def test_the_use_it_in_your_project_snippet_runs_as_printed():
                        timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert re.fullmatch(r"loss \d+\.\d\d, action \[2, 7\], chunk \[2, 16, 7\]\n", r.stdout), r.stdout
+
+
+def test_the_readme_is_a_front_door_gif_commands_and_results_first_and_no_commit_hash():
+    lines = open(f"{ROOT}/README.md", encoding="utf-8").read().splitlines()
+    assert len(lines) <= 200
+    head = "\n".join(lines[:70])
+    assert "docs/rollouts.gif" in head and "python train.py" in head and "python -m pytest -q tests" in head
+    assert "| world | command | seeds 0-199 | seeds 10000-10199 |" in head          # the headline table
+    commit = r"\b(?=[0-9a-f]*[0-9])(?=[0-9a-f]*[a-f])[0-9a-f]{7,40}\b"       # hex with a digit and a letter
+    hashes = [line for line in lines if re.search(commit, line)]
+    assert not hashes, hashes                          # commits live in docs/results.md
