@@ -330,3 +330,19 @@ def test_a_repointed_instruction_names_another_target_in_the_scene_and_trains_on
     no_colours = {k: v for k, v in a.items() if k not in E.COLOUR_KEYS}
     assert EpisodeDataset(no_colours, 16, repoint_frac=0.5).repoint_frac == 0.0
     assert EpisodeDataset(a, 16, repoint_frac=0.5).repoint_frac == 0.5
+
+
+def test_a_small_file_trains_longer_by_default_and_the_command_line_wins(tmp_path, monkeypatch):
+    import train
+    path = tmp_path / "grip.npz"
+    write_episodes(path, gripper_world())                                  # 40 frames: a small file
+
+    def config(*argv):
+        c = {k: getattr(train, k) for k in train.CONFIG_KEYS}
+        train.configure(c, list(argv), train.MODEL_KEYS)
+        return c
+    assert config(f"--dataset={path}")["max_iters"] == train.SMALL_FILE_ITERS > train.max_iters
+    assert config(f"--dataset={path}", "--max_iters=7")["max_iters"] == 7
+    assert config()["max_iters"] == train.max_iters                        # fresh scenes: unchanged
+    monkeypatch.setattr(train, "SMALL_FILE", 10)                           # now 40 frames is a big file
+    assert config(f"--dataset={path}")["max_iters"] == train.max_iters
