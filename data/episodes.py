@@ -15,17 +15,15 @@ One `.npz` file holds every frame of every episode, in episode order, with LeRob
                                               the offset to the goal from the image, not from the state)
     ground.xy          float32 [F, C, 2]      optional, with the next two: where each of C colours' target is
     ground.present     bool    [F, C]         whether that colour's target is in the scene
-    ground.colours     str     [C]            the C colour words (they become "where is the <colour>?"
-    queries)
+    ground.colours     str     [C]            the C colour words ("where is the <colour>?" queries)
     world              str     []             optional: "reach2d" lets train.py evaluate in closed loop
     stats.<feature>.min / .max  float32 [D]   optional, for observation.state and action: the tokenizer's
-                                              MinMax ranges (LeRobot's dataset stats), instead of the file's
-                                              own
+                                              MinMax ranges (LeRobot's dataset stats), not the file's
 
 A training sample is one frame and the chunk of the next H_p actions of its episode; the steps past the
 episode's end are marked in `action_is_pad` (LeRobot's key): they carry no loss and are never read. Without
-`ground.goal` the model trains
-without the grounding objective (goal_query=False). Positions in the ground.* keys are image coordinates:
+`ground.goal` the model trains without the grounding objective (goal_query=False). Positions in the ground.*
+keys are image coordinates:
 x from -1 (left edge) to 1 (right edge), y from -1 (bottom) to 1 (top); in the toy world these are also
 the world's coordinates. Training-time augmentation of recorded frames (`augment_frac`) turns and zooms the
 image about its centre (the fresh path's camera ranges, data/augment.py), shifts it by up to SHIFT_PX pixels
@@ -189,6 +187,7 @@ class EpisodeDataset:
         self.last = (first + counts - 1)[inverse]
         self.dims = file_dims(arrays)                  # what a model trained on it must match
         self.cameras = self.dims["cameras"]            # (): the one camera at 'observation.image'
+        self.camera_keys = camera_keys(arrays)          # the file's image keys, once
 
     def batch(self, rng, n):
         """The same dict as reach2d.training_batch, LeRobot's keys (ground.* only when the file has them)."""
@@ -198,7 +197,7 @@ class EpisodeDataset:
         steps = np.minimum(steps, self.last[idx][:, None])     # a filler from the same episode, never read
         out = {"observation.state": self.a["observation.state"][idx], "action": self.a["action"][steps],
                "action_is_pad": pad, "task": [str(t) for t in self.a["task"][idx]]}
-        cams = camera_keys(self.a)
+        cams = self.camera_keys
         for key in cams + [k for k in ("ground.goal", "ground.agent", "ground.xy", "ground.present")
                            if k in self.a]:
             out[key] = self.a[key][idx]                 # indexing by an array copies: safe to change
