@@ -82,8 +82,7 @@ MODEL_DEFAULTS = {**{f.name: f.default for f in TBDConfig.__dataclass_fields__.v
 # what --world=X changes in the config above, unless the command line sets it too (its model options, such as
 # the obstacle query and the decoder, are reach2d.WORLD_OPTIONS[X])
 WORLD_DEFAULTS = {"reach2d": {}, "detour": {"max_iters": 7200}}   # the detour world learns slowly
-SMALL_FILE = 40_000          # frames: a smaller --dataset file trains SMALL_FILE_ITERS steps by default
-SMALL_FILE_ITERS = 5400
+FILE_ITERS = 5400            # a --dataset run's default steps: the measured 500-4000-episode files need them
 
 
 def configure(config, argv, extra_keys=()):
@@ -111,19 +110,7 @@ def configure(config, argv, extra_keys=()):
     if config.get("world") in WORLD_DEFAULTS:
         config.update({k: v for k, v in WORLD_DEFAULTS[config["world"]].items() if k not in given})
     if config.get("dataset") and "max_iters" not in given:
-        config["max_iters"] = file_budget(config["dataset"], config["max_iters"])
-
-
-def file_budget(path, steps):
-    """The default number of steps for a dataset file: SMALL_FILE_ITERS below SMALL_FILE frames (a
-    500-episode toy file needed them on one seed of three, docs/results.md), else `steps`. An unreadable
-    file keeps `steps`: loading it reports the problem."""
-    try:
-        with np.load(path) as z:                               # reads one key, not the whole file
-            frames = len(z["action"])
-    except Exception:
-        return steps
-    return max(steps, SMALL_FILE_ITERS) if frames < SMALL_FILE else steps
+        config["max_iters"] = FILE_ITERS
 
 
 def _coerce(key, default, val):

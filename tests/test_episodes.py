@@ -332,17 +332,15 @@ def test_a_repointed_instruction_names_another_target_in_the_scene_and_trains_on
     assert EpisodeDataset(a, 16, repoint_frac=0.5).repoint_frac == 0.5
 
 
-def test_a_small_file_trains_longer_by_default_and_the_command_line_wins(tmp_path, monkeypatch):
+def test_a_file_trains_file_iters_by_default_and_the_command_line_wins(tmp_path):
     import train
     path = tmp_path / "grip.npz"
-    write_episodes(path, gripper_world())                                  # 40 frames: a small file
+    write_episodes(path, gripper_world())
 
     def config(*argv):
         c = {k: getattr(train, k) for k in train.CONFIG_KEYS}
         train.configure(c, list(argv), train.MODEL_KEYS)
         return c
-    assert config(f"--dataset={path}")["max_iters"] == train.SMALL_FILE_ITERS > train.max_iters
+    assert config(f"--dataset={path}")["max_iters"] == train.FILE_ITERS > train.max_iters
     assert config(f"--dataset={path}", "--max_iters=7")["max_iters"] == 7
     assert config()["max_iters"] == train.max_iters                        # fresh scenes: unchanged
-    monkeypatch.setattr(train, "SMALL_FILE", 10)                           # now 40 frames is a big file
-    assert config(f"--dataset={path}")["max_iters"] == train.max_iters
