@@ -140,109 +140,157 @@ def grounding_labels(targets, colours):
 
 def training_batch(rng, n, horizon, noise_frac=0.6, noise_std=0.02, random_vel_frac=0.3, rest_steps=4,
                    prefix_frac=0.0, prefix_max=8, prefix_noise=0.0, world="reach2d", labels="clean",
-                   augment_frac=0.0,
-                   rephrase_frac=0.0, filler_frac=0.0):
+                   augment_frac=0.0, rephrase_frac=0.0, filler_frac=0.0):
     """`n` fresh training samples from training seeds: one random frame of one rollout per scene.
 
-    The frame's time is uniform over the scene's approach time plus `rest_steps`, so frames of an agent
-    already parked on the target stay rare (a fixed window of 40 steps made half the frames "at rest",
-    and the policy learned to stand still). A fraction `noise_frac` of the rollouts are driven by the expert
-    plus Gaussian action noise, so the
-    policy sees states off the expert's path; in a fraction `random_vel_frac` of the frames the velocity
-    is replaced by a random one, so that the velocity alone never tells the next action (without it the
-    policy learned to continue its own velocity: the copycat shortcut of behaviour cloning). The labels are
-    always the clean expert's next `horizon`
-    actions from the frame's state.
-
-    Training-time real-time chunking: in a fraction `prefix_frac` of the samples the first d ~
-    U{1..prefix_max}
-    timesteps of the chunk are a given prefix (`prefix_steps` = d; 0 elsewhere), as the frozen, already
-    executed actions are at inference. With prefix_noise = 0 the prefix is the expert's own; with
-    prefix_noise > 0 it comes from a perturbed expert (a constant offset and per-step noise, each with a
-    standard deviation drawn from U(0, prefix_noise)), as an older, imperfect plan would be, and the
-    labels after it are the expert's correction from wherever the prefix left the agent.
-    labels="recorded" instead labels a noisy rollout's frame as a recording would: the expert's action at each
-    of the next `horizon` states the rollout itself (noise included) goes through.
-    augment_frac: the share of samples seen through a random camera, background and sensor; rephrase_frac and
-    filler_frac: the shares of instructions re-drawn and given a made-up word (data/augment.py).
+    Each concern is one function below, called in this order (the order of the random draws):
+    training_scenes (which scenes), rollout_to_frame (noise_frac, noise_std, rest_steps: where in the
+    rollout), random_velocity (random_vel_frac), training_images (augment_frac: camera, background,
+    sensor), the instructions (rephrase_frac, filler_frac: data/augment.py), prefix_plans (prefix_frac,
+    prefix_max, prefix_noise: training-time real-time chunking) and expert_labels (labels).
     Returns numpy arrays under LeRobot's keys (the model's batch, before torch): observation.image
     [n, IMG, IMG, 3] uint8, observation.state [n, 4], action [n, horizon, 2], task (the instructions),
     action.prefix_steps [n], and the grounding answers as the image shows them (in the camera's
     coordinates; the world's without a view): ground.xy [n, C, 2] per palette colour, ground.present
     [n, C], ground.goal [n, 2] for the named target, ground.agent [n, 2] for the agent (and, on the detour
     world, ground.obstacle [n, 2]); goal [n, 2] is the named target in the world (for analyses).
-    world="detour": detour scenes, each rolled out and labelled by the expert
-    on its own scene's side (data/detour.py).
+    world="detour": detour scenes, each rolled out and labelled by the expert on its own scene's side
+    (data/detour.py).
     """
-    if world not in WORLDS:
-        raise ValueError(f"world={world!r} is not one of {WORLDS}")
     if labels not in ("clean", "recorded"):
         raise ValueError(f"labels={labels!r} is not 'clean' or 'recorded'")
-    seeds = rng.integers(TRAIN_SEED_MIN, 2**31 - 1, size=n)
-    if world == "detour":
-        scenes = detour.sample_scenes(seeds)
-        obstacles, coins = np.stack([s["obstacle"] for s in scenes]), np.array([s["coin"] for s in scenes])
-        expert = lambda p, v, g: detour.detour_action(p, v, g, obstacles, coins)
-        dist = detour.path_length(scenes)
-    else:
-        scenes, obstacles, expert = [sample_scene(int(s)) for s in seeds], None, expert_action
-    pos = np.stack([s["start"] for s in scenes])
+    scenes, obstacles, expert, dist = training_scenes(rng, n, world)
     goal = np.stack([s["targets"][s["goal"]] for s in scenes])
-    vel = np.zeros_like(pos)
-    if world != "detour":
-        dist = np.linalg.norm(goal - pos, axis=-1)
-    t_frame = np.floor(rng.random(n) * (np.ceil(dist / VMAX + VMAX / AMAX) + rest_steps)).astype(int)
-    noisy = (rng.random(n) < noise_frac)[:, None]
-    for t in range(int(t_frame.max(initial=0))):
-        live = (t < t_frame)[:, None]
-        a = expert(pos, vel, goal) + noisy * rng.normal(0, noise_std, size=pos.shape)
-        a = clip_speed(a)
-        pos = np.where(live, np.clip(pos + a, -1, 1), pos)
-        vel = np.where(live, a, vel)
-    swap = rng.random(n) < random_vel_frac
-    angle, speed = rng.uniform(0, 2 * np.pi, n), VMAX * np.sqrt(rng.random(n))
-    vel = np.where(swap[:, None], np.stack([np.cos(angle), np.sin(angle)], -1) * speed[:, None], vel)
-    state = np.concatenate([pos, vel], axis=-1)
+    pos, vel, noisy = rollout_to_frame(rng, scenes, goal, dist, expert, noise_frac, noise_std, rest_steps)
+    vel = random_velocity(rng, vel, random_vel_frac)
     targets = np.stack([s["targets"] for s in scenes])
     colours = [s["colours"] for s in scenes]
-    aug = rng.random(n) < augment_frac if augment_frac > 0 else np.zeros(n, bool)
-    view, background = None, BACKGROUND
-    if augment_frac > 0:                             # no extra draws otherwise: the stream stays as it was
-        angle, shift, zoom = augment.random_views(rng, n)
-        view = (np.where(aug, angle, 0.0), np.where(aug[:, None], shift, 0.0), np.where(aug, zoom, 1.0))
-        background = np.where(aug[:, None], augment.random_backgrounds(rng, n, BACKGROUND), BACKGROUND)
-    image = render(pos, targets, colours, background, view, obstacles)
-    if aug.any():
-        image[aug] = augment.random_sensor(image[aug], rng)
+    image, view = training_images(rng, pos, targets, colours, obstacles, augment_frac)
     tasks = [s["task"] for s in scenes]
     if rephrase_frac > 0 or filler_frac > 0:
         tasks = augment.rephrase(tasks, [s["colours"][s["goal"]] for s in scenes], rng, rephrase_frac,
                                  filler_frac)
-    prefix, offset, jitter = np.zeros(n, np.int64), np.zeros((n, 2)), np.zeros((n, 1))
-    if prefix_frac > 0:                         # no extra draws otherwise: the default stream stays as it was
-        prefix = np.where(rng.random(n) < prefix_frac, rng.integers(1, prefix_max + 1, n), 0)
-        offset = rng.normal(size=(n, 2)) * rng.uniform(0, prefix_noise, (n, 1))
-        jitter = rng.uniform(0, prefix_noise, (n, 1))
-    actions, p, v = [], pos.copy(), vel.copy()
-    for t in range(horizon):                    # the clean expert's next `horizon` actions (after any prefix)
+    prefix, offset, jitter = prefix_plans(rng, n, prefix_frac, prefix_max, prefix_noise)
+    actions = expert_labels(rng, pos, vel, goal, expert, horizon, prefix, offset, jitter,
+                            labels == "recorded", noisy, noise_std)
+    state = np.concatenate([pos, vel], axis=-1)
+    out = {"observation.image": image, "observation.state": state.astype(np.float32),
+           "action": actions.astype(np.float32), "task": tasks, "action.prefix_steps": prefix,
+           "goal": goal.astype(np.float32)}
+    return {**out, **grounding_answers(targets, colours, goal, pos, obstacles, view)}
+
+
+def training_scenes(rng, n, world):
+    """`n` scenes from training seeds, their obstacles (None on Reach2D), the world's expert
+    (position, velocity, goal) -> action, and each scene's path length from its start to its goal."""
+    if world not in WORLDS:
+        raise ValueError(f"world={world!r} is not one of {WORLDS}")
+    seeds = rng.integers(TRAIN_SEED_MIN, 2**31 - 1, size=n)
+    if world == "detour":
+        scenes = detour.sample_scenes(seeds)
+        obstacles = np.stack([s["obstacle"] for s in scenes])
+        coins = np.array([s["coin"] for s in scenes])
+        expert = lambda p, v, g: detour.detour_action(p, v, g, obstacles, coins)
+        return scenes, obstacles, expert, detour.path_length(scenes)
+    scenes = [sample_scene(int(s)) for s in seeds]
+    dist = np.linalg.norm(np.stack([s["targets"][s["goal"]] - s["start"] for s in scenes]), axis=-1)
+    return scenes, None, expert_action, dist
+
+
+def rollout_to_frame(rng, scenes, goal, dist, expert, noise_frac, noise_std, rest_steps):
+    """Each scene rolled out to a random frame: (position [n, 2], velocity [n, 2], noisy [n, 1]).
+
+    The frame's time is uniform over the scene's approach time plus `rest_steps`, so frames of an agent
+    already parked on the target stay rare (a fixed window of 40 steps made half the frames "at rest",
+    and the policy learned to stand still). A share `noise_frac` of the rollouts (`noisy`) are driven by
+    the expert plus Gaussian action noise, so the policy sees states off the expert's path."""
+    n = len(scenes)
+    pos = np.stack([s["start"] for s in scenes])
+    vel = np.zeros_like(pos)
+    t_frame = np.floor(rng.random(n) * (np.ceil(dist / VMAX + VMAX / AMAX) + rest_steps)).astype(int)
+    noisy = (rng.random(n) < noise_frac)[:, None]
+    for t in range(int(t_frame.max(initial=0))):
+        live = (t < t_frame)[:, None]
+        a = clip_speed(expert(pos, vel, goal) + noisy * rng.normal(0, noise_std, size=pos.shape))
+        pos = np.where(live, np.clip(pos + a, -1, 1), pos)
+        vel = np.where(live, a, vel)
+    return pos, vel, noisy
+
+
+def random_velocity(rng, vel, random_vel_frac):
+    """In a share `random_vel_frac` of the frames the velocity is replaced by a random one, so that the
+    velocity alone never tells the next action (without it the policy learned to continue its own
+    velocity: the copycat shortcut of behaviour cloning)."""
+    n = len(vel)
+    swap = rng.random(n) < random_vel_frac
+    angle = rng.uniform(0, 2 * np.pi, n)
+    speed = VMAX * np.sqrt(rng.random(n))
+    return np.where(swap[:, None], np.stack([np.cos(angle), np.sin(angle)], -1) * speed[:, None], vel)
+
+
+def training_images(rng, pos, targets, colours, obstacles, augment_frac):
+    """The frames' images, a share `augment_frac` seen through a random camera, background and sensor
+    (data/augment.py), and the view (None without augmentation) the grounding answers are drawn in."""
+    n = len(pos)
+    if augment_frac <= 0:                       # no extra draws: the stream stays as it was without it
+        return render(pos, targets, colours, BACKGROUND, None, obstacles), None
+    aug = rng.random(n) < augment_frac
+    angle, shift, zoom = augment.random_views(rng, n)
+    view = (np.where(aug, angle, 0.0), np.where(aug[:, None], shift, 0.0), np.where(aug, zoom, 1.0))
+    background = np.where(aug[:, None], augment.random_backgrounds(rng, n, BACKGROUND), BACKGROUND)
+    image = render(pos, targets, colours, background, view, obstacles)
+    if aug.any():
+        image[aug] = augment.random_sensor(image[aug], rng)
+    return image, view
+
+
+def prefix_plans(rng, n, prefix_frac, prefix_max, prefix_noise):
+    """Training-time real-time chunking: (prefix_steps [n], offset [n, 2], jitter [n, 1]).
+
+    In a share `prefix_frac` of the samples the first d ~ U{1..prefix_max} timesteps of the chunk are a
+    given prefix (prefix_steps = d; 0 elsewhere), as the frozen, already executed actions are at
+    inference. With prefix_noise = 0 the prefix is the expert's own; with prefix_noise > 0 it comes from a
+    perturbed expert (a constant offset and per-step noise, each with a standard deviation drawn from
+    U(0, prefix_noise)), as an older, imperfect plan would be; offset and jitter are None without noise."""
+    noise = (np.zeros((n, 2)), np.zeros((n, 1))) if prefix_noise > 0 else (None, None)
+    if prefix_frac <= 0:                        # no extra draws: the default stream stays as it was
+        return (np.zeros(n, np.int64), *noise)
+    prefix = np.where(rng.random(n) < prefix_frac, rng.integers(1, prefix_max + 1, n), 0)
+    offset = rng.normal(size=(n, 2)) * rng.uniform(0, prefix_noise, (n, 1))
+    jitter = rng.uniform(0, prefix_noise, (n, 1))
+    if prefix_noise <= 0:
+        return prefix, None, None
+    return prefix, offset, jitter
+
+
+def expert_labels(rng, pos, vel, goal, expert, horizon, prefix, offset, jitter, recorded, noisy, noise_std):
+    """The next `horizon` actions [n, horizon, 2]: the clean expert's from the frame's state, after any
+    perturbed prefix (the labels after it are the expert's correction from wherever the prefix left the
+    agent). recorded=True labels a noisy rollout's frame as a recording would: the expert's action at each
+    of the next states the rollout itself (noise included) goes through."""
+    actions = []
+    p = pos.copy()
+    v = vel.copy()
+    for t in range(horizon):
         a = expert(p, v, goal)
-        if prefix_noise > 0:
-            a = a + (t < prefix)[:, None] * (offset + jitter * rng.normal(size=(n, 2)))
+        if offset is not None:
+            a = a + (t < prefix)[:, None] * (offset + jitter * rng.normal(size=(len(p), 2)))
         a = clip_speed(a)
         actions.append(a)
-        # the rollout goes on with its own noise; the label stays clean
-        if labels == "recorded":
+        if recorded:                            # the rollout goes on with its noise; the label stays clean
             a = clip_speed(a + noisy * rng.normal(0, noise_std, size=a.shape))
-        p, v = np.clip(p + a, -1, 1), a
+        p = np.clip(p + a, -1, 1)
+        v = a
+    return np.stack(actions, 1)                 # [horizon][n, 2] -> [n, horizon, 2]
+
+
+def grounding_answers(targets, colours, goal, pos, obstacles, view):
+    """The grounding part's answers as the image shows them (through `view`; the world's without one)."""
+    n = len(pos)
     xy, present = grounding_labels(targets, colours)
-    # as the image shows
     drawn = lambda p: np.clip(p if view is None else camera(view, n)(p), -1, 1).astype(np.float32)
-    out = {"observation.image": image, "observation.state": state.astype(np.float32),
-           "action": np.stack(actions, 1).astype(np.float32), "task": tasks, "action.prefix_steps": prefix,
-           "ground.xy": np.where(present[..., None], drawn(xy), 0.0).astype(np.float32),
-           "ground.present": present, "ground.goal": drawn(goal), "ground.agent": drawn(pos),
-           "goal": goal.astype(np.float32)}
+    out = {"ground.xy": np.where(present[..., None], drawn(xy), 0.0).astype(np.float32),
+           "ground.present": present, "ground.goal": drawn(goal), "ground.agent": drawn(pos)}
     if obstacles is not None:
         out["ground.obstacle"] = drawn(obstacles)
     return out
-
