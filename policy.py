@@ -166,10 +166,18 @@ class TBDPolicy(nn.Module):
 
     def reset(self):
         self.queue = []
-        self.last = None               # the decoder's output for the newest chunk, and its start
-        self.passes = 0
-        self.chunks = 0
-        self.grounding_passes = 0
+        self._last = None              # the decoder's output for the newest chunk, and its start
+        self._counts = {"chunks": 0, "passes": 0, "grounding_passes": 0}
+
+    def last_chunk(self):
+        """The newest chunk since reset(), or None: the decoder's output (actions [N, start + H_a, D_a],
+        tokens, trace: one entry per denoising pass) and 'start', the index of its first queued action.
+        A new chunk is a new dict, so `policy.last_chunk() is not before` tells that one was planned."""
+        return self._last
+
+    def decode_counts(self):
+        """Since reset(): the chunks planned, and the denoising and grounding passes they took."""
+        return dict(self._counts)
 
     def set_stats(self, stats, normalized_by=None):
         """MinMax ranges from LeRobot's dataset_stats; normalized_by: what its normalizer did."""
@@ -247,7 +255,7 @@ class TBDPolicy(nn.Module):
         if single:                                                  # add the batch dimension
             batch = {k: [v] if k == "task" and isinstance(v, str) else
                      v[None] if k.startswith("observation.") else v for k, v in batch.items()}
-        if self.last is None:
+        if self._last is None:
             self.plan(batch)                          # the first chunk: synchronous
         if len(self.queue) <= self.latency:
             self.plan(batch)                          # the queue's last `latency` run meanwhile
@@ -256,22 +264,22 @@ class TBDPolicy(nn.Module):
 
     def plan(self, batch):
         """Decode the next chunk, only the blocks it executes, and queue its H_a actions."""
-        start = 0 if self.last is None or self.rtc == "none" else self.latency
+        start = 0 if self._last is None or self.rtc == "none" else self.latency
         frozen = self.frozen_prefix() if start and self.rtc == "rtc" else None
         out = self.model.decode_chunk(*model_inputs(self.model, batch), horizon=start + self.H_a,
                                       frozen=frozen, generator=self.generator, **self.decode)
-        self.last = {**out, "start": start}
-        self.passes += out["passes"]
-        self.grounding_passes += out["grounding_passes"]
-        self.chunks += 1
+        self._last = {**out, "start": start}
+        self._counts["passes"] += out["passes"]
+        self._counts["grounding_passes"] += out["grounding_passes"]
+        self._counts["chunks"] += 1
         self.queue += list(out["actions"][:, start:start + self.H_a].unbind(1))
 
     def frozen_prefix(self):
         """Bins [N, latency * D_a] of the queued actions that run while the chunk is computed."""
         if self.freeze == "tokens":
             D_a = self.model.cfg.D_a
-            end = self.last["start"] + self.H_a
-            return self.last["tokens"][:, (end - self.latency) * D_a:end * D_a]
+            end = self._last["start"] + self.H_a
+            return self._last["tokens"][:, (end - self.latency) * D_a:end * D_a]
         queued = torch.stack(self.queue, 1)                           # [N, latency, D_a]
         u = normalize(queued, self.model.action_lo, self.model.action_hi)
         return to_bins(u, self.model.cfg.N_b).flatten(1)              # -> [N, latency * D_a]

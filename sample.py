@@ -128,10 +128,11 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
     sides, switches = [0] * len(envs), 0
     policy.reset()
     while not all(done):
-        chunks = policy.chunks
+        before = policy.last_chunk()
         actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
-        if world == "detour" and policy.chunks > chunks:                  # a new chunk: which way does it go?
-            plan = policy.last["actions"][:, policy.last["start"]:].float().cpu().numpy()
+        chunk = policy.last_chunk()
+        if world == "detour" and chunk is not before:                    # a new chunk: which way does it go?
+            plan = chunk["actions"][:, chunk["start"]:].float().cpu().numpy()
             for i, env in enumerate(envs):
                 side = 0 if done[i] else chunk_side(env, plan[i])
                 switches += side != 0 and sides[i] != 0 and side != sides[i]
@@ -186,13 +187,15 @@ def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", 
     lo, hi = wilson_interval(wins, len(seeds))
     timeouts = outcomes.get("timeout", [])
     horizon = policy.H_a + (latency if rtc != "none" else 0)
+    counts = policy.decode_counts()
+    chunks = max(counts["chunks"], 1)
     return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
             "latency_ms_median": chunk_latency_ms(model, seeds, horizon, device=device,
                                                   repeats=latency_repeats,
                                                   frozen_steps=latency if rtc == "rtc" else 0,
                                                   world=world, **decode),
-            "forward_passes_per_chunk": policy.passes / max(policy.chunks, 1),       # denoising passes
-            "grounding_passes_per_chunk": policy.grounding_passes / max(policy.chunks, 1),
+            "forward_passes_per_chunk": counts["passes"] / chunks,                   # denoising passes
+            "grounding_passes_per_chunk": counts["grounding_passes"] / chunks,
             **{k: decode.get(k, getattr(model.cfg, k)) for k in DECODE_KEYS}, "H_a": policy.H_a,
             "latency": latency, "rtc": rtc, "freeze": freeze, "threads": torch.get_num_threads(),
             "device": device,
@@ -247,9 +250,10 @@ def write_gif(model, path, seeds, scale=6, world="reach2d", **decode):
         env, policy = reach2d.Reach2D(world=world), TBDPolicy(model, **decode)
         obs, done, info = env.reset(int(seed)), False, {}
         while not done:
-            chunks = policy.chunks
+            before = policy.last_chunk()
             action = policy.select_action(to_batch([obs], "cpu"))[0].numpy()
-            for step in policy.last["trace"] if policy.chunks > chunks else []:   # a new chunk's passes
+            chunk = policy.last_chunk()
+            for step in chunk["trace"] if chunk is not before else []:          # a new chunk's passes
                 tokens = step["tokens"][0]
                 committed = (tokens.view(-1, model.cfg.D_a) >= 0).all(-1)   # [K_exec*B] -> [K_exec*m, D_a]
                 u = model.centres[tokens.clamp_min(0)].view(-1, model.cfg.D_a)

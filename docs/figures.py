@@ -132,12 +132,13 @@ def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
             for r in runs:
                 env, pol = r["env"], r["policy"]
                 if not r["done"]:
-                    chunks = pol.chunks
+                    before = pol.last_chunk()
                     action = pol.select_action(to_batch([r["obs"]], "cpu"))[0].numpy()
-                    if pol.chunks > chunks:                  # a new chunk, planned where the agent is now
-                        start = pol.last["start"]
+                    chunk = pol.last_chunk()
+                    if chunk is not before:                  # a new chunk, planned where the agent is now
+                        start = chunk["start"]
                         # [H, D_a]
-                        plan = r["trail"][-1] + np.cumsum(pol.last["actions"][0].float().numpy(), 0)
+                        plan = r["trail"][-1] + np.cumsum(chunk["actions"][0].float().numpy(), 0)
                         r["plan"] = (plan[:start], plan[start: start + pol.H_a])
                         r["check"] = (len(r["trail"]), plan[:start])
                     r["obs"], _, terminated, truncated, info = env.step(action)
