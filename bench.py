@@ -9,7 +9,6 @@ step_speed (timings, in bench_speed.py). Every success rate is over the same hel
 (0..episodes-1), with its 95% Wilson interval. Checkpoints are trained with train.py into --runs, and
 reused when they exist unless --retrain.
 """
-import argparse
 import ast
 import json
 import math
@@ -18,6 +17,7 @@ import statistics
 import subprocess
 import sys
 import time
+import types
 
 import numpy as np
 import torch
@@ -609,14 +609,14 @@ PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, 
          **bench_speed.PARTS}
 
 
-def parse_decode(ap, text):
+def parse_decode(text):
     """'key=value,...' -> {key: value} over tbd_vla.DECODE_KEYS (values are Python literals or bare words)."""
     from tbd_vla import DECODE_KEYS
     out = {}
     for item in filter(None, text.split(",")):
         key, _, val = item.partition("=")
         if key not in DECODE_KEYS or not val:
-            ap.error(f"--decode: {item!r} is not key=value with a key from {', '.join(DECODE_KEYS)}")
+            raise SystemExit(f"--decode: {item!r} is not key=value with a key from {', '.join(DECODE_KEYS)}")
         try:
             out[key] = ast.literal_eval(val)
         except (ValueError, SyntaxError):
@@ -624,63 +624,55 @@ def parse_decode(ap, text):
     return out
 
 
+# --quick: a smoke run of every part (tiny models, a few steps, a few episodes); else the full tables
+QUICK = dict(episodes=3, latencies="0,4", seeds="0", demo_counts="4", repeats=3, image_sizes=[32],
+             eval_interval=1, levels=[0, 5],
+             budget=["--max_iters=2", "--batch_size=4", "--stats_samples=32", "--d_model=32", "--n_layer=2"])
+FULL = dict(episodes=200, latencies="0,1,2,4,6,8", seeds="0,1,2", demo_counts="500,1000,2000,4000",
+            repeats=100, image_sizes=[32, 64, 96, 128], eval_interval=500, levels=[0, 1, 2, 3, 4, 5],
+            budget=[])
+# ---- config (python bench.py --key=value; --quick alone is --quick=True) -----------------------------
+CONFIG = dict(
+    part="",                 # comma-separated parts ('': all of them, bench.PARTS)
+    quick=False,             # a smoke run of every part: tiny models, 2 training steps, 3 episodes
+    runs="runs",             # folder of the checkpoints bench trains and reuses
+    retrain=False,           # train again even when a checkpoint exists
+    reuse_only=False,        # train nothing: rows without checkpoints say so
+    rows="",                 # design, decoders, latency: only rows whose name contains one of these
+                             # (latency: and the baselines); demos: 'no_repoint' adds repoint_frac=0 rows
+    episodes=None,           # per cell (default 200; --quick: 3)
+    latency_H_a=8,           # latency: steps executed per chunk, whatever the checkpoint's (L <= H_a)
+    latencies="",            # latency: the delays L (default 0,1,2,4,6,8; --quick: 0,4)
+    plot="runs/latency.json",  # latency: where to write success against latency, for docs/figures.py
+    before="",               # step_speed: an older tbd_vla.py to time side by side
+    torch_compile=False,     # speed: add a torch.compile row to the breakdown
+    device="cpu",
+    train_args="",           # extra train.py flags for every run, e.g. '--max_iters=500'
+    seeds="",                # training seeds for every part that trains (default 0,1,2; --quick: 0)
+    demo_counts="",          # demos: episode counts, each trained on every seed (default 500,1000,2000,4000)
+    world="reach2d",         # the world every part trains and runs on: 'reach2d' or 'detour'
+    decode="",               # decoding options for every evaluation, e.g. 'temperature=1.0,decoding=mode'
+)
+# ------------------------------------------------------------------------------------------------------------
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", default=",".join(PARTS), help=f"comma-separated, from {', '.join(PARTS)}")
-    ap.add_argument("--quick", action="store_true",
-                    help="a smoke run of every part: tiny models, 2 training steps, 3 episodes")
-    ap.add_argument("--runs", default="runs", help="folder of the checkpoints bench trains and reuses")
-    ap.add_argument("--retrain", action="store_true", help="train again even when a checkpoint exists")
-    ap.add_argument("--reuse_only", action="store_true",
-                    help="train nothing: rows without checkpoints say so")
-    ap.add_argument("--rows", default="",
-                    help="design, decoders and latency parts: only the rows whose name contains one of these "
-                    "comma-separated strings (latency: and the baselines); demos: 'no_repoint' adds "
-                    "repoint_frac=0 rows")
-    ap.add_argument("--episodes", type=int, default=None)
-    ap.add_argument("--latency_H_a", type=int, default=8,
-                    help="latency part: steps executed per chunk, whatever the "
-                    "checkpoint's H_a (a delay L needs L <= H_a; the paper's 8 lets the table go to L = 8)")
-    ap.add_argument("--latencies", default=None,
-                    help="(default 0,1,2,4,6,8; --quick: 0,4) latency part: the delays L")
-    ap.add_argument("--plot", default="runs/latency.json",
-                    help="latency part: where to write success against latency, for docs/figures.py")
-    ap.add_argument("--before", default="", help="step_speed part: an older tbd_vla.py to time side by side")
-    ap.add_argument("--compile", action="store_true", help="add a torch.compile row to the speed breakdown")
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--train_args", default="",
-                    help="extra train.py flags for every run, e.g. '--max_iters=500'")
-    ap.add_argument("--seeds", default=None, help="(default 0,1,2; --quick: 0) training seeds for every "
-                    "part that trains")
-    ap.add_argument("--demo_counts", default=None,
-                    help="(default 500,1000,2000,4000; --quick: 4) demos part: episode counts, each "
-                    "trained on every --seeds")
-    ap.add_argument("--world", choices=reach2d.WORLDS, default="reach2d",
-                    help="the world every part trains and runs on")
-    ap.add_argument("--decode", default="",
-                    help="decoding options for every evaluation, e.g. 'temperature=1.0,decoding=mode'")
-    args = ap.parse_args(argv)
-    args.decode = parse_decode(ap, args.decode)
+    config = dict(CONFIG)
+    sample.parse_config(config, sys.argv[1:] if argv is None else argv,
+                        usage=sample.config_usage(__doc__, __file__))
+    args = types.SimpleNamespace(**config)
+    args.part = args.part or ",".join(PARTS)
+    if args.world not in reach2d.WORLDS:
+        raise SystemExit(f"--world={args.world!r} is not one of {reach2d.WORLDS}")
+    args.decode = parse_decode(args.decode)
     args.device = pick_device(args.device)
     args.default_model = lambda: train_run(args, {}, args.budget)[0]      # the speed parts time it
     unknown = set(args.part.split(",")) - set(PARTS)
     if unknown:
-        ap.error(f"unknown part(s) {sorted(unknown)}; choose from {', '.join(PARTS)}")
-    # a smoke run of every part: tiny models, a few steps, a few episodes
-    if args.quick:
-        args.episodes = args.episodes or 3
-        args.budget = ["--max_iters=2", "--batch_size=4", "--stats_samples=32", "--d_model=32", "--n_layer=2"]
-        args.repeats, args.image_sizes, args.eval_interval = 3, [32], 1
-        args.latencies = args.latencies or "0,4"
-        args.levels = [0, 5]
-        args.seeds, args.demo_counts = args.seeds or "0", args.demo_counts or "4"
-    else:
-        args.episodes = args.episodes or 200
-        args.budget = []
-        args.seeds, args.demo_counts = args.seeds or "0,1,2", args.demo_counts or "500,1000,2000,4000"
-        args.repeats, args.image_sizes, args.eval_interval = 100, [32, 64, 96, 128], 500
-        args.latencies = args.latencies or "0,1,2,4,6,8"
-        args.levels = [0, 1, 2, 3, 4, 5]
+        raise SystemExit(f"unknown part(s) {sorted(unknown)}; choose from {', '.join(PARTS)}")
+    for key, value in (QUICK if args.quick else FULL).items():       # what the command line left unset
+        if not getattr(args, key, None):
+            setattr(args, key, value)
     args.budget = args.budget + args.train_args.split()
     args.latencies = [int(x) for x in args.latencies.split(",")]
     args.seeds = [int(x) for x in args.seeds.split(",")]

@@ -55,7 +55,7 @@ def part_speed(args):
     with torch.no_grad():
         for name, fn in steps:
             times.append(median_ms(fn, args.repeats))
-        if args.compile:
+        if args.torch_compile:
             model.forward = torch.compile(model.forward, dynamic=True)
             steps.append(("+ torch.compile", steps[-1][1]))
             times.append(median_ms(steps[-1][1], args.repeats, warmup=20))

@@ -167,17 +167,12 @@ class TBDPolicy(nn.Module):
     def reset(self):
         self.queue = []
         self._last = None              # the decoder's output for the newest chunk, and its start
-        self._counts = {"chunks": 0, "passes": 0, "grounding_passes": 0}
 
     def last_chunk(self):
-        """The newest chunk since reset(), or None: the decoder's output (actions [N, start + H_a, D_a],
-        tokens, trace: one entry per denoising pass) and 'start', the index of its first queued action.
-        A new chunk is a new dict, so `policy.last_chunk() is not before` tells that one was planned."""
+        """The newest chunk since reset() (a new one is a new dict), or None: the decoder's
+        output (actions [N, start + H_a, D_a], tokens, trace, passes) and 'start', its first
+        queued action's index."""
         return self._last
-
-    def decode_counts(self):
-        """Since reset(): the chunks planned, and the denoising and grounding passes they took."""
-        return dict(self._counts)
 
     def set_stats(self, stats, normalized_by=None):
         """MinMax ranges from LeRobot's dataset_stats; normalized_by: what its normalizer did."""
@@ -269,9 +264,6 @@ class TBDPolicy(nn.Module):
         out = self.model.decode_chunk(*model_inputs(self.model, batch), horizon=start + self.H_a,
                                       frozen=frozen, generator=self.generator, **self.decode)
         self._last = {**out, "start": start}
-        self._counts["passes"] += out["passes"]
-        self._counts["grounding_passes"] += out["grounding_passes"]
-        self._counts["chunks"] += 1
         self.queue += list(out["actions"][:, start:start + self.H_a].unbind(1))
 
     def frozen_prefix(self):

@@ -1,9 +1,9 @@
 """Run a trained TBD-VLA policy: checkpoints and closed-loop evaluation (the policy, TBDPolicy, is in
-tbd_vla.py).
+policy.py), and the command line that every script reads (parse_config).
 
     python sample.py                                   # 200 episodes, paper defaults (n_d=2, expectation)
     python sample.py --latency=4 --rtc=rtc             # simulated inference latency with real-time chunking
-    python sample.py --episodes 200 --json out/eval.json --gif out/rollouts.gif
+    python sample.py --episodes=200 --json=out/eval.json --gif=out/rollouts.gif
     python sample.py --perturb=camera --level=3        # robustness: a perturbation at evaluation time only
     python sample.py --ckpt=out/ckpt.pt --world=detour # another world (default: the one it was trained on)
     python sample.py --decoding=mode --temperature=1   # sample one way per token, act on that way alone
@@ -16,17 +16,18 @@ would: it starts a chunk when `latency` queued actions are left, which run while
 this step-by-step simulator the chunk is ready at once, so that schedule alone is the delay: the chunk
 reads the observation of `latency` steps before it takes over, as a real delay would give it.
 """
-import argparse
+import ast
 import json
 import math
 import os
+import sys
 import time
 
 import numpy as np
 import torch
 
 from data import reach2d
-from data.perturb import TYPES, Perturbation
+from data.perturb import Perturbation
 from policy import FORMAT_VERSION, TBDPolicy, atomic_save, load_weights, model_inputs
 from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, denormalize, ground
 
@@ -120,17 +121,23 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
              max_steps=None):
     """Run one episode per seed, all in one batch, and return (successes, per-episode success list).
     `outcomes` (a dict) receives how each failure ended: 'touched' (a distractor), 'obstacle' (detour
-    world) or 'timeout', with the final distance to the named target; and, on the detour world, under
-    'side_switches', how often a new chunk passed the obstacle on the other side than the chunk before."""
+    world) or 'timeout', with the final distance to the named target; the chunks planned and their
+    denoising and grounding passes; and, on the detour world, under 'side_switches', how often a new chunk
+    passed the obstacle on the other side than the chunk before."""
     envs = [reach2d.Reach2D(max_steps, perturb, world, start_offset) for _ in seeds]
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
     done, success = [False] * len(envs), [False] * len(envs)
     sides, switches = [0] * len(envs), 0
+    counts = {"chunks": 0, "passes": 0, "grounding_passes": 0}
     policy.reset()
     while not all(done):
         before = policy.last_chunk()
         actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
         chunk = policy.last_chunk()
+        if chunk is not before:                                          # a new chunk: count its passes
+            counts["chunks"] += 1
+            counts["passes"] += chunk["passes"]
+            counts["grounding_passes"] += chunk["grounding_passes"]
         if world == "detour" and chunk is not before:                    # a new chunk: which way does it go?
             plan = chunk["actions"][:, chunk["start"]:].float().cpu().numpy()
             for i, env in enumerate(envs):
@@ -147,7 +154,7 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
                        "touched" if info["touched_distractor"] else "timeout")
                 outcomes.setdefault(end, []).append(float(np.linalg.norm(env.pos - env.goal)))
     if outcomes is not None:
-        outcomes["side_switches"] = switches
+        outcomes.update(counts, side_switches=switches)
     return sum(success), success
 
 
@@ -187,15 +194,14 @@ def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", 
     lo, hi = wilson_interval(wins, len(seeds))
     timeouts = outcomes.get("timeout", [])
     horizon = policy.H_a + (latency if rtc != "none" else 0)
-    counts = policy.decode_counts()
-    chunks = max(counts["chunks"], 1)
+    chunks = max(outcomes["chunks"], 1)
     return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
             "latency_ms_median": chunk_latency_ms(model, seeds, horizon, device=device,
                                                   repeats=latency_repeats,
                                                   frozen_steps=latency if rtc == "rtc" else 0,
                                                   world=world, **decode),
-            "forward_passes_per_chunk": counts["passes"] / chunks,                   # denoising passes
-            "grounding_passes_per_chunk": counts["grounding_passes"] / chunks,
+            "forward_passes_per_chunk": outcomes["passes"] / chunks,                 # denoising passes
+            "grounding_passes_per_chunk": outcomes["grounding_passes"] / chunks,
             **{k: decode.get(k, getattr(model.cfg, k)) for k in DECODE_KEYS}, "H_a": policy.H_a,
             "latency": latency, "rtc": rtc, "freeze": freeze, "threads": torch.get_num_threads(),
             "device": device,
@@ -279,52 +285,101 @@ def write_gif(model, path, seeds, scale=6, world="reach2d", **decode):
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=120, loop=0)
 
 
+# ---- config (python sample.py --key=value; None: the checkpoint's) --------------------------------
+CONFIG = dict(
+    ckpt="out/ckpt.pt",
+    episodes=200,
+    n_d=None,                # denoising steps per block
+    decoding=None,           # 'expectation', 'argmax', or 'mode': the expectation near the committed bin only
+    temperature=None,        # > 0: sample the committed bins (0: the most likely)
+    mode_window=None,        # 'mode': bins on either side of the committed one
+    H_a=None,                # executed actions per chunk
+    latency=0,               # simulated inference latency in env steps
+    rtc="rtc",               # what to do with latency: 'none', 'naive' or 'rtc'
+    freeze="executed",       # RTC: in-paint the executed actions' bins, or the last chunk's tokens ('tokens')
+    seed_offset=0,           # first held-out episode seed (a second block: 10000)
+    json="",                 # write the results as JSON to this path
+    gif="",                  # write an animated GIF of a few rollouts to this path
+    gif_episodes=3,
+    device="auto",
+    perturb="",              # an evaluation-time perturbation (robustness): one of data/perturb.py's TYPES
+    level=1,                 # its severity, 0 (none) to 5
+    world="",                # '': the world it was trained on
+)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def parse_config(config, argv, extra=None, usage=""):
+    """The command line of every script, nanoGPT's: each --key=value overrides config[key] with a Python
+    literal (a bare word is a string) of the default's type (an int passes for a float; a default None
+    takes any), and --flag alone sets a bool flag. extra: {key: default} of more valid keys, which are
+    returned but not set (train.py's model options). Unknown keys and wrong types are errors that list the
+    valid keys; --help prints `usage`. Returns {key: value} of the keys given."""
+    defaults = {**(extra or {}), **config}
+    valid = ", ".join(sorted(defaults))
+    given = {}
+    for arg in argv:
+        if arg in ("-h", "--help"):
+            print(usage)
+            raise SystemExit(0)
+        key, eq, text = arg[2:].partition("=") if arg.startswith("--") else ("", "", "")
+        if not eq and isinstance(defaults.get(key), bool):
+            text = "True"                                     # --quick means --quick=True
+        elif not key or not eq:
+            raise SystemExit(f"bad argument {arg!r}: use --key=value. Valid keys: {valid}")
+        if key not in defaults:
+            raise SystemExit(f"unknown config key {key!r}. Valid keys: {valid}")
+        given[key] = config_value(key, defaults[key], text)
+    config.update({k: v for k, v in given.items() if k in config})
+    return given
+
+
+def config_value(key, default, text):
+    """The value of --key=text: a literal of the default's type, else an error that names both."""
+    try:
+        val = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        val = text                                            # a bare word is a string
+    if isinstance(default, str) and not isinstance(val, str):
+        val = text                                            # --seeds=0,1,2 stays the string typed
+    if default is None:
+        return val
+    if isinstance(default, float) and type(val) is int:
+        return float(val)
+    if type(val) is not type(default):
+        raise SystemExit(f"--{key} expects {type(default).__name__} (default {default!r}), got {val!r}")
+    return val
+
+
+def config_usage(doc, path):
+    """--help's text: the script's docstring and its config block (the lines from '# ---- config' to the
+    next '# ----')."""
+    lines = open(path, encoding="utf-8").read().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("# ---- config"))
+    end = next(i for i in range(start + 1, len(lines)) if lines[i].startswith("# ----"))
+    return "\n".join([doc.strip(), "", *lines[start:end]])
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--ckpt", default="out/ckpt.pt")
-    ap.add_argument("--episodes", type=int, default=200)
-    ap.add_argument("--n_d", type=int, default=None,
-                    help="denoising steps per block (default: the checkpoint's)")
-    ap.add_argument("--decoding", choices=["expectation", "argmax", "mode"], default=None,
-                    help="mode: the expectation over the bins near the committed bin only (mode-local)")
-    ap.add_argument("--temperature", type=float, default=None,
-                    help="> 0: sample the committed bins (0: the most likely)")
-    ap.add_argument("--mode_window", type=int, default=None,
-                    help="'mode': bins on either side of the committed one")
-    ap.add_argument("--H_a", type=int, default=None, help="executed actions per chunk")
-    ap.add_argument("--latency", type=int, default=0, help="simulated inference latency in env steps")
-    ap.add_argument("--rtc", choices=["none", "naive", "rtc"], default="rtc", help="what to do with latency")
-    ap.add_argument("--freeze", choices=["executed", "tokens"], default="executed",
-                    help="RTC: in-paint the bins of the executed actions, or the previous chunk's "
-                    "argmax tokens")
-    ap.add_argument("--seed_offset", type=int, default=0,
-                    help="first held-out episode seed (a second block: 10000)")
-    ap.add_argument("--json", default=None, help="write the results as JSON to this path")
-    ap.add_argument("--gif", default=None, help="write an animated GIF of a few rollouts to this path")
-    ap.add_argument("--gif_episodes", type=int, default=3)
-    ap.add_argument("--device", default="auto")
-    ap.add_argument("--perturb", choices=TYPES, default=None,
-                    help="an evaluation-time perturbation (robustness)")
-    ap.add_argument("--level", type=int, default=1, choices=range(0, 6), help="its severity, 0 (none) to 5")
-    ap.add_argument("--world", choices=reach2d.WORLDS, default=None,
-                    help="default: the world it was trained on")
-    args = ap.parse_args(argv)
-    device = pick_device(args.device)
-    model, ckpt = load_checkpoint(args.ckpt, device)
+    args = dict(CONFIG)
+    parse_config(args, sys.argv[1:] if argv is None else argv, usage=config_usage(__doc__, __file__))
+    device = pick_device(args["device"])
+    model, ckpt = load_checkpoint(args["ckpt"], device)
     model.eval()
-    world = args.world or ckpt.get("train_config", {}).get("world", "reach2d")
-    perturb = Perturbation(args.perturb, args.level) if args.perturb else None
-    decode = {k: getattr(args, k) for k in DECODE_KEYS}
-    r = run_eval(model, args.episodes, args.H_a, args.latency, args.rtc, device, seed_offset=args.seed_offset,
-                 perturb=perturb, freeze=args.freeze, world=world, **decode)
+    world = args["world"] or ckpt.get("train_config", {}).get("world", "reach2d")
+    perturb = Perturbation(args["perturb"], args["level"]) if args["perturb"] else None
+    decode = {k: args[k] for k in DECODE_KEYS}
+    r = run_eval(model, args["episodes"], args["H_a"], args["latency"], args["rtc"], device,
+                 seed_offset=args["seed_offset"], perturb=perturb, freeze=args["freeze"], world=world,
+                 **decode)
     print(format_result(r))
-    if args.json:
-        with open(args.json, "w") as f:
+    if args["json"]:
+        with open(args["json"], "w") as f:
             json.dump(r, f, indent=2)
-    if args.gif:
+    if args["gif"]:
         # None: the checkpoint's
-        write_gif(model.cpu(), args.gif, list(range(args.gif_episodes)), world=world, **decode)
-        print(f"wrote {args.gif}")
+        write_gif(model.cpu(), args["gif"], list(range(args["gif_episodes"])), world=world, **decode)
+        print(f"wrote {args['gif']}")
     return r
 
 

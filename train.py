@@ -13,7 +13,6 @@ Under torchrun, `batch_size` is the global batch: each of the W processes draws 
 from its own seed stream, and DDP averages the gradients, so one optimizer step sees the same number of
 samples as in one process and learning_rate needs no change. Only rank 0 logs, saves and evaluates.
 """
-import ast
 import json
 import math
 import os
@@ -28,8 +27,8 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
 from policy import TBDPolicy, lerobot_ranges, task_words
-from sample import (format_result, grounding_misses, load_checkpoint, pick_device, run_eval, save_checkpoint,
-                    to_torch)
+from sample import (config_usage, format_result, grounding_misses, load_checkpoint, parse_config, pick_device,
+                    run_eval, save_checkpoint, to_torch)
 from tbd_vla import TBDConfig, TBDVLA
 
 _names_before_config = set(globals())
@@ -86,40 +85,19 @@ FILE_ITERS = 5400            # a --dataset run's default steps: the measured 500
 
 
 def configure(config, argv, extra_keys=()):
-    """Apply --key=value overrides to the dict `config`, then the world's defaults (WORLD_DEFAULTS) to
-    the keys the command line left alone; unknown keys and wrong types are errors."""
-    valid = sorted(list(config) + list(extra_keys))
-    given = set()
-    for arg in argv:
-        if not arg.startswith("--") or "=" not in arg:
-            raise SystemExit(f"bad argument {arg!r}: use --key=value. Valid keys: {', '.join(valid)}")
-        key, val = arg[2:].split("=", 1)
-        if key not in valid:
-            raise SystemExit(f"unknown config key {key!r}. Valid keys: {', '.join(valid)}")
-        try:
-            val = ast.literal_eval(val)
-        except (ValueError, SyntaxError):
-            pass                                              # a bare word is a string
-        default = config[key] if key in config else MODEL_DEFAULTS[key]
-        val = _coerce(key, default, val)
-        given.add(key)
-        if key in config:
-            config[key] = val
-        else:
-            config["model_overrides"] = {**config["model_overrides"], key: val}
+    """Apply --key=value overrides (sample.parse_config) to the dict `config`, the model's (extra_keys) to
+    config['model_overrides'], then the world's defaults (WORLD_DEFAULTS) and a file's step budget to the
+    keys the command line left alone."""
+    model_defaults = {k: MODEL_DEFAULTS[k] for k in extra_keys}
+    given = parse_config(config, argv, model_defaults, config_usage(__doc__, __file__))
+    model = {k: v for k, v in given.items() if k not in config}
+    if model:
+        config["model_overrides"] = {**config["model_overrides"], **model}
     if config.get("world") in WORLD_DEFAULTS:
         config.update({k: v for k, v in WORLD_DEFAULTS[config["world"]].items() if k not in given})
     if config.get("dataset") and "max_iters" not in given:
         config["max_iters"] = FILE_ITERS
 
-
-def _coerce(key, default, val):
-    """Check val against the type of the default; an int is accepted where a float is expected."""
-    if isinstance(default, float) and type(val) is int:
-        return float(val)
-    if type(val) is not type(default):
-        raise SystemExit(f"--{key} expects {type(default).__name__} (default {default!r}), got {val!r}")
-    return val
 
 def lr_at(it):
     """Linear warmup, a constant phase, then cosine decay to min_lr at max_iters over the last decay_iters

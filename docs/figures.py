@@ -11,10 +11,10 @@ the latency GIF runs naive switching and RTC side by side on the same episodes:
 
     python docs/figures.py --latency_gif=runs/detour/ckpt.pt --world=detour --latency=4 --gif_seeds=0,1
 """
-import argparse
 import json
 import os
 import sys
+import types
 
 from PIL import Image, ImageDraw, ImageFont
 
@@ -202,25 +202,27 @@ def draw_latency(results, path, size=(420, 300)):
     img.save(path)
 
 
+# ---- config (python docs/figures.py --key=value) ------------------------------------------------------
+CONFIG = dict(
+    P=prompt_layout(TBDConfig())["placeholders"].stop,   # the mask: the prefix length (default config)
+    K=TBDConfig().H_p // TBDConfig().m,                  # its blocks
+    B=TBDConfig().m * TBDConfig().D_a,                   # tokens per block
+    out="",                  # default: docs/mask.png, or docs/training_curve.png with --curve
+    curve="",                # comma-separated train.py logs: draw the training curve instead
+    latency_gif="",          # a checkpoint: draw docs/latency.gif (naive against RTC) instead
+    world="detour",          # --latency_gif: the world
+    latency=4,               # --latency_gif: the delay, in environment steps
+    latency_table="",        # bench.py --part=latency's runs/latency.json: draw docs/latency.png instead
+    gif_seeds="0,1",         # --latency_gif: comma-separated held-out episode seeds
+)
+# ------------------------------------------------------------------------------------------------------------
+
+
 def main(argv=None):
-    cfg = TBDConfig()
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--P", type=int, default=prompt_layout(cfg)["placeholders"].stop)
-    ap.add_argument("--K", type=int, default=cfg.H_p // cfg.m)
-    ap.add_argument("--B", type=int, default=cfg.m * cfg.D_a)
-    ap.add_argument("--out", default=None,
-                    help="default: docs/mask.png, or docs/training_curve.png with --curve")
-    ap.add_argument("--curve", default="",
-                    help="comma-separated train.py logs: draw the training curve instead")
-    ap.add_argument("--latency_gif", default="",
-                    help="a checkpoint: draw docs/latency.gif (naive against RTC) instead")
-    ap.add_argument("--world", default="detour", help="--latency_gif: the world")
-    ap.add_argument("--latency", type=int, default=4, help="--latency_gif: the delay, in environment steps")
-    ap.add_argument("--latency_table", default="",
-                    help="bench.py --part=latency's table (runs/latency.json): draw docs/latency.png instead")
-    ap.add_argument("--gif_seeds", default="0,1",
-                    help="--latency_gif: comma-separated held-out episode seeds")
-    a = ap.parse_args(argv)
+    from sample import config_usage, parse_config
+    config = dict(CONFIG)
+    parse_config(config, sys.argv[1:] if argv is None else argv, usage=config_usage(__doc__, __file__))
+    a = types.SimpleNamespace(**config)
     here = os.path.dirname(os.path.abspath(__file__))
     if a.latency_gif:
         out = a.out or os.path.join(here, "latency.gif")

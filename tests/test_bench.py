@@ -91,3 +91,12 @@ def test_design_table_block_sizes_make_valid_configs_on_both_worlds():
             assert cfg.m == m and 1 <= cfg.n_d <= cfg.m * cfg.D_a
     assert bench.design_overrides("detour", 1) == {"m": 1, "n_d": 2}
     assert bench.design_overrides("reach2d", 1) == {"m": 1}
+
+
+def test_bench_reads_the_command_line_of_every_script():
+    r = subprocess.run([sys.executable, "bench.py", "--part=design", "--bogus=1"], cwd=ROOT, env=ROOT_ENV,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "unknown config key 'bogus'" in r.stderr and "Valid keys: " in r.stderr
+    r = subprocess.run([sys.executable, "bench.py", "--help"], cwd=ROOT, env=ROOT_ENV, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0 and "# ---- config" in r.stdout and "torch_compile=False" in r.stdout

@@ -256,12 +256,12 @@ def test_forward_select_action_and_predict_action_chunk_have_lerobots_shapes():
     assert policy.queue == [] and policy.select_action(single).shape == (7,)
 
 
-def test_last_chunk_and_decode_counts_tell_what_select_action_planned():
+def test_last_chunk_tells_what_select_action_planned():
     """The evaluator's view of the policy, through its methods: a new chunk every H_a actions, its
     queued actions the ones served, and the passes it took."""
     policy = robot_policy()
     obs = observation(robot_batch(policy.model.cfg))
-    assert policy.last_chunk() is None and policy.decode_counts()["chunks"] == 0
+    assert policy.last_chunk() is None
     served = []
     chunks = []
     for _ in range(2 * policy.H_a):
@@ -269,14 +269,14 @@ def test_last_chunk_and_decode_counts_tell_what_select_action_planned():
         served.append(policy.select_action(obs))
         if policy.last_chunk() is not before:
             chunks.append(policy.last_chunk())
-    assert len(chunks) == 2 == policy.decode_counts()["chunks"]
+    assert len(chunks) == 2
     for i, chunk in enumerate(chunks):
         start = chunk["start"]
         torch.testing.assert_close(torch.stack(served[i * policy.H_a:(i + 1) * policy.H_a], 1),
                                    chunk["actions"][:, start:start + policy.H_a])
-    assert policy.decode_counts()["passes"] == sum(len(c["trace"]) for c in chunks) > 0
+        assert chunk["passes"] == len(chunk["trace"]) > 0
     policy.reset()
-    assert policy.last_chunk() is None and policy.decode_counts()["passes"] == 0
+    assert policy.last_chunk() is None
 
 
 def test_reduction_none_gives_each_samples_own_loss():
