@@ -2,13 +2,14 @@
 (decode_chunk(use_cache=False), which runs [prefix | anchor, committed blocks < k | noisy block k] each
 pass)."""
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from conftest import decode, make_model, make_obs
 
 
 @settings(deadline=None, max_examples=12)
 @given(st.integers(1, 16), st.integers(1, 4), st.integers(0, 9), st.integers(0, 100))
+@example(horizon=1, n_d=2, frozen_steps=1, seed=100)                    # two tokens' confidences tie
 def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, frozen_steps, seed):
     """Frozen prefixes of up to 9 timesteps include fully frozen blocks (m = 4), which cost no pass."""
     model = make_model(seed % 3)
@@ -17,11 +18,29 @@ def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, fro
     frozen = torch.randint(0, model.cfg.N_b, (2, frozen_steps * model.cfg.D_a)) if frozen_steps else None
     a = decode(model, obs, horizon=horizon, n_d=n_d, frozen=frozen)
     b = decode(model, obs, horizon=horizon, n_d=n_d, frozen=frozen, use_cache=False)
-    assert torch.equal(a["tokens"], b["tokens"])
     assert a["passes"] == b["passes"]
-    for la, lb in zip((t["logits"] for t in a["trace"]), (t["logits"] for t in b["trace"])):
-        torch.testing.assert_close(la, lb, atol=1e-4, rtol=1e-4)
+    for ta, tb in zip(a["trace"], b["trace"]):
+        torch.testing.assert_close(ta["logits"], tb["logits"], atol=1e-4, rtol=1e-4)
+        if commits_differ_only_at_a_tie(ta, tb):
+            return                          # from here on the two runs see different contexts
+    assert torch.equal(a["tokens"], b["tokens"])
     torch.testing.assert_close(a["actions"], b["actions"])
+
+
+def commits_differ_only_at_a_tie(ta, tb):
+    """False when a pass commits the same tokens in both runs. When it does not, the tokens committed by
+    one run only must have confidences equal to float rounding (an untrained model can give two tokens
+    the same top probability, and 1e-6 of rounding then picks either): a tie, not a cache error."""
+    one_only = (ta["tokens"] >= 0) != (tb["tokens"] >= 0)                        # [N, B]
+    both = (ta["tokens"] >= 0) & (tb["tokens"] >= 0)
+    assert torch.equal(ta["tokens"][both], tb["tokens"][both])
+    if not one_only.any():
+        return False
+    conf = ta["logits"].softmax(-1).amax(-1)                                     # [N, B]
+    for row in range(len(conf)):
+        tied = conf[row][one_only[row]]
+        assert len(tied) == 0 or tied.max() - tied.min() < 1e-5, (row, tied)
+    return True
 
 
 @torch.no_grad()
