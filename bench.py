@@ -415,6 +415,7 @@ def part_latency(args):
             print(f"\nlat={L}: stale chunks cost {cost:.1%}; RTC recovers {share(rtc)} of it, naive "
                   f"{share(naive)}; best in-painting row: {best} ({share(best)}).")
     if args.plot:                                       # python docs/figures.py --latency_table=... draws it
+        os.makedirs(os.path.dirname(os.path.abspath(args.plot)), exist_ok=True)
         with open(args.plot, "w") as f:
             json.dump({L: [results[none, L], results[naive, L], results[rtc, L]] for L in args.latencies}, f)
         print(f"\n(table written to {args.plot} for docs/figures.py)")
