@@ -660,7 +660,7 @@ CONFIG = dict(
 def main(argv=None):
     config = dict(CONFIG)
     sample.parse_config(config, sys.argv[1:] if argv is None else argv,
-                        usage=sample.config_usage(__doc__, __file__))
+                        script=(__doc__, __file__))
     args = types.SimpleNamespace(**config)
     args.part = args.part or ",".join(PARTS)
     if args.world not in reach2d.WORLDS:

@@ -309,18 +309,19 @@ CONFIG = dict(
 # ----------------------------------------------------------------------------------------------------------
 
 
-def parse_config(config, argv, extra=None, usage=""):
+def parse_config(config, argv, extra=None, script=None):
     """The command line of every script, nanoGPT's: each --key=value overrides config[key] with a Python
     literal (a bare word is a string) of the default's type (an int passes for a float; a default None
     takes any), and --flag alone sets a bool flag. extra: {key: default} of more valid keys, which are
     returned but not set (train.py's model options). Unknown keys and wrong types are errors that list the
-    valid keys; --help prints `usage`. Returns {key: value} of the keys given."""
+    valid keys; --help prints config_usage(*script), script being (docstring, path), read only then.
+    Returns {key: value} of the keys given."""
     defaults = {**(extra or {}), **config}
     valid = ", ".join(sorted(defaults))
     given = {}
     for arg in argv:
         if arg in ("-h", "--help"):
-            print(usage)
+            print(config_usage(*script) if script else "")
             raise SystemExit(0)
         key, eq, text = arg[2:].partition("=") if arg.startswith("--") else ("", "", "")
         if not eq and isinstance(defaults.get(key), bool):
@@ -362,7 +363,7 @@ def config_usage(doc, path):
 
 def main(argv=None):
     args = dict(CONFIG)
-    parse_config(args, sys.argv[1:] if argv is None else argv, usage=config_usage(__doc__, __file__))
+    parse_config(args, sys.argv[1:] if argv is None else argv, script=(__doc__, __file__))
     device = pick_device(args["device"])
     model, ckpt = load_checkpoint(args["ckpt"], device)
     model.eval()

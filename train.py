@@ -27,7 +27,7 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
 from policy import TBDPolicy, lerobot_ranges, task_words
-from sample import (config_usage, format_result, grounding_misses, load_checkpoint, parse_config, pick_device,
+from sample import (format_result, grounding_misses, load_checkpoint, parse_config, pick_device,
                     run_eval, save_checkpoint, to_torch)
 from tbd_vla import TBDConfig, TBDVLA
 
@@ -89,7 +89,7 @@ def configure(config, argv, extra_keys=()):
     config['model_overrides'], then the world's defaults (WORLD_DEFAULTS) and a file's step budget to the
     keys the command line left alone."""
     model_defaults = {k: MODEL_DEFAULTS[k] for k in extra_keys}
-    given = parse_config(config, argv, model_defaults, config_usage(__doc__, __file__))
+    given = parse_config(config, argv, model_defaults, (__doc__, __file__))
     model = {k: v for k, v in given.items() if k not in config}
     if model:
         config["model_overrides"] = {**config["model_overrides"], **model}

@@ -219,9 +219,9 @@ CONFIG = dict(
 
 
 def main(argv=None):
-    from sample import config_usage, parse_config
+    from sample import parse_config
     config = dict(CONFIG)
-    parse_config(config, sys.argv[1:] if argv is None else argv, usage=config_usage(__doc__, __file__))
+    parse_config(config, sys.argv[1:] if argv is None else argv, script=(__doc__, __file__))
     a = types.SimpleNamespace(**config)
     here = os.path.dirname(os.path.abspath(__file__))
     if a.latency_gif:
