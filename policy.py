@@ -66,8 +66,7 @@ def model_inputs(model, batch):
     state = batch["observation.state"]
     if not torch.is_tensor(state):
         raise ValueError(f"observation.state must be a tensor, got {type(state).__name__}")
-    tasks = batch["task"]
-    tasks = [tasks] * len(state) if isinstance(tasks, str) else list(tasks)
+    tasks = [batch["task"]] * len(state) if isinstance(batch["task"], str) else list(batch["task"])
     return images, state, tasks
 
 
@@ -129,18 +128,18 @@ def load_weights(model, state, path):
 class TBDPolicy(nn.Module):
     """A TBDVLA behind LeRobot's PreTrainedPolicy methods: forward(batch, reduction) -> (loss,
     logs), select_action(obs) from a queue of H_a, predict_action_chunk(obs) -> [N, H_p, D_a],
-    reset(), get_optim_params(), save_pretrained(dir) and from_pretrained(dir).
-    Real-time chunking (paper Sec. 4.3) as a deployed robot runs it: a chunk takes `latency` steps
-    to compute, so the next one starts when `latency` queued actions are left, which run
-    meanwhile. rtc: 'none' executes the new chunk from index 0; 'naive' from index `latency`;
-    'rtc' also freezes those actions as its first timesteps (hard in-painting): the bins of the
-    executed values (freeze='executed') or the previous chunk's tokens ('tokens'). The first
-    chunk is planned synchronously. decode: DECODE_KEYS; a sampling decoder draws from the
-    policy's generator, seeded with `seed`, so an evaluation repeats."""
+    reset(), get_optim_params(), save_pretrained(dir), from_pretrained(dir). Real-time chunking
+    (paper Sec. 4.3) as a deployed robot runs it: a chunk takes `latency` steps to compute, so
+    the next one starts when `latency` queued actions are left, which run meanwhile. rtc: 'none'
+    executes the new chunk from index 0; 'naive' from index `latency`; 'rtc' also freezes those
+    actions as its first timesteps (hard in-painting): the executed values' bins
+    (freeze='executed') or the previous chunk's tokens ('tokens'); soft=(steps, width): the last
+    `steps` of them a prior of `width` bins (soft in-painting). decode: DECODE_KEYS; a sampling
+    decoder draws from the policy's generator, seeded with `seed`."""
     name = "tbd_vla"
 
     def __init__(self, model, H_a=None, latency=0, rtc="rtc", freeze="executed", seed=0,
-                 **decode):
+                 soft=None, **decode):
         super().__init__()
         unknown = sorted(set(decode) - set(DECODE_KEYS))
         if unknown:
@@ -148,10 +147,11 @@ class TBDPolicy(nn.Module):
         self.model = model
         self.H_a = H_a or model.cfg.H_a
         self.options = {"H_a": self.H_a, "latency": latency, "rtc": rtc, "freeze": freeze,
-                        "seed": seed, **decode}
+                        "seed": seed, "soft": soft, **decode}
         self.latency = latency
         self.rtc = rtc
         self.freeze = freeze
+        self.soft = soft
         self.decode = {k: v for k, v in decode.items() if v is not None}
         for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")),
                             ("freeze", freeze, ("executed", "tokens"))):
@@ -171,7 +171,7 @@ class TBDPolicy(nn.Module):
     def last_chunk(self):
         """The newest chunk since reset() (a new one is a new dict), or None: the decoder's
         output (actions [N, start + H_a, D_a], tokens, trace, passes) and 'start', its first
-        queued action's index."""
+        queued index."""
         return self._last
 
     def set_stats(self, stats, normalized_by=None):
@@ -180,10 +180,9 @@ class TBDPolicy(nn.Module):
 
     def check_stats(self):
         if not bool(self.model.stats_set):
-            raise ValueError("the model's normalization statistics were never set, so values are "
-                             "read as if in [-1, 1]: call policy.set_stats(dataset.meta.stats) for "
-                             "raw values, set_stats(stats, normalized_by='MEAN_STD' or 'MIN_MAX') "
-                             "behind LeRobot's normalizer, or model.set_stats(four vectors)")
+            raise ValueError("normalization statistics never set (values read as in [-1, 1]): call "
+                             "policy.set_stats(dataset.meta.stats) for raw values, normalized_by="
+                             "'MEAN_STD' or 'MIN_MAX' behind LeRobot's normalizer")
 
     def check_range(self, name, x, lo, hi):
         """Mostly outside the range (clipped) or in a sliver of it: the stats of other data."""
@@ -262,7 +261,8 @@ class TBDPolicy(nn.Module):
         start = 0 if self._last is None or self.rtc == "none" else self.latency
         frozen = self.frozen_prefix() if start and self.rtc == "rtc" else None
         out = self.model.decode_chunk(*model_inputs(self.model, batch), horizon=start + self.H_a,
-                                      frozen=frozen, generator=self.generator, **self.decode)
+                                      frozen=frozen, soft=self.soft, generator=self.generator,
+                                      **self.decode)
         self._last = {**out, "start": start}
         self.queue += list(out["actions"][:, start:start + self.H_a].unbind(1))
 

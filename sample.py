@@ -159,8 +159,7 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
 
 
 def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0,
-                     world="reach2d",
-                     **decode):
+                     world="reach2d", soft=None, **decode):
     """Median wall time of one decode_chunk call at batch 1, after warm-up (with RTC, the first
     frozen_steps timesteps are in-painted, as the policy does, so a fully frozen block costs no pass)."""
     frozen = None
@@ -171,7 +170,8 @@ def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="c
     times = []
     for i in range(warmup + repeats):
         t0 = time.perf_counter()
-        model.decode_chunk(*model_inputs(model, obs[i % len(obs)]), horizon=horizon, frozen=frozen, **decode)
+        model.decode_chunk(*model_inputs(model, obs[i % len(obs)]), horizon=horizon, frozen=frozen, soft=soft,
+                           **decode)
         if device == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
@@ -180,15 +180,16 @@ def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="c
 
 def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0, perturb=None,
              freeze="executed", world="reach2d", start_offset=0.0, latency_repeats=50, max_steps=None,
-             **decode):
+             soft=None, **decode):
     """Closed-loop success on the held-out seeds seed_offset..+episodes, with the decoding options `decode`
     (n_d, decoding, temperature, ...; default: the checkpoint's), and how the failures ended; the latency
-    per chunk is the median of latency_repeats calls. max_steps: episodes end sooner (a smoke run)."""
+    per chunk is the median of latency_repeats calls. max_steps: episodes end sooner (a smoke run).
+    soft=(steps, width): RTC's last `steps` frozen timesteps as a prior (TBDPolicy's soft)."""
     seeds = list(range(seed_offset, seed_offset + episodes))           # held-out: below TRAIN_SEED_MIN
     if max(seeds) >= reach2d.TRAIN_SEED_MIN:
         raise ValueError(f"evaluation seeds must stay below {reach2d.TRAIN_SEED_MIN} (training seeds)")
     decode = {k: v for k, v in decode.items() if v is not None}
-    policy = TBDPolicy(model, H_a=H_a, latency=latency, rtc=rtc, freeze=freeze, **decode)
+    policy = TBDPolicy(model, H_a=H_a, latency=latency, rtc=rtc, freeze=freeze, soft=soft, **decode)
     outcomes = {}
     wins, _ = evaluate(policy, seeds, device, perturb, outcomes, world, start_offset, max_steps)
     lo, hi = wilson_interval(wins, len(seeds))
@@ -199,11 +200,12 @@ def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", 
             "latency_ms_median": chunk_latency_ms(model, seeds, horizon, device=device,
                                                   repeats=latency_repeats,
                                                   frozen_steps=latency if rtc == "rtc" else 0,
-                                                  world=world, **decode),
+                                                  world=world, soft=soft, **decode),
             "forward_passes_per_chunk": outcomes["passes"] / chunks,                 # denoising passes
             "grounding_passes_per_chunk": outcomes["grounding_passes"] / chunks,
             **{k: decode.get(k, getattr(model.cfg, k)) for k in DECODE_KEYS}, "H_a": policy.H_a,
-            "latency": latency, "rtc": rtc, "freeze": freeze, "threads": torch.get_num_threads(),
+            "latency": latency, "rtc": rtc, "freeze": freeze, "soft": soft,
+            "threads": torch.get_num_threads(),
             "device": device,
             "perturb": None if perturb is None else [perturb.kind, perturb.level],
             # how the failures ended

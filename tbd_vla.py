@@ -335,6 +335,30 @@ def in_paint_prefix(masked, n_given, block_len):
     return (masked | rest_of_block) & ~(j < n)
 
 
+def in_painting_prior(bins, N_b, width):
+    """Soft in-painting (Sec. 4.3, after the guidance weights of Black et al. 2025): instead of
+    freezing an earlier plan's bins, decode those tokens with the plan as a prior the model may
+    revise: a Gaussian log-prior of `width` bins around each, added to its logits. width -> 0
+    is hard in-painting, a large width naive switching. bins [N, T] -> [N, T, N_b]."""
+    if not width > 0:
+        raise ValueError(f"the prior's width must be > 0 bins, got {width}")
+    d = torch.arange(N_b, device=bins.device) - bins[..., None]      # [N, T, N_b]
+    return -0.5 * (d / width) ** 2
+
+
+def soft_in_painting(frozen, soft, N_b, D_a):
+    """Split frozen bins [N, F] by soft=(steps, width): the first F - steps * D_a stay hard, and
+    a prior [N, F, N_b] pulls the last steps * D_a toward their bins (soft=None: all hard)."""
+    if soft is None or frozen is None or frozen.shape[1] == 0:
+        return frozen, None
+    if len(soft) != 2 or not isinstance(soft[0], int) or soft[0] < 0:
+        raise ValueError(f"soft must be (steps, width) with an int steps >= 0, got {soft!r}")
+    if frozen.min() < 0 or frozen.max() >= N_b:
+        raise ValueError(f"frozen bins must lie in [0, N_b={N_b})")
+    prior = in_painting_prior(frozen, N_b, soft[1])
+    return frozen[:, :max(frozen.shape[1] - soft[0] * D_a, 0)], prior
+
+
 def masked_cross_entropy(logits, target, masked, reduction="mean"):
     """The paper's loss: cross-entropy averaged over the masked tokens only (0, with a gradient,
     if none). logits [N, T, C]; target [N, T] ids or [N, T, C] probabilities; masked [N, T].
@@ -678,12 +702,14 @@ class TBDVLA(nn.Module):
 
     # ---- inference (paper Sec. 4.3) ---------------------------------------------------------
     @torch.no_grad()
-    def decode_chunk(self, images, state, tasks, horizon=None, frozen=None, goal=None,
-                     generator=None, use_cache=True, **options):
+    def decode_chunk(self, images, state, tasks, horizon=None, frozen=None, soft=None,
+                     goal=None, generator=None, use_cache=True, **options):
         """The first `horizon` timesteps of a chunk (Sec. 4.3): only the K_exec = ceil(horizon/m)
         blocks needed, left to right, each from all-MASK in n_d passes. frozen [N, F]: the first
-        F tokens' bins, never re-predicted (hard in-painting). goal [N, n_q]: an oracle's
-        grounding answer. use_cache=False recomputes everything every pass (the reference).
+        F tokens' bins, never re-predicted (hard in-painting). soft=(steps, width): the last
+        `steps` timesteps of them a prior of `width` bins instead (soft in-painting).
+        goal [N, n_q]: an oracle's grounding answer. use_cache=False recomputes everything every
+        pass (the reference).
         -> dict(actions [N, K_exec*m, D_a], tokens (bins), probs at commit, passes, trace, ...)"""
         unknown = sorted(set(options) - set(DECODE_KEYS))
         if unknown:
@@ -693,7 +719,10 @@ class TBDVLA(nn.Module):
         if not 1 <= horizon <= c.H_p:
             raise ValueError(f"horizon={horizon} must lie in [1, H_p={c.H_p}]")
         prefix = self.embed_prefix(images, state, tasks)
+        frozen, prior = soft_in_painting(frozen, soft, c.N_b, c.D_a)
         bins, probs = self.empty_chunk(len(tasks), -(-horizon // c.m), frozen, prefix.device)
+        if prior is not None:                                  # [N, F, N_b] -> [N, K_exec*B, N_b]
+            prior = F.pad(prior, (0, 0, 0, bins.shape[1] - prior.shape[1]))
         cache = KVCache(len(self.blocks)) if use_cache else None
         prefix, goal, grounding_passes = ground(self, prefix, state, goal, cache)
         if cache is not None:            # the prefix past the grounding pass's, and the anchor
@@ -703,7 +732,7 @@ class TBDVLA(nn.Module):
         trace = []
         K_exec = bins.shape[1] // self.B
         for k in range(K_exec):
-            self.decode_block(k, bins, probs, prefix, cache, c, generator, trace)
+            self.decode_block(k, bins, probs, prior, prefix, cache, c, generator, trace)
             if cache is not None and k + 1 < K_exec:           # block k becomes clean slot k+1
                 cache.stage(self.slot(k + 1), self.embed(self.tok.bin_token(bins[:, self.blk(k)])))
         return {"actions": self.read_out(probs, bins, c), "tokens": bins, "probs": probs,
@@ -730,9 +759,10 @@ class TBDVLA(nn.Module):
         probs[:, :F_] = F.one_hot(frozen, self.cfg.N_b).float()
         return bins, probs
 
-    def decode_block(self, k, bins, probs, prefix, cache, c, generator, trace):
+    def decode_block(self, k, bins, probs, prior, prefix, cache, c, generator, trace):
         """Block k in c.n_d passes, each committing the most confident ceil(remaining / steps
-        left) masked tokens; fills bins and probs in place. A fully frozen block costs no pass."""
+        left) masked tokens; fills bins and probs in place. A fully frozen block costs no pass.
+        prior [N, K_exec*B, N_b] or None: a log-prior added to the logits (soft in-painting)."""
         blk = self.blk(k)
         for s in range(c.n_d):
             masked = bins[:, blk] < 0                                         # [N, B]
@@ -741,7 +771,7 @@ class TBDVLA(nn.Module):
                 return
             ids = torch.where(masked, self.tok.MASK, self.tok.bin_token(bins[:, blk]))
             logits = self.denoise_pass(self.embed(ids), k, prefix, bins, cache)   # [N, B, N_b]
-            p = logits.softmax(-1)
+            p = (logits if prior is None else logits + prior[:, blk]).softmax(-1)
             n = commit_count(remaining, c.n_d - s)
             commit, best = confidence_commit(p, masked, n, c.temperature, generator)
             bins[:, blk] = torch.where(commit, best, bins[:, blk])
