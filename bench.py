@@ -33,6 +33,11 @@ from tbd_vla import TBDConfig, denormalize, expectation_decode
 ROOT = os.path.dirname(os.path.abspath(__file__))
 
 
+def world_of(args):
+    """The --world override a run's name carries (none for Reach2D)."""
+    return {"world": args.world} if args.world != "reach2d" else {}
+
+
 def run_name(overrides, seed):
     """runs/<overrides>_seed<S>: a run trained for one part serves the others (a file by its name)."""
     short = lambda k, v: os.path.splitext(os.path.basename(v))[0] if k == "dataset" else v
@@ -45,7 +50,7 @@ def train_run(args, overrides, budget, seed=0, curve=False):
 
     With curve=True the run evaluates every --eval_interval steps on the held-out episodes and the log is
     kept in the run's folder as train.log; the curve is the list of its EVAL lines (empty if none)."""
-    overrides = {**({"world": args.world} if args.world != "reach2d" else {}), **overrides}
+    overrides = {**world_of(args), **overrides}
     out = os.path.join(args.runs, run_name(overrides, seed))
     ckpt, log_path = os.path.join(out, "ckpt.pt"), os.path.join(out, "train.log")
     if args.reuse_only and not os.path.exists(ckpt):
@@ -137,8 +142,7 @@ def design_overrides(world, m):
 
 def part_design(args):
     print(f"\n### Design choices (world {args.world}; training seeds {args.seeds}, {args.episodes} episodes "
-          "each; "
-          f"success pooled over the seeds [95% CI] (each seed))\n")
+          "each; success pooled over the seeds [95% CI] (each seed))\n")
     print(f"| configuration | stands for | {block_headers(args)} | "
           "obstacle hits | distractor hits | passes/chunk (counted) | ceil(H_a/m)*n_d | "
           "latency/chunk (ms, median over seeds) |")
@@ -205,8 +209,7 @@ def part_decoders(args):
           f"{args.seeds}, "
           f"{args.episodes} episodes per block, the checkpoint's H_a unless a row says; "
           f"pooled success [95% CI] (each seed))\n")
-    print(f"| decoder | {block_headers(args)} | obstacle hits | "
-          "side switches | passes/chunk |")
+    print(f"| decoder | {block_headers(args)} | obstacle hits | side switches | passes/chunk |")
     print("|---|---|---|---|---|---|")
     models = [m for m in (train_run(args, {}, args.budget, s)[0] for s in args.seeds) if m is not None]
     for name, ev in filter(lambda r: wanted(args, r[0]), DECODER_ROWS):
@@ -271,8 +274,7 @@ def part_modes(args):
                 across.append(f"{np.abs((a0.numpy() * normals).sum(-1)).mean():.4f}")
             cells = " / ".join(across) + f" ({np.abs((expert * normals).sum(-1)).mean():.4f})"
         print(f"| {seed} | {bimodal_first} of {firsts.shape[0]} | {bimodal} of {p0.shape[0] * p0.shape[1]} | "
-              f"{cells} |",
-              flush=True)
+              f"{cells} |", flush=True)
 
 
 # ---- 1c. the detour world: does the policy go round where only one way exists? -------------------------
@@ -295,8 +297,7 @@ def part_detour(args):
     print("| seed | start off the line | success [95% CI] | obstacle hits | the expert's success from there "
           "| "
           "first chunk's sideways motion after 5 / 8 steps towards the expert's side, median (the expert's) "
-          "| "
-          "the same, abs., after 8 steps |")
+          "| the same, abs., after 8 steps |")
     print("|---|---|---|---|---|---|---|")
     fits = []
     for seed in args.seeds:
@@ -480,8 +481,7 @@ def part_training(args):
     """The default recipe: success against training time for each seed, and the time to 90 / 95 / 98%."""
     runs = [train_run(args, {}, args.budget, seed, curve=True) for seed in args.seeds]
     print(f"\n### Training: success against steps (default config; seeds {args.seeds}; training time "
-          "excludes the "
-          f"evaluations)\n")
+          "excludes the evaluations)\n")
     print("| step | " + " | ".join(f"seed {s}: time (s), success [95% CI]" for s in args.seeds) + " |")
     print("|---|" + "---|" * len(args.seeds))
     for i, e0 in enumerate(runs[0][1]):
@@ -506,13 +506,14 @@ PAPER_ROWS = [  # (row, train.py overrides, seeds: 'all' or 'first')
     ("the default without block 0's extra full masking (p_full_first=0)", {"p_full_first": 0.0}, "all"),
     ("the default without fully masked blocks but block 0's (p_full=0)", {"p_full": 0.0}, "all"),
     ("the paper's prompt (no grounding part), default training",
-     {"colour_queries": False, "goal_query": False, "goal_offset": False, "agent_query": False}, "first"),
+     {"colour_queries": False, "goal_query": False, "goal_offset": False, "agent_query": False,
+      "obstacle_query": False}, "first"),
 ]
 
 
 def train_seconds(args, overrides, seed):
     """The training time train.py logged for a run ('trained N steps in Xs'), or None."""
-    path = os.path.join(args.runs, run_name(overrides, seed), "train.log")
+    path = os.path.join(args.runs, run_name({**world_of(args), **overrides}, seed), "train.log")
     lines = [l for l in open(path).read().splitlines()
              if l.startswith("trained ")] if os.path.exists(path) else []
     return int(lines[-1].split(" in ")[1].split("s")[0]) if lines else None
@@ -520,13 +521,16 @@ def train_seconds(args, overrides, seed):
 
 def part_paper_recipe(args):
     """From the paper's recipe to this project's, one change at a time: both held-out blocks, camera and
-    background at level 3, and the training time. Runs train seed by seed (every row's first seed, then the
-    next), each printed as it ends, so a partial run is a screen; the table comes last."""
+    background at level 3 (the detour world: obstacle hits), and the training time. Runs train seed by seed
+    (every row's first seed, then the next), each printed as it ends, so a partial run is a screen; the table
+    comes last."""
     from data.perturb import Perturbation
     rows = [(n, o, args.seeds if w == "all" else args.seeds[:1]) for n, o, w in PAPER_ROWS if wanted(args, n)]
-    cols = [("seeds 0-", {}), ("seeds 10000-", {"seed_offset": 10000}),
-            ("camera L3", {"perturb": Perturbation("camera", 3)}),
-            ("background L3", {"perturb": Perturbation("background", 3)})]
+    cols = [("seeds 0-199", {}), ("seeds 10000-10199", {"seed_offset": 10000})]
+    if args.world == "reach2d":                            # the detour world reports obstacle hits instead
+        cols += [("camera level 3", {"perturb": Perturbation("camera", 3)}),
+                 ("background level 3", {"perturb": Perturbation("background", 3)})]
+    hits = args.world == "detour"
     results = {}
     for seed in args.seeds:
         for name, over, seeds in rows:
@@ -539,20 +543,22 @@ def part_paper_recipe(args):
             print(f"  {name}, seed {seed}: " + ", ".join(f"{c} {cell(r)}" for (c, _),
                                                          r in zip(cols, results[name, seed]))
                   + f"; trained in {train_seconds(args, over, seed)} s", file=sys.stderr, flush=True)
-    print(f"\n### The paper's recipe against this project's (Reach2D, {args.episodes} episodes per cell, "
-          "pooled success "
-          f"[95% CI] (each seed); training seeds {args.seeds})\n")
-    print("| recipe | seeds | seeds 0-199 | seeds 10000-10199 | camera level 3 | background level 3 | "
-          "training s (each seed) |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"\n### The paper's recipe against this project's ({args.world}, {args.episodes} episodes per "
+          f"cell, pooled success [95% CI] (each seed); training seeds {args.seeds})\n")
+    print("| recipe | seeds | " + " | ".join(c for c, _ in cols) + " | obstacle hits (each block)" * hits
+          + " | training s (each seed) |")
+    print("|---|---|" + "---|" * (len(cols) + 1 + hits))
     for name, over, seeds in rows:
         have = [s for s in seeds if (name, s) in results]
         if not have:
-            print(f"| {name} | {seeds} | not trained | | | | |")
+            print(f"| {name} | {seeds} | not trained |" + " |" * (len(cols) + hits))
             continue
         cells = [pooled([results[name, s][i] for s in have]) for i in range(len(cols))]
+        if hits:                                           # summed over the seeds, per held-out block
+            cells.append(" / ".join(str(sum(results[name, s][i]["obstacle"] for s in have)) for i in (0, 1)))
         times = " / ".join(str(train_seconds(args, over, s)) for s in have)
-        print(f"| {name} | {', '.join(map(str, have))} | " + " | ".join(cells) + f" | {times} |", flush=True)
+        print(f"| {name} | {', '.join(map(str, have))} | " + " | ".join(cells) + f" | {times} |",
+              flush=True)
 
 
 # ---- 6. robustness (LIBERO-Plus style) -------------------------------------------------------------
@@ -560,8 +566,7 @@ def part_robustness(args):
     from data.perturb import TYPES, Perturbation
     models = [train_run(args, {}, args.budget, s)[0] for s in args.seeds]
     print(f"\n### Robustness: success under evaluation-time perturbations, seeds {args.seeds} pooled "
-          "(trained on "
-          f"the clean world, with training-time augmentation)\n")
+          "(trained on the clean world, with training-time augmentation)\n")
     print("| perturbation | " + " | ".join(f"level {lv}" for lv in args.levels) + " |")
     print("|---|" + "---|" * len(args.levels))
     clean = pooled([evaluate(args, m) for m in models])

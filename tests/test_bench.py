@@ -31,8 +31,8 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     assert r.returncode == 0 and (tmp_path / "lat.png").stat().st_size > 0, r.stderr
     latency = [l for l in out.split("### Latency")[1].split("###")[0].splitlines() if l.startswith("| ")
                and "lat=" not in l]
-    # none, naive, RTC x freeze and training-time RTC
-    assert len(latency) == 7
+    from bench import LATENCY_ROWS                    # none, naive, RTC x freeze, soft, training-time RTC
+    assert len(latency) == len(LATENCY_ROWS)
     robust = [l for l in out.split("### Robustness")[1].split("###")[0].splitlines() if l.startswith("| ")
               and "level" not in l]
     # every perturbation type, phrasing too
@@ -54,7 +54,7 @@ def test_bench_quick_runs_the_detour_parts(tmp_path):
     r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
                         "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", "--seeds=0",
                         "--world=detour",
-                        "--part=decoders,detour,latency", "--latencies=0,6", "--plot="],
+                        "--part=decoders,detour,latency,paper_recipe", "--latencies=0,6", "--plot="],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     from bench import DECODER_ROWS
@@ -65,6 +65,10 @@ def test_bench_quick_runs_the_detour_parts(tmp_path):
     latency = r.stdout.split("### Latency and real-time chunking")[1]
     assert "H_a = 8" in latency.splitlines()[0] and "| lat=0 | lat=6 |" in latency
     assert "on the label's side" in going and going.count("\n| 0 | ") == 4          # 3 starts + the fit row
+    paper = r.stdout.split("### The paper's recipe against this project's (detour")[1].split("###")[0]
+    assert "| seeds 0-199 | seeds 10000-10199 | obstacle hits (each block) | training s" in paper
+    rows = [l for l in paper.splitlines() if l.startswith("| ") and "[" in l]
+    assert rows and all(len(l.strip("|").split("|")) == 6 and " / " in l.split("|")[-3] for l in rows)
 
 
 def test_the_step_speed_part_times_an_older_model_file_beside_this_one():
