@@ -206,9 +206,8 @@ def wanted(args, row):
 def part_decoders(args):
     """Every decoding rule on the same default checkpoints (one per training seed), both held-out blocks."""
     print(f"\n### Decoders side by side (world {args.world}; the default checkpoints of training seeds "
-          f"{args.seeds}, "
-          f"{args.episodes} episodes per block, the checkpoint's H_a unless a row says; "
-          f"pooled success [95% CI] (each seed))\n")
+          f"{args.seeds}, {args.episodes} episodes per block, the checkpoint's H_a unless a row says; "
+          "pooled success [95% CI] (each seed))\n")
     print(f"| decoder | {block_headers(args)} | obstacle hits | side switches | passes/chunk |")
     print("|---|---|---|---|---|---|")
     models = [m for m in (train_run(args, {}, args.budget, s)[0] for s in args.seeds) if m is not None]
@@ -292,12 +291,10 @@ def part_detour(args):
     fresh training frames whose label swerves more than 0.05 off the straight line within 8 steps."""
     from data import detour
     offsets = (0.0, 0.08, 0.15)
-    print(f"\n### The detour world: going round (training seeds {args.seeds}, {args.episodes} episodes per "
-          "cell)\n")
-    print("| seed | start off the line | success [95% CI] | obstacle hits | the expert's success from there "
-          "| "
-          "first chunk's sideways motion after 5 / 8 steps towards the expert's side, median (the expert's) "
-          "| the same, abs., after 8 steps |")
+    print(f"\n### The detour world: going round (training seeds {args.seeds}, {args.episodes} episodes "
+          "per cell)\n\n| seed | start off the line | success [95% CI] | obstacle hits | the expert's "
+          "success from there | first chunk's sideways motion after 5 / 8 steps towards the expert's side, "
+          "median (the expert's) | the same, abs., after 8 steps |")
     print("|---|---|---|---|---|---|---|")
     fits = []
     for seed in args.seeds:
@@ -351,11 +348,9 @@ def part_detour(args):
         fits.append((seed, pick.mean(), np.median(np.abs(ends[1])), np.median(np.abs(ends[0])),
                      np.mean(np.sign(ends[1]) == np.sign(ends[0])), band.mean()))
     print("\nThe fit on 512 fresh training frames (seed 12345 of the data stream), on those whose label "
-          "swerves more "
-          "than 0.05 off the straight line to the goal within 8 steps:\n")
+          "swerves more than 0.05 off the straight line to the goal within 8 steps:\n")
     print("| seed | share of such frames | planned sideways offset after 8 steps, median abs. (the label's) "
-          "| on the label's "
-          "side | share of all frames in the band, obstacle ahead (the coin decides) |")
+          "| on the label's side | share of all frames in the band, obstacle ahead (the coin decides) |")
     print("|---|---|---|---|---|")
     for seed, share, plan, lab, right, band in fits:
         print(f"| {seed} | {share:.0%} | {plan:.3f} ({lab:.3f}) | {right:.0%} | {band:.1%} |")
@@ -367,6 +362,8 @@ LATENCY_ROWS = [  # (row, train overrides, policy settings)
     ("naive async: execute from index L", {}, dict(rtc="naive")),
     ("RTC: in-paint the L executed actions", {}, dict(rtc="rtc")),
     ("RTC, frozen as the argmax tokens", {}, dict(rtc="rtc", freeze="tokens")),
+    ("RTC, soft: the frozen steps a prior of 4 bins", {}, dict(rtc="rtc", soft=(8, 4.0))),
+    ("RTC, soft: the frozen steps a prior of 8 bins", {}, dict(rtc="rtc", soft=(8, 8.0))),
     ("RTC + training-time RTC, expert prefixes", {"prefix_frac": 0.3}, dict(rtc="rtc")),
     ("RTC + training-time RTC, corrected prefixes", {"prefix_frac": 0.3, "prefix_noise": 0.02},
      dict(rtc="rtc")),
@@ -426,7 +423,8 @@ def part_latency(args):
 # ----
 def rtc_trace(args, model, seeds, latency, rtc):
     """Closed loop on `seeds` with rtc at `latency`: each executed action's distance to the clean expert's
-    action from the same state, by how many steps after its chunk took over it ran, and each episode's end."""
+    action from the same state, by how many steps after its chunk took over it ran, and each episode's end
+    ('parked': a timeout at rest within two target radii of the goal's centre)."""
     envs = [reach2d.Reach2D(world=args.world) for _ in seeds]
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
     policy = TBDPolicy(model, H_a=args.latency_H_a, latency=latency, rtc=rtc, **args.decode)
@@ -444,7 +442,9 @@ def rtc_trace(args, model, seeds, latency, rtc):
             obs[i], _, term, trunc, info = env.step(actions[i])
             if term or trunc:
                 done[i] = True
-                touched = "touched" if info["touched_distractor"] else "timeout"
+                near = np.linalg.norm(env.goal - env.pos) < 2 * reach2d.R_TARGET   # at rest, short of it?
+                parked = near and np.linalg.norm(env.vel) < reach2d.V_STOP
+                touched = "touched" if info["touched_distractor"] else "parked" if parked else "timeout"
                 ends[i] = "success" if info["is_success"] else touched
         t += 1
     return err, ends
@@ -457,10 +457,11 @@ def part_rtc_diagnosis(args):
     models = [m for m in (train_run(args, {}, args.budget, s)[0] for s in args.seeds) if m is not None]
     H = args.latency_H_a
     print(f"\n### Where RTC loses to naive switching ({args.world}, H_a = {H}, training seeds {args.seeds}, "
-          f"{args.episodes} episodes each; action error: mean distance to the expert's action, "
-          "arena units)\n")
+          f"{args.episodes} episodes each; action error: mean distance to the expert's action, arena "
+          "units)\n")
     positions = " ".join(map(str, range(H)))
-    print(f"| latency | rule | success | timeouts / touched | error at chunk positions {positions} |")
+    print(f"| latency | rule | success | timeouts (at rest within 2 target radii) / touched | error at chunk "
+          f"positions {positions} |")
     print("|---|---|---|---|---|")
     for L in [L for L in args.latencies if L > 0]:
         for rtc in ("naive", "rtc"):
@@ -472,8 +473,9 @@ def part_rtc_diagnosis(args):
                 for k, v in e.items():
                     errs.setdefault(k, []).extend(v)
             row = " ".join(f"{np.mean(errs[k]):.4f}" for k in range(H) if k in errs)
-            print(f"| {L} | {rtc} | {ends.count('success') / len(ends):.1%} | {ends.count('timeout')} / "
-                  f"{ends.count('touched')} | {row} |", flush=True)
+            parked = ends.count("parked")
+            ended = f"{ends.count('timeout') + parked} ({parked}) / {ends.count('touched')}"
+            print(f"| {L} | {rtc} | {ends.count('success') / len(ends):.1%} | {ended} | {row} |", flush=True)
 
 
 # ---- 5. training: the recipe over seeds ------------------------------------------------------------
