@@ -690,8 +690,9 @@ class TBDVLA(nn.Module):
         return out
 
     def action_loss(self, h, u, masked, reduction="mean"):
-        """The paper's loss on the noisy stream's hidden states h [N, K*B, d], against soft targets
-        of the actions u [N, K*B], over the masked tokens; and each block's, for the log."""
+        """Eq. 1's masked cross-entropy on the noisy stream's hidden states h [N, K*B, d], against
+        soft targets of the actions u [N, K*B] (one-hot, the paper's, at target_sigma=0), over the
+        masked tokens; and each block's, for the log."""
         target = soft_bin_targets(u, self.cfg.N_b, self.cfg.target_sigma)   # [N, K*B, N_b]
         logits = self.bin_logits(h)                                         # [N, K*B, N_b]
         loss = masked_cross_entropy(logits, target, masked, reduction)
