@@ -349,12 +349,10 @@ def in_painting_prior(bins, N_b, width):
 def soft_in_painting(frozen, soft, N_b, D_a):
     """Split frozen bins [N, F] by soft=(steps, width): the first F - steps * D_a stay hard, and
     a prior [N, F, N_b] pulls the last steps * D_a toward their bins (soft=None: all hard)."""
-    if soft is None or frozen is None or frozen.shape[1] == 0:
+    if soft is None:
         return frozen, None
     if len(soft) != 2 or not isinstance(soft[0], int) or soft[0] < 0:
         raise ValueError(f"soft must be (steps, width) with an int steps >= 0, got {soft!r}")
-    if frozen.min() < 0 or frozen.max() >= N_b:
-        raise ValueError(f"frozen bins must lie in [0, N_b={N_b})")
     prior = in_painting_prior(frozen, N_b, soft[1])
     return frozen[:, :max(frozen.shape[1] - soft[0] * D_a, 0)], prior
 
@@ -720,10 +718,8 @@ class TBDVLA(nn.Module):
         if not 1 <= horizon <= c.H_p:
             raise ValueError(f"horizon={horizon} must lie in [1, H_p={c.H_p}]")
         prefix = self.embed_prefix(images, state, tasks)
-        frozen, prior = soft_in_painting(frozen, soft, c.N_b, c.D_a)
-        bins, probs = self.empty_chunk(len(tasks), -(-horizon // c.m), frozen, prefix.device)
-        if prior is not None:                                  # [N, F, N_b] -> [N, K_exec*B, N_b]
-            prior = F.pad(prior, (0, 0, 0, bins.shape[1] - prior.shape[1]))
+        bins, probs, prior = self.empty_chunk(len(tasks), -(-horizon // c.m), frozen, soft,
+                                              prefix.device)
         cache = KVCache(len(self.blocks)) if use_cache else None
         prefix, goal, grounding_passes = ground(self, prefix, state, goal, cache)
         if cache is not None:            # the prefix past the grounding pass's, and the anchor
@@ -744,21 +740,25 @@ class TBDVLA(nn.Module):
         """Block k's tokens in a chunk's K*B."""
         return slice(k * self.B, (k + 1) * self.B)
 
-    def empty_chunk(self, N, K_exec, frozen, device):
-        """bins [N, K_exec*B] (-1: masked) and probs [N, K_exec*B, N_b]; frozen [N, F] gives the
-        first F tokens, one-hot (hard in-painting)."""
+    def empty_chunk(self, N, K_exec, frozen, soft, device):
+        """bins [N, K_exec*B] (-1: masked), probs [N, K_exec*B, N_b] and the soft in-painting
+        log-prior [N, K_exec*B, N_b] or None; frozen [N, F] gives the first F tokens, one-hot (hard
+        in-painting), but for the last soft[0] timesteps, which get the prior instead."""
         bins = torch.full((N, K_exec * self.B), -1, dtype=torch.long, device=device)
         probs = torch.zeros(N, K_exec * self.B, self.cfg.N_b, device=device)
         if frozen is None or frozen.shape[1] == 0:
-            return bins, probs
+            return bins, probs, None
         F_ = frozen.shape[1]
         in_range = frozen.min() >= 0 and frozen.max() < self.cfg.N_b
         if frozen.shape[0] != N or F_ % self.cfg.D_a or F_ > K_exec * self.B or not in_range:
             raise ValueError(f"frozen must be [N={N}, F] bins in [0, N_b), F a multiple of D_a "
                              f"and <= {K_exec * self.B}")
-        bins[:, :F_] = frozen
-        probs[:, :F_] = F.one_hot(frozen, self.cfg.N_b).float()
-        return bins, probs
+        hard, prior = soft_in_painting(frozen, soft, self.cfg.N_b, self.cfg.D_a)
+        bins[:, :hard.shape[1]] = hard
+        probs[:, :hard.shape[1]] = F.one_hot(hard, self.cfg.N_b).float()
+        if prior is not None:                                  # [N, F, N_b] -> [N, K_exec*B, N_b]
+            prior = F.pad(prior, (0, 0, 0, bins.shape[1] - F_))
+        return bins, probs, prior
 
     def decode_block(self, k, bins, probs, prior, prefix, cache, c, generator, trace):
         """Block k in c.n_d passes, each committing the most confident ceil(remaining / steps

@@ -74,6 +74,13 @@ def test_a_bad_soft_setting_is_named(model, obs, soft, problem):
         decode(model, obs, horizon=8, frozen=frozen, soft=soft)
 
 
+def test_a_soft_prefix_is_checked_like_a_hard_one(model, obs):
+    with pytest.raises(ValueError, match="frozen must be"):             # longer than the chunk decoded
+        decode(model, obs, horizon=4, frozen=random_bins(model, 6, seed=6), soft=(6, 2.0))
+    with pytest.raises(ValueError, match="frozen must be"):             # a soft bin out of range
+        decode(model, obs, horizon=8, frozen=random_bins(model, 2, seed=7) + model.cfg.N_b, soft=(2, 2.0))
+
+
 @torch.no_grad()
 def test_the_policy_passes_soft_on_to_each_in_painted_chunk_and_saves_it(tmp_path):
     model = make_model()
