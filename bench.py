@@ -6,8 +6,8 @@
 Parts: design, decoders, latency, training, robustness (the paper's analyses); modes, detour (the detour
 world's, with --world=detour), rtc_diagnosis, paper_recipe, demos (this project's); speed, growth and
 step_speed (timings, in bench_speed.py). Every success rate is over the same held-out episode seeds
-(0..episodes-1), with its 95% Wilson interval. Checkpoints are trained with train.py into --runs, and
-reused when they exist unless --retrain.
+(0..episodes-1; the latency part's from --seed_offset), with its 95% Wilson interval. Checkpoints are
+trained with train.py into --runs, and reused when they exist unless --retrain.
 """
 import ast
 import json
@@ -102,7 +102,6 @@ def cell(r):
 
 
 # ---- 1. design choices ------------------------------------------------------------------------------
-# (row name, the decoder it stands for, block size m (one trained model per m and seed), eval settings)
 def design_rows():
     """(row name, the decoder it stands for, block size m (one trained model per m and seed), eval settings).
     Every row names its decoding rule, so that its label holds on both worlds (their default rules
@@ -364,6 +363,7 @@ LATENCY_ROWS = [  # (row, train overrides, policy settings)
     ("RTC, frozen as the argmax tokens", {}, dict(rtc="rtc", freeze="tokens")),
     ("RTC, soft: the frozen steps a prior of 4 bins", {}, dict(rtc="rtc", soft=(8, 4.0))),
     ("RTC, soft: the frozen steps a prior of 8 bins", {}, dict(rtc="rtc", soft=(8, 8.0))),
+    ("RTC, soft: the frozen steps a prior of 16 bins", {}, dict(rtc="rtc", soft=(8, 16.0))),
     ("RTC + training-time RTC, expert prefixes", {"prefix_frac": 0.3}, dict(rtc="rtc")),
     ("RTC + training-time RTC, corrected prefixes", {"prefix_frac": 0.3, "prefix_noise": 0.02},
      dict(rtc="rtc")),
@@ -373,9 +373,10 @@ LATENCY_ROWS = [  # (row, train overrides, policy settings)
 
 
 def part_latency(args):
+    first = args.seed_offset                                     # 10000: the second held-out block
     print(f"\n### Latency and real-time chunking (delay L in environment steps, H_a = {args.latency_H_a}; "
-          f"training seeds {args.seeds}, "
-          f"{args.episodes} episodes each; pooled success [95% CI] (each seed))\n")
+          f"training seeds {args.seeds}, {args.episodes} episodes each on seeds {first}-"
+          f"{first + args.episodes - 1}; pooled success [95% CI] (each seed))\n")
     print("| method | " + " | ".join(f"lat={L}" for L in args.latencies) + " |")
     print("|---|" + "---|" * len(args.latencies))
     results = {}
@@ -390,7 +391,7 @@ def part_latency(args):
             label += f" (seeds {[s for s, m in trained if m is not None]})"
         cells = []
         for L in args.latencies:
-            rs = [evaluate(args, m, latency=L, H_a=args.latency_H_a, **ev) for m in models]
+            rs = [evaluate(args, m, latency=L, H_a=args.latency_H_a, seed_offset=first, **ev) for m in models]
             results[row, L] = sum(r["success_rate"] for r in rs) / len(rs) if rs else float("nan")
             hits = f"{sum(r['side_switches'] for r in rs)} / {sum(r['obstacle'] for r in rs)}"
             switches[row, L] = hits if rs else "-"
@@ -559,8 +560,7 @@ def part_paper_recipe(args):
         if hits:                                           # summed over the seeds, per held-out block
             cells.append(" / ".join(str(sum(results[name, s][i]["obstacle"] for s in have)) for i in (0, 1)))
         times = " / ".join(str(train_seconds(args, over, s)) for s in have)
-        print(f"| {name} | {', '.join(map(str, have))} | " + " | ".join(cells) + f" | {times} |",
-              flush=True)
+        print(f"| {name} | {', '.join(map(str, have))} | " + " | ".join(cells) + f" | {times} |", flush=True)
 
 
 # ---- 6. robustness (LIBERO-Plus style) -------------------------------------------------------------
@@ -651,6 +651,7 @@ CONFIG = dict(
     episodes=None,           # per cell (default 200; --quick: 3)
     latency_H_a=8,           # latency: steps executed per chunk, whatever the checkpoint's (L <= H_a)
     latencies="",            # latency: the delays L (default 0,1,2,4,6,8; --quick: 0,4)
+    seed_offset=0,           # latency: its first held-out episode seed (10000: the second block)
     plot="runs/latency.json",  # latency: where to write success against latency, for docs/figures.py
     before="",               # step_speed: an older tbd_vla.py to time side by side
     torch_compile=False,     # speed: add a torch.compile row to the breakdown
@@ -666,8 +667,7 @@ CONFIG = dict(
 
 def main(argv=None):
     config = dict(CONFIG)
-    sample.parse_config(config, sys.argv[1:] if argv is None else argv,
-                        script=(__doc__, __file__))
+    sample.parse_config(config, sys.argv[1:] if argv is None else argv, script=(__doc__, __file__))
     args = types.SimpleNamespace(**config)
     args.part = args.part or ",".join(PARTS)
     if args.world not in reach2d.WORLDS:

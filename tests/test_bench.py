@@ -50,11 +50,13 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
 
 def test_bench_quick_runs_the_detour_parts(tmp_path):
     """The decoders side by side, the going-round probes and the latency table run end to end on the detour
-    world; the latency table executes --latency_H_a steps, so it reaches L=6 past the checkpoint's H_a=4."""
+    world; the latency table executes --latency_H_a steps, so it reaches L=6 past the checkpoint's H_a=4,
+    on the held-out block --seed_offset names."""
     r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
                         "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", "--seeds=0",
                         "--world=detour",
-                        "--part=decoders,detour,latency,paper_recipe", "--latencies=0,6", "--plot="],
+                        "--part=decoders,detour,latency,paper_recipe", "--latencies=0,6", "--plot=",
+                        "--seed_offset=10000"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     from bench import DECODER_ROWS
@@ -64,6 +66,7 @@ def test_bench_quick_runs_the_detour_parts(tmp_path):
     assert all(f"| 0 | {off:.2f} |" in going for off in (0.0, 0.08, 0.15))
     latency = r.stdout.split("### Latency and real-time chunking")[1]
     assert "H_a = 8" in latency.splitlines()[0] and "| lat=0 | lat=6 |" in latency
+    assert "3 episodes each on seeds 10000-10002" in latency.splitlines()[0]
     assert "on the label's side" in going and going.count("\n| 0 | ") == 4          # 3 starts + the fit row
     paper = r.stdout.split("### The paper's recipe against this project's (detour")[1].split("###")[0]
     assert "| seeds 0-199 | seeds 10000-10199 | obstacle hits (each block) | training s" in paper
