@@ -9,6 +9,7 @@ Batch keys: 'observation.image' or 'observation.images.<camera>', 'observation.s
 and 'action_is_pad'. Imports: torch, the standard library and tbd_vla.
 """
 import json
+import math
 import os
 import warnings
 
@@ -20,12 +21,18 @@ from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, Tokenizer, normalize, to_bin
 
 FORMAT_VERSION = 3      # 3: policy.py apart from tbd_vla.py, and stats_set among the weights
 NORMALIZED_BY = (None, "MIN_MAX", "MEAN_STD")
+IMAGE_FITS = ("pad", "squash")
+# LeRobot's select_action / predict_action_chunk keywords: RTC's two are honoured (hard in-painting)
+LEROBOT_KWARGS = ("noise", "inference_delay", "prev_chunk_left_over", "execution_horizon")
 
 
-def prepare_image(image, size, key="observation.image"):
+def prepare_image(image, size, key="observation.image", fit="pad"):
     """uint8 [N, H, W, 3] or [N, 3, H, W], or float [N, 3, H, W] in [0, 1] -> float32
     [N, 3, size, size] in [0, 1]; another size is resized (cell means when shrinking, bilinear
-    when growing; the aspect ratio is not kept)."""
+    when growing). fit: a non-square image is first padded with black to a centred square
+    ('pad', the aspect ratio kept, as LeRobot's VLAs do) or squashed ('squash')."""
+    if fit not in IMAGE_FITS:
+        raise ValueError(f"image fit={fit!r} is not one of {IMAGE_FITS}")
     shape = list(getattr(image, "shape", []))
     if not isinstance(image, torch.Tensor) or image.ndim != 4:
         got = getattr(image, "dtype", type(image).__name__)
@@ -50,19 +57,24 @@ def prepare_image(image, size, key="observation.image"):
         raise ValueError(f"{key} must be uint8 or floating point, got {image.dtype}")
     if tuple(x.shape[2:]) == (size, size):
         return x
+    H, W = x.shape[2:]
+    if fit == "pad" and H != W:
+        top = (max(H, W) - H) // 2
+        left = (max(H, W) - W) // 2
+        x = F.pad(x, (left, max(H, W) - W - left, top, max(H, W) - H - top))   # -> [N, 3, S, S]
     if min(x.shape[2:]) >= size:
         return F.interpolate(x, size=(size, size), mode="area")
     return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
 
 
-def model_inputs(model, batch):
+def model_inputs(model, batch, fit="pad"):
     """A LeRobot batch -> the model's (images, one per camera; state [N, D_s]; N tasks)."""
     keys = [f"observation.images.{n}" for n in model.cfg.cameras] or ["observation.image"]
     missing = [k for k in keys + ["observation.state", "task"] if k not in batch]
     if missing:
         raise ValueError(f"the batch lacks {missing}; this model reads {keys}, 'observation.state' "
                          f"and 'task'; it holds {sorted(batch)}")
-    images = [prepare_image(batch[k], model.cfg.image_size, k) for k in keys]
+    images = [prepare_image(batch[k], model.cfg.image_size, k, fit) for k in keys]
     state = batch["observation.state"]
     if not torch.is_tensor(state):
         raise ValueError(f"observation.state must be a tensor, got {type(state).__name__}")
@@ -70,11 +82,21 @@ def model_inputs(model, batch):
     return images, state, tasks
 
 
-def model_loss(model, batch, reduction="mean", generator=None):
-    """TBDVLA.loss of a batch ('ground.*': the toy's labels; 'action.prefix_steps': RTC's)."""
-    labels = {k: v for k, v in batch.items() if k.startswith("ground.")}
-    return model.loss(*model_inputs(model, batch), batch["action"], batch.get("action_is_pad"),
+def model_loss(model, batch, reduction="mean", generator=None, fit="pad"):
+    """TBDVLA.loss of a batch ('ground.*' or, from LeRobot's processors, which pass only
+    observation keys on, 'observation.ground.*': the toy's labels; 'action.prefix_steps': RTC's)."""
+    labels = {k.removeprefix("observation."): v for k, v in batch.items()
+              if k.removeprefix("observation.").startswith("ground.")}
+    return model.loss(*model_inputs(model, batch, fit), batch["action"], batch.get("action_is_pad"),
                       batch.get("action.prefix_steps"), labels, generator, reduction)
+
+
+def fit_of(x, lo, hi):
+    """How x [M, D] fits the range [lo, hi]: (share of values outside it, the widest span of a
+    dimension as a share of its range)."""
+    width = (hi - lo).clamp_min(1e-8)
+    outside = ((x < lo - 1e-3 * width) | (x > hi + 1e-3 * width)).float().mean().item()
+    return outside, ((x.amax(0) - x.amin(0)) / width).max().item()
 
 
 def task_words(tasks):
@@ -101,6 +123,16 @@ def lerobot_ranges(stats, normalized_by=None):
             q = {n: torch.full_like(q[n], v) for n, v in (("min", -1.0), ("max", 1.0))}
         ranges += [q["min"], q["max"]]
     return ranges
+
+
+def warmup_stable_decay(it, total, warmup, decay, peak, floor):
+    """The learning rate of step `it` of `total`: linear warmup over `warmup` steps, constant,
+    then a cosine to `floor` over the last `decay` steps (0: all after the warmup)."""
+    if it < warmup:
+        return peak * (it + 1) / warmup
+    span = decay or total - warmup
+    frac = min(1.0, max(0.0, it - (total - span)) / max(1, span))
+    return floor + 0.5 * (1 + math.cos(math.pi * frac)) * (peak - floor)
 
 
 def atomic_save(obj, path):
@@ -139,7 +171,7 @@ class TBDPolicy(nn.Module):
     name = "tbd_vla"
 
     def __init__(self, model, H_a=None, latency=0, rtc="rtc", freeze="executed", seed=0,
-                 soft=None, **decode):
+                 soft=None, image_fit="pad", **decode):
         super().__init__()
         unknown = sorted(set(decode) - set(DECODE_KEYS))
         if unknown:
@@ -147,14 +179,17 @@ class TBDPolicy(nn.Module):
         self.model = model
         self.H_a = H_a or model.cfg.H_a
         self.options = {"H_a": self.H_a, "latency": latency, "rtc": rtc, "freeze": freeze,
-                        "seed": seed, "soft": soft, **decode}
+                        "seed": seed, "soft": soft, "image_fit": image_fit, **decode}
         self.latency = latency
         self.rtc = rtc
         self.freeze = freeze
         self.soft = soft
+        self.image_fit = image_fit
+        self.spaces = {}              # set_stats: the ranges of each space the values may arrive in
+        self.declared = None          # set_stats: the space they are said to arrive in
         self.decode = {k: v for k, v in decode.items() if v is not None}
-        for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")),
-                            ("freeze", freeze, ("executed", "tokens"))):
+        for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")), ("image_fit", image_fit,
+                            IMAGE_FITS), ("freeze", freeze, ("executed", "tokens"))):
             if v not in ok:
                 raise ValueError(f"{name}={v!r} is not one of {ok}")
         if not 0 <= latency <= self.H_a or (rtc != "none" and self.H_a + latency > model.cfg.H_p):
@@ -175,8 +210,17 @@ class TBDPolicy(nn.Module):
         return self._last
 
     def set_stats(self, stats, normalized_by=None):
-        """MinMax ranges from LeRobot's dataset_stats; normalized_by: what its normalizer did."""
+        """MinMax ranges from LeRobot's dataset_stats; normalized_by: what its normalizer did.
+        The ranges of the other spaces the stats allow are kept, so that a batch that fits one
+        of them better than the declared one is refused (check_space)."""
         self.model.set_stats(*lerobot_ranges(stats, normalized_by))
+        self.spaces = {}
+        for mode in NORMALIZED_BY:
+            try:
+                self.spaces[mode] = lerobot_ranges(stats, mode)
+            except ValueError:                        # MEAN_STD without a mean and std
+                continue
+        self.declared = normalized_by
 
     def check_stats(self):
         if not bool(self.model.stats_set):
@@ -184,17 +228,30 @@ class TBDPolicy(nn.Module):
                              "policy.set_stats(dataset.meta.stats) for raw values, normalized_by="
                              "'MEAN_STD' or 'MIN_MAX' behind LeRobot's normalizer")
 
-    def check_range(self, name, x, lo, hi):
-        """Mostly outside the range (clipped) or in a sliver of it: the stats of other data."""
+    def check_space(self, name, x, which):
+        """A training batch with over 5% of its values outside the range of a dataset's stats
+        (set_stats; 50% of ranges from a sample, model.set_stats) is refused: clipped, they are
+        stats of another space. So is one of >= 8 rows that spans under 3/4 of the declared
+        range and a quarter more of another space's, none of it outside (the wrong normalized_by:
+        its values would use a few of the bins). A sliver warns."""
+        m = self.model
+        lo, hi = ((m.state_lo, m.state_hi), (m.action_lo, m.action_hi))[which]
         x = x.reshape(-1, x.shape[-1]).float()                  # [..., D] -> [M, D]
-        outside = ((x < lo) | (x > hi)).float().mean().item()
-        span = ((x.amax(0) - x.amin(0)) / (hi - lo).clamp_min(1e-8)).max().item()
+        outside, span = fit_of(x, lo, hi)
+        fix = ("give set_stats the statistics of the values as they arrive (normalized_by= "
+               "behind LeRobot's normalizer)")
         msg = (f"{outside:.0%} of the batch's {name} values lie outside the normalization range "
-               f"and are clipped, and they span {span:.1%} of it: give set_stats the statistics "
-               "of the values as they arrive (normalized_by= behind LeRobot's normalizer)")
-        if outside > 0.5:
+               f"and are clipped, and they span {span:.1%} of it: {fix}")
+        if outside > (0.05 if self.spaces else 0.5):
             raise ValueError(msg)
-        if (outside > 0.05 or (span < 0.05 and len(x) >= 8)) and name not in self.warned:
+        for mode, ranges in self.spaces.items():
+            o, s = fit_of(x, ranges[2 * which], ranges[2 * which + 1])
+            if len(x) >= 8 and mode != self.declared and o <= 0.01 and 1.25 * span < min(s, 0.95):
+                raise ValueError(f"the batch's {name} values span {span:.1%} of the range "
+                                 f"normalized_by={self.declared!r} gives and {s:.1%} of the "
+                                 f"one of normalized_by={mode!r}: call set_stats(stats, "
+                                 f"normalized_by={mode!r}) if that is how they arrive")
+        if span < 0.05 and len(x) >= 8 and name not in self.warned:
             self.warned.add(name)
             warnings.warn(msg)
 
@@ -217,11 +274,11 @@ class TBDPolicy(nn.Module):
         action, is_pad = self.batch_action(batch)
         state = batch.get("observation.state")
         if torch.is_tensor(state) and state.ndim == 2 and state.shape[1] == m.cfg.D_s:
-            self.check_range("observation.state", state, m.state_lo, m.state_hi)
+            self.check_space("observation.state", state, 0)
         real = action if is_pad is None or is_pad.shape != action.shape[:2] else action[~is_pad]
         if real.shape[-1] == m.cfg.D_a:
-            self.check_range("action", real, m.action_lo, m.action_hi)
-        out = model_loss(m, batch, reduction)
+            self.check_space("action", real, 1)
+        out = model_loss(m, batch, reduction, fit=self.image_fit)
         return out["loss"], {k: v.detach().tolist() for k, v in out.items()}
 
     def get_optim_params(self, weight_decay=0.01):
@@ -233,17 +290,46 @@ class TBDPolicy(nn.Module):
                 {"params": rest, "weight_decay": 0.0}]
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch, horizon=None):
-        """The next `horizon` (default H_p) actions [N, horizon, D_a]; the queue is left alone."""
+    def predict_action_chunk(self, batch, horizon=None, **kwargs):
+        """The next `horizon` (default H_p) actions [N, horizon, D_a]; the queue is left alone.
+        LeRobot's RTC keywords: inference_delay d with prev_chunk_left_over [N, >= d, D_a]
+        (actions as this policy gives them) freeze its first d actions (hard in-painting)."""
         self.check_stats()
+        frozen = self.lerobot_frozen(**kwargs)
         horizon = horizon or self.model.cfg.H_p
-        out = self.model.decode_chunk(*model_inputs(self.model, batch), horizon=horizon,
-                                      generator=self.generator, **self.decode)
+        out = self.model.decode_chunk(*model_inputs(self.model, batch, self.image_fit),
+                                      horizon=horizon, frozen=frozen, generator=self.generator,
+                                      **self.decode)
         return out["actions"][:, :horizon]
 
+    def lerobot_frozen(self, noise=None, inference_delay=None, prev_chunk_left_over=None,
+                       execution_horizon=None, **unknown):
+        """The frozen bins [N, d * D_a] that LeRobot's RTC keywords ask for, or None; a keyword
+        this decoder cannot honour is an error that names it."""
+        cannot = sorted(unknown) + [k for k, v in (("noise", noise), ("execution_horizon",
+                                                   execution_horizon)) if v is not None]
+        if cannot:
+            raise ValueError(f"TBD-VLA cannot honour {cannot}: it takes {list(LEROBOT_KWARGS[1:3])}"
+                             " (hard in-painting); noise and execution_horizon belong to "
+                             "continuous-noise decoders (pass None)")
+        if not inference_delay:
+            return None
+        left = prev_chunk_left_over
+        if not torch.is_tensor(left) or left.ndim != 3 or left.shape[1] < inference_delay:
+            raise ValueError(f"inference_delay={inference_delay} needs prev_chunk_left_over [N, "
+                             f">= {inference_delay}, D_a], got {list(getattr(left, 'shape', []))}")
+        u = normalize(left[:, :inference_delay].float(), self.model.action_lo, self.model.action_hi)
+        return to_bins(u, self.model.cfg.N_b).flatten(1)            # -> [N, d * D_a]
+
     @torch.no_grad()
-    def select_action(self, batch):
-        """One action [N, D_a] for a batched observation, or [D_a] for one (state [D_s])."""
+    def select_action(self, batch, **kwargs):
+        """One action [N, D_a] for a batched observation, or [D_a] for one (state [D_s]).
+        LeRobot's keywords are refused unless None: the queue runs its own RTC (latency=)."""
+        given = sorted(k for k, v in kwargs.items() if v is not None)
+        if given:
+            raise ValueError(f"select_action cannot honour {given}: its queue runs real-time "
+                             "chunking itself (TBDPolicy(latency=...)); predict_action_chunk "
+                             "takes inference_delay and prev_chunk_left_over")
         self.check_stats()
         single = batch["observation.state"].ndim == 1
         if single:                                                  # add the batch dimension
@@ -260,7 +346,8 @@ class TBDPolicy(nn.Module):
         """Decode the next chunk, only the blocks it executes, and queue its H_a actions."""
         start = 0 if self._last is None or self.rtc == "none" else self.latency
         frozen = self.frozen_prefix() if start and self.rtc == "rtc" else None
-        out = self.model.decode_chunk(*model_inputs(self.model, batch), horizon=start + self.H_a,
+        out = self.model.decode_chunk(*model_inputs(self.model, batch, self.image_fit),
+                                      horizon=start + self.H_a,
                                       frozen=frozen, soft=self.soft, generator=self.generator,
                                       **self.decode)
         self._last = {**out, "start": start}

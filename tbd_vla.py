@@ -224,11 +224,11 @@ class Tokenizer:
             answers = self.bin_token(answer_bins).tolist()
         rows = []
         for sb, task, ans in zip(state_bins.tolist(), tasks, answers):
-            if not isinstance(task, str) or not task.strip():
-                raise ValueError(f"task must be a non-empty string, got {task!r}")
+            if not isinstance(task, str):            # "" is an instruction of no words
+                raise ValueError(f"task must be a string, got {task!r}")
             text = self.encode_text(task)
-            if not 1 <= len(text) <= c.max_text:
-                raise ValueError(f"instruction {task!r} is {len(text)} words, not 1..max_text="
+            if len(text) > c.max_text:
+                raise ValueError(f"instruction {task!r} is {len(text)} words, not 0..max_text="
                                  f"{c.max_text} (TBDConfig(max_text=...) sets the longest)")
             parts = {"colour_queries": list(range(self.where0, self.goal0)),
                      "State:": [w["State:"]], "state": [self.bin_token(b) for b in sb],

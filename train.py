@@ -14,7 +14,6 @@ from its own seed stream, and DDP averages the gradients, so one optimizer step 
 samples as in one process and learning_rate needs no change. Only rank 0 logs, saves and evaluates.
 """
 import json
-import math
 import os
 import sys
 import time
@@ -26,7 +25,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
-from policy import TBDPolicy, lerobot_ranges, task_words
+from policy import TBDPolicy, lerobot_ranges, task_words, warmup_stable_decay
 from sample import (format_result, grounding_misses, load_checkpoint, parse_config, pick_device,
                     run_eval, save_checkpoint, to_torch)
 from tbd_vla import TBDConfig, TBDVLA
@@ -102,11 +101,7 @@ def configure(config, argv, extra_keys=()):
 def lr_at(it):
     """Linear warmup, a constant phase, then cosine decay to min_lr at max_iters over the last decay_iters
     steps (warmup-stable-decay); decay_iters = 0 decays over all the steps after the warmup (plain cosine)."""
-    if it < warmup_iters:
-        return learning_rate * (it + 1) / warmup_iters
-    span = decay_iters or max_iters - warmup_iters
-    frac = min(1.0, max(0.0, it - (max_iters - span)) / max(1, span))
-    return min_lr + 0.5 * (1 + math.cos(math.pi * frac)) * (learning_rate - min_lr)
+    return warmup_stable_decay(it, max_iters, warmup_iters, decay_iters, learning_rate, min_lr)
 
 
 def setup_distributed():

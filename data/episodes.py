@@ -248,13 +248,37 @@ def longest_task(a):
 
 
 def episode_bounds(dataset):
-    """[(first, end)] frame ranges of a LeRobotDataset's episodes (v3 meta.episodes, or v2's
-    episode_data_index)."""
+    """[(first, end)] frame ranges of a LeRobotDataset's episodes in its own indices, dataset[i]'s:
+    v2's episode_data_index, or v3's meta.episodes, which lists every episode of the dataset with
+    absolute bounds even when it was opened with episodes=[...] (then the chosen ones, in the
+    order the dataset holds them, follow each other from 0)."""
     if getattr(dataset, "episode_data_index", None) is not None:
         starts, ends = dataset.episode_data_index["from"], dataset.episode_data_index["to"]
-    else:
-        starts, ends = dataset.meta.episodes["dataset_from_index"], dataset.meta.episodes["dataset_to_index"]
-    return [(int(s), int(e)) for s, e in zip(starts, ends)]
+        return [(int(s), int(e)) for s, e in zip(starts, ends)]
+    eps = dataset.meta.episodes
+    columns = getattr(eps, "column_names", None) or list(eps)          # an HF Dataset, or a dict
+    ids = [int(i) for i in eps["episode_index"]] if "episode_index" in columns else list(
+        range(len(eps["dataset_from_index"])))
+    length = {i: int(e) - int(s) for i, s, e in zip(ids, eps["dataset_from_index"], eps["dataset_to_index"])}
+    chosen = getattr(dataset, "episodes", None)
+    bounds = []
+    at = 0
+    for i in sorted(chosen) if chosen is not None else ids:
+        bounds.append((at, at + length[int(i)], int(i)))
+        at += length[int(i)]
+    return bounds
+
+
+def frame_image(x, key):
+    """A LeRobot frame's image -> uint8 [H, W, 3]: uint8 as it is (channels first or last), float
+    in [0, 1] scaled by 255."""
+    x = x.numpy() if hasattr(x, "numpy") else np.asarray(x)
+    if x.dtype == np.uint8:
+        return x.transpose(1, 2, 0) if x.shape[0] == 3 and x.shape[-1] != 3 else x   # [3, H, W] -> [H, W, 3]
+    if not np.issubdtype(x.dtype, np.floating) or x.min() < 0 or x.max() > 1:
+        raise ValueError(f"from_lerobot: {key} must be uint8 or float in [0, 1], got {x.dtype} in "
+                         f"[{x.min()}, {x.max()}]")
+    return (x.transpose(1, 2, 0) * 255).round().astype(np.uint8)                     # [3, H, W] -> [H, W, 3]
 
 
 def is_depth(feature):
@@ -270,6 +294,9 @@ def from_lerobot(dataset, path, log=print):
     (one channel, or marked video.is_depth_map) are skipped, with a message."""
     import tempfile
     import zipfile
+    if getattr(dataset, "delta_timestamps", None):
+        raise ValueError("from_lerobot reads one frame per row: open the LeRobotDataset without "
+                         f"delta_timestamps (it has {sorted(dataset.delta_timestamps)})")
     meta = dataset.meta
     cams = [k for k in meta.camera_keys if not is_depth(meta.features.get(k, {}))]
     for k in sorted(set(meta.camera_keys) - set(cams)):
@@ -278,10 +305,13 @@ def from_lerobot(dataset, path, log=print):
     F = bounds[-1][1] - bounds[0][0]
     with tempfile.TemporaryDirectory(dir=os.path.dirname(os.path.abspath(path))) as tmp:
         files, tasks = {}, []
-        for e, (first, end) in enumerate(bounds):
+        for e, (first, end, *source) in enumerate(bounds):
             frames = [dataset[i] for i in range(first, end)]                  # one episode in memory
-            cols = {k: np.stack([(f[k].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-                                 for f in frames]) for k in cams}          # [3, H, W] -> [H, W, 3]
+            read = {int(f["episode_index"]) for f in frames if "episode_index" in f}
+            if source and read - set(source):
+                raise ValueError(f"from_lerobot: frames {first}-{end - 1} should be episode "
+                                 f"{source[0]}, but hold episodes {sorted(read)}")
+            cols = {k: np.stack([frame_image(f[k], k) for f in frames]) for k in cams}
             for k in ("observation.state", "action"):
                 cols[k] = np.stack([np.asarray(f[k], np.float32) for f in frames])
             cols["episode_index"] = np.full(len(frames), e, np.int64)
@@ -308,6 +338,40 @@ def from_lerobot(dataset, path, log=print):
     os.replace(path + ".tmp", path)
     log(f"from_lerobot: wrote {path}: {F} frames, {len(bounds)} episodes, cameras {cams}")
     return path
+
+
+def to_lerobot(npz_path, root, repo_id=None, fps=10, log=print):
+    """Write a .npz of episodes as a local LeRobotDataset at `root` (repo_id "local/<file name>",
+    images stored as images, not video). The ground.* labels become observation.ground.* features,
+    since LeRobot's processors pass only observation keys on to a policy: goal and agent [2], the
+    colours' xy flattened [2C] (their words its "names") and present as 0/1 [C]."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    a = load_episodes(npz_path)
+    repo_id = repo_id or "local/" + os.path.splitext(os.path.basename(npz_path))[0]
+    cams = camera_keys(a)
+    features = {k: {"dtype": "image", "shape": a[k].shape[1:], "names": ["height", "width", "channel"]}
+                for k in cams}
+    for k in ("observation.state", "action"):
+        features[k] = {"dtype": "float32", "shape": a[k].shape[1:], "names": None}
+    colours = [str(c) for c in a.get("ground.colours", [])]
+    for k in ("ground.goal", "ground.agent", "ground.xy", "ground.present"):
+        if k in a:
+            shape = (int(np.prod(a[k].shape[1:])),)
+            names = {"colours": colours} if k == "ground.xy" else None
+            features["observation." + k] = {"dtype": "float32", "shape": shape, "names": names}
+    ds = LeRobotDataset.create(repo_id, fps, features, root=root, use_videos=False)
+    for e in np.unique(a["episode_index"]):
+        for i in np.flatnonzero(a["episode_index"] == e):
+            frame = {k: a[k.removeprefix("observation.") if k.startswith("observation.ground.") else k][i]
+                     for k in features}
+            frame = {k: v.reshape(-1).astype(np.float32) if k.startswith("observation.ground.") else v
+                     for k, v in frame.items()}
+            ds.add_frame({**frame, "task": str(a["task"][i])})
+        ds.save_episode()
+    ds.finalize()
+    log(f"to_lerobot: wrote {root} ({repo_id}): {len(a['action'])} frames, "
+        f"{len(np.unique(a['episode_index']))} episodes, features {sorted(features)}")
+    return ds
 
 
 def turn_images(images, angle, zoom):

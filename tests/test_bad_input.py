@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from conftest import batch_loss, decode, make_obs, tiny_config
+from conftest import batch_loss, decode, make_obs, prefix_of, tiny_config
 from tbd_vla import TBDConfig
 
 
@@ -39,13 +39,20 @@ def test_wrong_state_or_action_shape(model, obs):
         batch_loss(model, {**obs, "action": torch.zeros(3, 8, 2)})
 
 
-def test_empty_or_too_long_instruction(model, obs):
-    with pytest.raises(ValueError, match="non-empty"):
-        decode(model, {**obs, "task": ["", "a", "b"]})
-    with pytest.raises(ValueError, match="24 words, not 1..max_text=12"):
+def test_an_empty_instruction_is_one_of_no_words_and_a_too_long_one_is_refused(model, obs):
+    """lerobot-eval sends "" for an environment without a task: the prompt's task span is all PAD,
+    as for a task whose words are all punctuation; a task that is not a string is refused."""
+    empty = prefix_of(model, {**obs, "task": ["", "a", "b"]})
+    marks = prefix_of(model, {**obs, "task": ["?!", "a", "b"]})
+    task = model.spans["task"]
+    pad = model.embed.weight[model.tok.PAD]
+    torch.testing.assert_close(empty, marks)
+    torch.testing.assert_close(empty[0, task], pad.expand(task.stop - task.start, -1))
+    assert decode(model, {**obs, "task": ["", "", ""]})["actions"].shape[0] == 3
+    with pytest.raises(ValueError, match="24 words, not 0..max_text=12"):
         decode(model, {**obs, "task": ["reach the " + "very " * 20 + "red target"] * 3})
-    with pytest.raises(ValueError, match="0 words"):
-        decode(model, {**obs, "task": ["?!", "a", "b"]})
+    with pytest.raises(ValueError, match="task must be a string"):
+        decode(model, {**obs, "task": [None, "a", "b"]})
 
 
 @pytest.mark.parametrize("kw, msg", [(dict(H_p=15), "not divisible by m"), (dict(H_a=17), "H_a=17"),

@@ -89,6 +89,22 @@ def test_an_image_of_another_size_is_resized_at_the_input(factor, seed):
     assert wide.shape == (2, 3, 32, 32) and wide.dtype == torch.float32
 
 
+def test_an_image_of_another_aspect_ratio_is_padded_to_a_centred_square_unless_squashed():
+    """A white 16 x 32 image becomes 32 x 32 with black bands of 8 rows above and below (the aspect
+    ratio kept, as LeRobot's VLAs pad); fit='squash' stretches it to all white; a tall one pads the
+    sides."""
+    white = torch.ones(1, 3, 16, 32)
+    want = torch.zeros(1, 3, 32, 32)
+    want[:, :, 8:24] = 1
+    assert torch.equal(prepare_image(white, 32), want)
+    assert torch.equal(prepare_image(white, 32, fit="squash"), torch.ones(1, 3, 32, 32))
+    tall = prepare_image(torch.ones(1, 3, 64, 32), 32)                   # padded to 64 x 64, then halved
+    assert torch.equal(tall[0, 0, :, :8], torch.zeros(32, 8)) and torch.equal(tall[0, 0, :, 8:24],
+                                                                              torch.ones(32, 16))
+    with pytest.raises(ValueError, match="fit='crop' is not one of"):
+        prepare_image(white, 32, fit="crop")
+
+
 def test_two_cameras_double_the_visual_span_and_the_layout_follows():
     one = make_model()
     two = make_model(cameras=CAMS)
@@ -193,7 +209,8 @@ def test_a_model_whose_statistics_were_never_set_is_refused_with_the_fix():
 
 def test_raw_values_behind_raw_statistics_train_silently_and_mismatches_do_not():
     """Raw degrees with raw stats: no warning. Values mostly outside the range (stats of normalized data,
-    raw values in) raise with the share; values in a sliver of it (raw stats, normalized data in) warn."""
+    raw values in) raise with the share; z-scores declared raw raise, naming MEAN_STD, the space they
+    fit; values in a sliver of the range that fit no other space warn."""
     policy = robot_policy()
     batch = robot_batch(policy.model.cfg)
     with warnings.catch_warnings():
@@ -204,8 +221,40 @@ def test_raw_values_behind_raw_statistics_train_silently_and_mismatches_do_not()
         policy(batch)
     policy.set_stats(robot_stats())                                       # says raw, gets z-scores
     z = {**batch, "observation.state": batch["observation.state"] / 60, "action": batch["action"] / 50}
+    with pytest.raises(ValueError, match=r"action values span 1.1% of the range normalized_by=None.*"
+                                         r"normalized_by='MEAN_STD'\)"):
+        policy(z)
+    minmax_only = {k: {q: v[q] for q in ("min", "max")} for k, v in robot_stats().items()}
+    policy.set_stats(minmax_only)                                         # no other space to fit
     with pytest.warns(UserWarning, match=r"span \d+\.\d% of it"):
         policy(z)
+
+
+@pytest.mark.parametrize("arrives", [None, "MIN_MAX", "MEAN_STD"])
+@pytest.mark.parametrize("declared", [None, "MIN_MAX", "MEAN_STD"])
+def test_every_declared_and_actual_normalization_is_right_or_an_error(arrives, declared):
+    """LeRobot's normalizer, as its formulas read ((x - mean) / (std + eps); 2 (x - min) / (max - min
+    + eps) - 1), in front of set_stats(stats, normalized_by=declared): the declaration that matches
+    trains silently, every other one raises. Raw values as small as the toy's (within [-0.12, 0.12],
+    so that MIN_MAX's [-1, 1] holds them, in a sliver: the case that used 7 of 64 bins silently)."""
+    policy = robot_policy()
+    batch = robot_batch(policy.model.cfg)
+    raw = {"observation.state": batch["observation.state"] / 1500, "action": batch["action"] / 1000}
+    stats = {k: {"min": v.flatten(0, -2).amin(0), "max": v.flatten(0, -2).amax(0),
+                 "mean": v.flatten(0, -2).mean(0), "std": v.flatten(0, -2).std(0)} for k, v in raw.items()}
+    moved = {}
+    for k, v in raw.items():
+        s = stats[k]
+        moved[k] = {None: v, "MEAN_STD": (v - s["mean"]) / (s["std"] + 1e-8),
+                    "MIN_MAX": 2 * (v - s["min"]) / (s["max"] - s["min"] + 1e-8) - 1}[arrives]
+    policy.set_stats(stats, normalized_by=declared)
+    if declared == arrives:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            policy({**batch, **moved})
+    else:
+        with pytest.raises(ValueError, match="set_stats"):
+            policy({**batch, **moved})
 
 
 # ---- the batch, and messages that name the fix
@@ -224,7 +273,7 @@ def test_a_task_longer_than_max_text_names_the_option():
     policy = robot_policy()
     batch = robot_batch(policy.model.cfg)
     long_task = " ".join(["pick"] * 17)
-    with pytest.raises(ValueError, match=r"17 words, not 1..max_text=12 \(TBDConfig\(max_text=...\)"):
+    with pytest.raises(ValueError, match=r"17 words, not 0..max_text=12 \(TBDConfig\(max_text=...\)"):
         policy({**batch, "task": [long_task] * 4})
 
 
@@ -254,6 +303,30 @@ def test_forward_select_action_and_predict_action_chunk_have_lerobots_shapes():
     single = {k: v[0] for k, v in obs.items()}
     policy.reset()
     assert policy.queue == [] and policy.select_action(single).shape == (7,)
+
+
+def test_lerobots_keywords_are_honoured_or_named():
+    """predict_action_chunk(inference_delay=d, prev_chunk_left_over=...) is hard in-painting of the
+    left-over chunk's first d actions: the same chunk as decode_chunk(frozen=their bins); noise,
+    execution_horizon and unknown keywords are errors that name them; None is no keyword."""
+    policy = robot_policy()
+    obs = observation(robot_batch(policy.model.cfg))
+    m = policy.model
+    assert torch.equal(policy.predict_action_chunk(obs, noise=None), policy.predict_action_chunk(obs))
+    left = policy.predict_action_chunk(obs)[:, 5:]                        # the rest of an older chunk
+    got = policy.predict_action_chunk(obs, inference_delay=3, prev_chunk_left_over=left)
+    bins = ((normalize(left[:, :3], m.action_lo, m.action_hi) + 1) / 2 * m.cfg.N_b).floor().long()
+    want = decode(m, obs, horizon=16, frozen=bins.clamp(0, m.cfg.N_b - 1).flatten(1))
+    assert torch.equal(got, want["actions"])
+    for kw, name in ((dict(noise=torch.zeros(4, 16, 7)), "noise"), (dict(execution_horizon=8),
+                     "execution_horizon"), (dict(temperature_of_the_room=2), "temperature_of_the_room")):
+        with pytest.raises(ValueError, match=f"cannot honour.*{name}"):
+            policy.predict_action_chunk(obs, **kw)
+    with pytest.raises(ValueError, match=r"prev_chunk_left_over \[N, >= 3, D_a\]"):
+        policy.predict_action_chunk(obs, inference_delay=3)
+    assert policy.select_action(obs, noise=None).shape == (4, 7)
+    with pytest.raises(ValueError, match=r"select_action cannot honour \['inference_delay'\]"):
+        policy.select_action(obs, inference_delay=2)
 
 
 def test_last_chunk_tells_what_select_action_planned():

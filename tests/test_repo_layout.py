@@ -44,8 +44,10 @@ def test_the_two_files_have_no_line_over_100_characters_and_no_function_over_45_
         assert not big, f"{name}: functions over 45 lines: {big}"
 
 
-def test_policy_fits_in_300_lines():
-    assert len(open(f"{ROOT}/policy.py", encoding="utf-8").read().splitlines()) <= 300
+def test_policy_fits_in_400_lines():
+    """300 before LeRobot's own keywords (RTC's inference_delay), padded images and the guard that no
+    normalized_by is silently wrong."""
+    assert len(open(f"{ROOT}/policy.py", encoding="utf-8").read().splitlines()) <= 400
 
 
 def test_the_data_modules_import_each_other_without_a_circle():
@@ -75,7 +77,7 @@ def test_bench_imports_nothing_from_the_tests_and_the_tests_of_the_method_nothin
 
 def test_no_python_line_is_over_110_characters_and_bench_stays_under_700_lines():
     paths = glob.glob(f"{ROOT}/*.py") + glob.glob(f"{ROOT}/data/*.py") + glob.glob(f"{ROOT}/tests/*.py") \
-        + glob.glob(f"{ROOT}/docs/*.py")
+        + glob.glob(f"{ROOT}/docs/*.py") + glob.glob(f"{ROOT}/lerobot_plugin/**/*.py", recursive=True)
     long = {os.path.relpath(p, ROOT): [i + 1 for i,
                                        line in enumerate(open(p, encoding="utf-8")) if len(line) > 111]
             for p in paths}

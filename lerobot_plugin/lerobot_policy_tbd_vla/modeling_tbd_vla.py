@@ -1,0 +1,77 @@
+"""TBDVLAPolicy: tbd_vla.TBDVLA and policy.py's runtime (batches, the action queue, real-time
+chunking) behind LeRobot's PreTrainedPolicy, so that make_policy, lerobot-train and from_pretrained
+build, train and load it.
+
+The processors normalize (processor_tbd_vla.py); the model's own MinMax ranges stay [-1, 1], so
+there is one set of ranges, the processors'. The model's checks still run on what arrives: a batch
+that is clearly not MIN_MAX-normalized is refused with the space it fits.
+"""
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+
+from tbd_vla import TBDVLA
+
+from .configuration_tbd_vla import GROUND, TBDVLAConfig
+from .runtime import TBDPolicy, task_words
+
+
+def dataset_tasks(meta):
+    """The task strings of a LeRobotDatasetMetadata (v3: a DataFrame indexed by the task)."""
+    tasks = meta.tasks
+    return [str(t) for t in (tasks.index if hasattr(tasks, "index") else tasks)]
+
+
+def fill_from_dataset(config, meta):
+    """grounding='auto': the vocabulary from the dataset's tasks and, when it has the toy's labels
+    (observation.ground.goal), the grounding part as train.py turns it on for such a file; written
+    into the config, so a checkpoint carries them."""
+    if config.grounding != "auto":
+        return
+    features = meta.features
+    config.words = list(task_words(dataset_tasks(meta)))
+    has_goal = GROUND + "goal" in features
+    agent = has_goal and GROUND + "agent" in features
+    config.goal_query = has_goal
+    config.agent_query = agent
+    config.goal_offset = has_goal and (agent or features["observation.state"]["shape"][0] >= 2)
+    colours = (features.get(GROUND + "xy") or {}).get("names") or {}
+    config.ground_colours = list(colours.get("colours", [])) if isinstance(colours, dict) else []
+
+
+class TBDVLAPolicy(PreTrainedPolicy):
+    config_class = TBDVLAConfig
+    name = "tbd_vla"
+
+    def __init__(self, config, dataset_stats=None, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        if dataset_meta is not None:
+            fill_from_dataset(config, dataset_meta)
+        model = TBDVLA(config.model_config())
+        self.runtime = TBDPolicy(model, latency=config.latency, rtc=config.rtc, freeze=config.freeze,
+                                 seed=config.seed, image_fit=config.image_fit)
+        if dataset_stats is not None:     # then a raw batch (no processor in front) is told apart
+            self.runtime.set_stats(dataset_stats, normalized_by="MIN_MAX")
+        else:                             # from_pretrained: the weights bring the [-1, 1] ranges
+            ones = [torch.ones(n) for n in (model.cfg.D_s, model.cfg.D_s, model.cfg.D_a, model.cfg.D_a)]
+            model.set_stats(-ones[0], ones[1], -ones[2], ones[3])
+            self.runtime.declared = "MIN_MAX"
+
+    def get_optim_params(self):
+        return self.runtime.get_optim_params(self.config.optimizer_weight_decay)
+
+    def reset(self):
+        self.runtime.reset()
+
+    def forward(self, batch, reduction="mean"):
+        """The masked block-diffusion loss of a preprocessed batch, and its parts for the log."""
+        loss, logs = self.runtime(batch, reduction)
+        return loss, {k: v for k, v in logs.items() if not isinstance(v, list)}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch, **kwargs):
+        return self.runtime.predict_action_chunk(batch, **kwargs)
+
+    @torch.no_grad()
+    def select_action(self, batch, **kwargs):
+        return self.runtime.select_action(batch, **kwargs)
