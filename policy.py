@@ -99,6 +99,25 @@ def fit_of(x, lo, hi):
     return outside, ((x.amax(0) - x.amin(0)) / width).max().item()
 
 
+def repoint(batch, colours, rng, frac):
+    """Re-point a share `frac` of a batch's instructions at another target in the scene, in place:
+    the colour word becomes another present colour's, ground.goal that target's position
+    (ground.xy [N, C, 2]), and every action is marked padded (the recorded ones go to the old
+    target). In recorded episodes each scene comes with one instruction, so its image alone tells
+    the goal, and a run can learn that instead of the word. rng: a numpy Generator."""
+    for i in [i for i, r in enumerate(rng.random(len(batch["task"]))) if r < frac]:
+        words = batch["task"][i].split()
+        named = [j for j, w in enumerate(words) if w in colours]
+        others = [c for c, on in zip(colours, batch["ground.present"][i]) if on and c not in words]
+        if len(named) != 1 or not others:
+            continue                                  # no single colour word, or no other target
+        new = others[int(rng.integers(len(others)))]
+        words[named[0]] = new
+        batch["task"][i] = " ".join(words)
+        batch["ground.goal"][i] = batch["ground.xy"][i, colours.index(new)]
+        batch["action_is_pad"][i] = True
+
+
 def task_words(tasks):
     """The word vocabulary (TBDConfig.words) of a dataset's task strings."""
     return tuple(sorted({w for t in tasks for w in Tokenizer.words_of(str(t))}))

@@ -38,6 +38,7 @@ import numpy as np
 
 from data import augment as A
 from data import reach2d as R
+from policy import repoint  # noqa: F401  (EpisodeDataset's; the plugin's too)
 
 REQUIRED = {"observation.state": np.float32, "action": np.float32, "episode_index": np.int64,
             "frame_index": np.int64}
@@ -221,24 +222,6 @@ class EpisodeDataset:
         if self.filler_frac > 0:
             out["task"] = A.rephrase(out["task"], [None] * n, rng, 0.0, self.filler_frac)
         return out
-
-
-def repoint(batch, colours, rng, frac):
-    """Re-point a share `frac` of a batch's instructions at another target in the scene, in place: the
-    colour word becomes another present colour's, ground.goal that target's position, and every action
-    is marked padded (the recorded ones go to the old target). In a file each scene comes with one
-    instruction, so its image alone tells the goal, and a run can learn that instead of the word."""
-    for i in np.flatnonzero(rng.random(len(batch["task"])) < frac):
-        words = batch["task"][i].split()
-        named = [j for j, w in enumerate(words) if w in colours]
-        others = [c for c, on in zip(colours, batch["ground.present"][i]) if on and c not in words]
-        if len(named) != 1 or not others:
-            continue                                  # no single colour word, or no other target
-        new = others[int(rng.integers(len(others)))]
-        words[named[0]] = new
-        batch["task"][i] = " ".join(words)
-        batch["ground.goal"][i] = batch["ground.xy"][i, colours.index(new)]
-        batch["action_is_pad"][i] = True
 
 
 def longest_task(a):

@@ -10,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 venv="${VENV:-.venv-lerobot}"
 runs="${RUNS:-runs/lerobot}"
-seeds="${SEEDS:-0 1 2}"
+seeds="${SEEDS-0 1 2}"
 py="$venv/bin/python"
 mkdir -p "$runs"
 if [ ! -f "$runs/demos.npz" ]; then

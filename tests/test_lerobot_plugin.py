@@ -196,6 +196,32 @@ def test_inside_lerobot_the_processors_normalize_and_the_model_bins_what_arrives
         policy(batch)
 
 
+def test_in_training_instructions_are_re_pointed_as_train_py_does_and_at_inference_never(toy):
+    """repoint_frac=1: every sample whose scene holds another target gets that target's colour word,
+    its goal label moved there and every action padded (grounding loss only); in eval mode, none."""
+    _, root, _ = toy
+    ds = chunk_dataset(root)
+    cfg = TBDVLAConfig(device="cpu", repoint_frac=1.0)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    batch = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)[0](training_batch(root))
+    out = policy.train().repointed(batch)
+    moved = [i for i in range(32) if out["task"][i] != batch["task"][i]]
+    assert len(moved) >= 16
+    xy = batch["observation.ground.xy"].view(32, -1, 2)
+    for i in moved:
+        colour = next(w for w in out["task"][i].split() if w in cfg.ground_colours)
+        assert torch.equal(out["observation.ground.goal"][i], xy[i, cfg.ground_colours.index(colour)])
+        assert out["action_is_pad"][i].all()
+    assert not batch["action_is_pad"][moved].all()                     # the caller's batch is unchanged
+    calls = []
+    policy.repointed = lambda b: calls.append(1) or b
+    with torch.no_grad():
+        policy.eval().forward(batch)
+        assert calls == []                                              # eval mode re-points nothing
+        policy.train().forward(batch)
+        assert calls == [1]
+
+
 def test_without_grounding_labels_the_policy_trains_without_the_grounding_part(toy, tmp_path):
     npz, _, _ = toy
     a = load_episodes(npz)

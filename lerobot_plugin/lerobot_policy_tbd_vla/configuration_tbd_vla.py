@@ -76,6 +76,8 @@ class TBDVLAConfig(PreTrainedConfig, ModelFields):
     image_fit: str = "pad"
     # 'auto': the vocabulary from the dataset's tasks, the grounding part when it has the labels
     grounding: str = "auto"
+    # train.py's share of instructions re-pointed at another target in the scene (policy.repoint)
+    repoint_frac: float = 0.3
     # train.py's recipe (AdamW, betas 0.9 / 0.95, warmup, hold, cosine); lerobot-train --steps is its length
     optimizer_lr: float = 2e-3
     optimizer_weight_decay: float = 0.01

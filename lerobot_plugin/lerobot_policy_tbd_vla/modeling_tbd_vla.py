@@ -6,13 +6,14 @@ The processors normalize (processor_tbd_vla.py); the model's own MinMax ranges s
 there is one set of ranges, the processors'. The model's checks still run on what arrives: a batch
 that is clearly not MIN_MAX-normalized is refused with the space it fits.
 """
+import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from tbd_vla import TBDVLA
 
 from .configuration_tbd_vla import GROUND, TBDVLAConfig
-from .runtime import TBDPolicy, task_words
+from .runtime import TBDPolicy, repoint, task_words
 
 
 def dataset_tasks(meta):
@@ -56,6 +57,7 @@ class TBDVLAPolicy(PreTrainedPolicy):
             ones = [torch.ones(n) for n in (model.cfg.D_s, model.cfg.D_s, model.cfg.D_a, model.cfg.D_a)]
             model.set_stats(-ones[0], ones[1], -ones[2], ones[3])
             self.runtime.declared = "MIN_MAX"
+        self.rng = np.random.default_rng(config.seed)        # re-pointing's draws
 
     def get_optim_params(self):
         return self.runtime.get_optim_params(self.config.optimizer_weight_decay)
@@ -65,6 +67,8 @@ class TBDVLAPolicy(PreTrainedPolicy):
 
     def forward(self, batch, reduction="mean"):
         """The masked block-diffusion loss of a preprocessed batch, and its parts for the log."""
+        if self.training and self.config.repoint_frac > 0:
+            batch = self.repointed(batch)
         loss, logs = self.runtime(batch, reduction)
         return loss, {k: v for k, v in logs.items() if not isinstance(v, list)}
 
@@ -75,3 +79,19 @@ class TBDVLAPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch, **kwargs):
         return self.runtime.select_action(batch, **kwargs)
+
+    def repointed(self, batch):
+        """train.py's re-pointing of recorded instructions (policy.repoint) on LeRobot's batch,
+        when it has the colour labels: each scene of a dataset comes with one instruction, and
+        without it a run may learn the scene's goal from the image instead of the word."""
+        colours = list(self.config.ground_colours)
+        if not colours or any(GROUND + k not in batch for k in ("goal", "xy", "present")):
+            return batch
+        N = len(batch["task"])
+        view = {"task": list(batch["task"]), "ground.goal": batch[GROUND + "goal"].clone(),
+                "ground.xy": batch[GROUND + "xy"].view(N, -1, 2),           # [N, 2C] -> [N, C, 2]
+                "ground.present": batch[GROUND + "present"] > 0.5,
+                "action_is_pad": batch["action_is_pad"].clone()}
+        repoint(view, colours, self.rng, self.config.repoint_frac)
+        return {**batch, "task": view["task"], GROUND + "goal": view["ground.goal"],
+                "action_is_pad": view["action_is_pad"]}
