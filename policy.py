@@ -22,8 +22,6 @@ from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, Tokenizer, normalize, to_bin
 FORMAT_VERSION = 3      # 3: policy.py apart from tbd_vla.py, and stats_set among the weights
 NORMALIZED_BY = (None, "MIN_MAX", "MEAN_STD")
 IMAGE_FITS = ("pad", "squash")
-# LeRobot's select_action / predict_action_chunk keywords: RTC's two are honoured (hard in-painting)
-LEROBOT_KWARGS = ("noise", "inference_delay", "prev_chunk_left_over", "execution_horizon")
 
 
 def prepare_image(image, size, key="observation.image", fit="pad"):
@@ -233,12 +231,8 @@ class TBDPolicy(nn.Module):
         The ranges of the other spaces the stats allow are kept, so that a batch that fits one
         of them better than the declared one is refused (check_space)."""
         self.model.set_stats(*lerobot_ranges(stats, normalized_by))
-        self.spaces = {}
-        for mode in NORMALIZED_BY:
-            try:
-                self.spaces[mode] = lerobot_ranges(stats, mode)
-            except ValueError:                        # MEAN_STD without a mean and std
-                continue
+        z = all("mean" in stats[k] and "std" in stats[k] for k in ("observation.state", "action"))
+        self.spaces = {m: lerobot_ranges(stats, m) for m in NORMALIZED_BY if z or m != "MEAN_STD"}
         self.declared = normalized_by
 
     def check_stats(self):
@@ -328,9 +322,9 @@ class TBDPolicy(nn.Module):
         cannot = sorted(unknown) + [k for k, v in (("noise", noise), ("execution_horizon",
                                                    execution_horizon)) if v is not None]
         if cannot:
-            raise ValueError(f"TBD-VLA cannot honour {cannot}: it takes {list(LEROBOT_KWARGS[1:3])}"
-                             " (hard in-painting); noise and execution_horizon belong to "
-                             "continuous-noise decoders (pass None)")
+            raise ValueError(f"TBD-VLA cannot honour {cannot}: it takes inference_delay and "
+                             "prev_chunk_left_over (hard in-painting); noise and execution_horizon "
+                             "belong to continuous-noise decoders (pass None)")
         if not inference_delay:
             return None
         left = prev_chunk_left_over
