@@ -1,6 +1,7 @@
 """Confidence-ordered denoising in n_d steps, decoding only the blocks needed (paper Sec. 4.3)."""
 import math
 
+import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
@@ -48,8 +49,20 @@ def test_each_step_commits_the_most_confident_tokens(model, obs):
         for i in range(conf.shape[0]):
             if still[i].any():
                 assert conf[i][newly[i]].min() >= conf[i][still[i]].max()
-        expected = commit_count(int((before[0] < 0).sum()), 3 - s) if s < 2 else int((before[0] < 0).sum())
-        assert int(newly[0].sum()) == expected
+        assert int(newly[0].sum()) == [3, 3, 2][s]           # B = 8 in 3 steps: ceil(8/3), ceil(5/2), 2
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("m, D_a, n_d, counts", [(4, 2, 3, [3, 3, 2]), (4, 2, 5, [2, 2, 2, 1, 1]),
+                                                  (4, 2, 8, [1] * 8), (3, 2, 4, [2, 2, 1, 1]),
+                                                  (1, 3, 2, [2, 1]), (4, 2, 1, [8])])
+def test_each_block_commits_by_the_hand_computed_schedule(m, D_a, n_d, counts):
+    """Each step commits ceil(remaining / steps left), written out by hand for each (B = m * D_a, n_d)."""
+    model = make_model(m=m, D_a=D_a, H_p=4 * m, H_a=4 * m, n_d=n_d)
+    out = decode(model, make_obs(model.cfg, n=2), horizon=2 * m)
+    committed = [int((t["tokens"][0] >= 0).sum()) for t in out["trace"]]
+    steps = [b - a for a, b in zip([0] + committed, committed)]
+    assert steps == counts * 2                                            # two blocks, the same schedule
 
 
 def test_commit_schedule_is_ceil_remaining_over_steps_left():

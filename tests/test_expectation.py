@@ -3,7 +3,7 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 from conftest import decode
-from tbd_vla import bin_centres, expectation_decode
+from tbd_vla import bin_centres, denormalize, expectation_decode
 
 
 def argmax_decode(p, c):
@@ -89,3 +89,26 @@ def test_each_decoding_rule_decodes_the_committed_distributions_the_decoder_retu
                                    (u + 1) / 2 * (model.action_hi - model.action_lo) + model.action_lo)
         # each token is its distribution's argmax
         assert torch.equal(out["probs"].argmax(-1), out["tokens"])
+
+
+@torch.no_grad()
+def test_each_tokens_probs_are_the_softmax_of_the_pass_that_committed_it_and_the_actions_their_expectation(
+        model, obs):
+    """Oracle: the trace alone (each pass's logits and the tokens after it): a token's distribution is the
+    softmax of the logits of the pass at which it first appears committed, and the action is the
+    expectation of the bin centres under it, denormalized with the action ranges."""
+    out = decode(model, obs, horizon=16, n_d=3)
+    B = model.B
+    want = torch.zeros_like(out["probs"])
+    before = torch.full_like(out["tokens"], -1)
+    for t in out["trace"]:
+        blk = slice(t["block"] * B, (t["block"] + 1) * B)
+        newly = (before[:, blk] < 0) & (t["tokens"][:, blk] >= 0)           # [N, B]
+        rows = want[:, blk]
+        rows[newly] = t["logits"].softmax(-1)[newly]
+        before = t["tokens"]
+    assert (want.sum(-1) > 0).all()                                       # every token committed once
+    torch.testing.assert_close(out["probs"], want)
+    N_b = model.cfg.N_b
+    u = (want @ bin_centres(N_b)).view(want.shape[0], -1, model.cfg.D_a)   # [N, K*B] -> [N, H_p, D_a]
+    torch.testing.assert_close(out["actions"], denormalize(u, model.action_lo, model.action_hi))

@@ -27,6 +27,27 @@ def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, fro
     torch.testing.assert_close(a["actions"], b["actions"])
 
 
+@settings(deadline=None, max_examples=10)
+@given(st.sampled_from([1, 2, 4]), st.integers(1, 3), st.integers(1, 3), st.sampled_from([0.0, 1.0]),
+       st.integers(0, 100))
+def test_cache_is_exact_for_any_block_size_block_count_and_action_dim_and_when_sampling(m, K, D_a,
+                                                                                      temperature, seed):
+    """m = 1 (one timestep a block), K = 1 (one block a chunk), D_a of 1 or 3, and a sampling decoder
+    (each path with its own generator from the same seed)."""
+    model = make_model(seed % 3, m=m, H_p=m * K, H_a=m * K, D_a=D_a, n_d=min(2, m * D_a))
+    obs = make_obs(model.cfg, n=2, seed=seed)
+    runs = [decode(model, obs, horizon=m * K, temperature=temperature, use_cache=cache,
+                   generator=torch.Generator().manual_seed(seed)) for cache in (True, False)]
+    a, b = runs
+    assert a["passes"] == b["passes"] == K * min(2, m * D_a)
+    for ta, tb in zip(a["trace"], b["trace"]):
+        torch.testing.assert_close(ta["logits"], tb["logits"], atol=1e-4, rtol=1e-4)
+        if commits_differ_only_at_a_tie(ta, tb):
+            return
+    assert torch.equal(a["tokens"], b["tokens"])
+    torch.testing.assert_close(a["actions"], b["actions"])
+
+
 def commits_differ_only_at_a_tie(ta, tb):
     """False when a pass commits the same tokens in both runs. When it does not, the tokens committed by
     one run only must have confidences equal to float rounding (an untrained model can give two tokens

@@ -42,11 +42,21 @@ def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_run(tmp_path):
     assert 1 <= killed_at < 120, killed_at
     out = train(cut, "--init_from=resume")
     assert f"resumed from {cut / 'ckpt.pt'} at iter {killed_at}" in out
-    a, b = weights(ref), weights(cut)
-    assert a["iter_num"] == b["iter_num"] == 120
+    assert_same_training_state(weights(ref), weights(cut), 120)
+
+
+def assert_same_training_state(a, b, iters):
+    """Bit for bit (one thread on a CPU): the weights and every optimizer moment and step count."""
+    assert a["iter_num"] == b["iter_num"] == iters
+    assert a["model"].keys() == b["model"].keys()
     for name in a["model"]:
-        assert torch.allclose(a["model"][name], b["model"][name], atol=1e-6), name
-    assert a["optimizer"]["state"].keys() == b["optimizer"]["state"].keys()
+        assert torch.equal(a["model"][name], b["model"][name]), name
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert sa.keys() == sb.keys() and a["optimizer"]["param_groups"] == b["optimizer"]["param_groups"]
+    for p in sa:
+        assert sa[p].keys() == sb[p].keys()
+        for k in sa[p]:
+            assert torch.equal(torch.as_tensor(sa[p][k]), torch.as_tensor(sb[p][k])), (p, k)
 
 
 def losses(log):
@@ -67,6 +77,7 @@ def test_resume_restores_step_schedule_and_rng(tmp_path):
     out = losses(train(tmp_path / "cut", "--init_from=resume", "--max_iters=8", "--log_interval=1"))
     assert sorted(out) == [6, 7, 8]                                # continues at step 6, not from 1
     assert all(out[s] == ref[s] for s in (6, 7, 8)), (out, ref)
+    assert_same_training_state(weights(tmp_path / "ref"), weights(tmp_path / "cut"), 8)
 
 
 def test_resume_without_a_checkpoint_says_so(tmp_path):

@@ -7,7 +7,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import ROOT, batch_loss, decode, make_model, make_obs
+from conftest import ROOT, batch_loss, decode, make_model, make_obs, prefix_of
 from policy import TBDPolicy
 from tbd_vla import in_paint_prefix, normalize, to_bins
 
@@ -21,6 +21,31 @@ def test_frozen_tokens_come_back_exactly_and_are_never_repredicted(model, obs):
     centres = model.centres[frozen].view(3, 3, D_a)
     expect = (centres + 1) / 2 * (model.action_hi - model.action_lo) + model.action_lo
     torch.testing.assert_close(out["actions"][:, :3], expect)
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_the_free_tokens_of_a_partly_frozen_block_see_the_frozen_ones_as_bins_not_mask(use_cache):
+    """Oracle: the first pass's logits, rebuilt by hand through the training layout: [prefix | anchor |
+    noisy block 0 holding the 3 frozen timesteps' bin tokens and MASK for the last one]. Both decoding
+    paths (cached, recomputed) must give them; MASK in place of the frozen bins gives other logits."""
+    model = make_model(goal_query=False, goal_offset=False, ground_colours=())     # no grounding pass
+    obs = make_obs(model.cfg, n=2)
+    B = model.B
+    tok = model.tok
+    frozen = torch.randint(0, model.cfg.N_b, (2, 3 * model.cfg.D_a))           # 6 of block 0's 8 tokens
+    out = decode(model, obs, horizon=4, n_d=2, frozen=frozen, use_cache=use_cache)
+    noisy = torch.full((2, B), tok.MASK)
+    noisy[:, :6] = frozen + tok.bin0
+    anchor = torch.full((2, B), tok.MASK)
+    idx = list(range(model.P)) + model.slot(0) + model.slot(0, noisy=True)
+
+    def first_pass(block):
+        x = torch.cat([prefix_of(model, obs), model.embed(anchor), model.embed(block)], 1)
+        return model.bin_logits(model.forward(x, idx)[:, -B:])
+    torch.testing.assert_close(out["trace"][0]["logits"], first_pass(noisy), atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(first_pass(torch.full((2, B), tok.MASK)), first_pass(noisy), atol=1e-3)
+    assert out["passes"] == 2 and torch.equal(out["tokens"][:, :6], frozen)
 
 
 @torch.no_grad()
