@@ -291,6 +291,60 @@ def test_a_lerobot_dataset_streams_to_a_file_episode_by_episode_without_its_dept
     assert a["task"][9] == "open the drawer" and a["stats.action.max"].tolist() == [2.0] * 7
 
 
+class UInt8Frames(FakeLeRobotDataset):
+    """The stand-in's frames as uint8 [3, H, W], what a dataset with uint8 storage or a user's transform gives."""
+
+    def __getitem__(self, i):
+        f = super().__getitem__(i)
+        return {k: (v * 255).round().to(torch.uint8) if k.startswith("observation.images.") else v
+                for k, v in f.items()}
+
+
+def test_uint8_frames_are_taken_as_uint8_not_scaled_again(tmp_path):
+    """Once, each uint8 pixel came out multiplied by 255 again and wrapped (30 became 226)."""
+    E.from_lerobot(FakeLeRobotDataset(), str(tmp_path / "float.npz"), log=lambda m: None)
+    E.from_lerobot(UInt8Frames(), str(tmp_path / "uint8.npz"), log=lambda m: None)
+    a = load_episodes(tmp_path / "float.npz")
+    b = load_episodes(tmp_path / "uint8.npz")
+    for k in ("observation.images.top", "observation.images.wrist"):
+        assert np.array_equal(a[k], b[k]), k
+
+
+class Subset(FakeLeRobotDataset):
+    """LeRobot v3 opened with episodes=[...]: meta.episodes still lists every episode with its absolute
+    bounds; dataset[i] counts the chosen episodes' frames from 0."""
+
+    def __init__(self, chosen, **kw):
+        super().__init__(**kw)
+        self.episodes = chosen
+        self.rows = np.flatnonzero(np.isin(self.episode_of, sorted(chosen)))
+
+    def __len__(self):
+        return len(self.rows)
+
+    def __getitem__(self, i):
+        return super().__getitem__(int(self.rows[i]))
+
+
+def test_an_episodes_subset_reads_its_own_frames(tmp_path):
+    full = FakeLeRobotDataset(episodes=(5, 7, 4, 6))
+    E.from_lerobot(full, str(tmp_path / "all.npz"), log=lambda m: None)
+    E.from_lerobot(Subset([3, 1], episodes=(5, 7, 4, 6)), str(tmp_path / "sub.npz"), log=lambda m: None)
+    a = load_episodes(tmp_path / "all.npz")
+    b = load_episodes(tmp_path / "sub.npz")
+    rows = np.isin(a["episode_index"], [1, 3])
+    for k in ("observation.images.top", "observation.state", "action", "task", "frame_index"):
+        assert np.array_equal(a[k][rows], b[k]), k
+    assert b["episode_index"].tolist() == [0] * 7 + [1] * 6
+
+
+def test_a_dataset_with_delta_timestamps_is_refused_with_the_fix(tmp_path):
+    ds = FakeLeRobotDataset()
+    ds.delta_timestamps = {"action": [0.0, 0.1]}
+    with pytest.raises(ValueError, match="without delta_timestamps"):
+        E.from_lerobot(ds, str(tmp_path / "x.npz"), log=lambda m: None)
+
+
 def test_the_converter_holds_one_episode_in_memory_not_the_dataset(tmp_path):
     """Its peak numpy memory (tracemalloc) does not grow with the number of episodes: 24 episodes need no more
     than 6 (a converter that gathered the dataset first would need 4 times as much)."""

@@ -58,6 +58,16 @@ def test_lerobot_finds_the_policy_type_and_its_classes_by_name():
     assert callable(proc.make_tbd_vla_pre_post_processors)
 
 
+def test_the_install_adds_tbd_vla_and_the_plugin_and_no_generic_top_level_name():
+    """From a folder outside the repository: tbd_vla and lerobot_policy_tbd_vla import, policy and data
+    (this repository's generic names) do not."""
+    code = ("import importlib.util as u; print([n for n in ('tbd_vla', 'lerobot_policy_tbd_vla', 'policy', "
+            "'data', 'train', 'sample') if u.find_spec(n)])")
+    r = subprocess.run([sys.executable, "-c", code], cwd="/", capture_output=True, text=True, timeout=120,
+                       env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"})
+    assert r.stdout.strip() == "['tbd_vla', 'lerobot_policy_tbd_vla']", r.stdout + r.stderr
+
+
 @pytest.mark.parametrize("kind, mode", [("STATE", "MEAN_STD"), ("ACTION", "QUANTILES"),
                                         ("ACTION", "IDENTITY"), ("VISUAL", "MEAN_STD")])
 def test_a_normalization_the_tokenizer_cannot_bin_exactly_is_refused_when_the_config_is_made(kind, mode):
