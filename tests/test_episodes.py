@@ -292,7 +292,7 @@ def test_a_lerobot_dataset_streams_to_a_file_episode_by_episode_without_its_dept
 
 
 class UInt8Frames(FakeLeRobotDataset):
-    """The stand-in's frames as uint8 [3, H, W], what a dataset with uint8 storage or a user's transform gives."""
+    """The stand-in's frames as uint8 [3, H, W], as uint8 storage or a user's transform gives them."""
 
     def __getitem__(self, i):
         f = super().__getitem__(i)
