@@ -275,7 +275,7 @@ def layout_positions(prefix_len, num_blocks, block_len):
 def temporal_shift(x0, block_len, anchor_id):
     """The temporal-level token shift (paper Sec. 4.2): tokens [N, K*B] -> [N, K*B].
     Noisy block k must predict x0[k] from x0[0..k-1] alone, where the backbone's next-token view
-    expects it. So the clean stream is [anchor | x0 without its last block], the anchor s a block
+    expects it. So the clean stream is [anchor | x0 without its last block], the anchor is a block
     of MASK (the chunk's BOS: "no action yet"), and clean and noisy slot k share positions: noisy
     slot k sees the blocks before it, at the positions of the block before it."""
     anchor = torch.full_like(x0[:, :block_len], anchor_id)
@@ -336,10 +336,11 @@ def in_paint_prefix(masked, n_given, block_len):
 
 
 def in_painting_prior(bins, N_b, width):
-    """Soft in-painting (Sec. 4.3, after the guidance weights of Black et al. 2025): instead of
-    freezing an earlier plan's bins, decode those tokens with the plan as a prior the model may
-    revise: a Gaussian log-prior of `width` bins around each, added to its logits. width -> 0
-    is hard in-painting, a large width naive switching. bins [N, T] -> [N, T, N_b]."""
+    """Soft in-painting (not in the paper, whose Sec. 4.3 freezes; after the guidance weights of
+    Black et al. 2026): instead of freezing an earlier plan's bins, decode those tokens with the
+    plan as a prior the model may revise: a Gaussian log-prior of `width` bins around each,
+    added to its logits. width -> 0 is hard in-painting, a large width naive switching.
+    bins [N, T] -> [N, T, N_b]."""
     if not width > 0:
         raise ValueError(f"the prior's width must be > 0 bins, got {width}")
     d = torch.arange(N_b, device=bins.device) - bins[..., None]      # [N, T, N_b]
