@@ -3,8 +3,9 @@
 A chunk of H_p future actions is written as discrete tokens in K temporal blocks of m timesteps:
 the blocks left to right, the tokens of a block in parallel by masked diffusion in n_d
 confidence-ordered steps. Read it top to bottom as the paper's Sec. 4: tokens and the prompt (4.1),
-the doubled layout and training (4.2), decoding (4.3), the network; last, the grounding part, this
-toy's stand-in for a pre-trained VLM. policy.py puts LeRobot's runtime around it.
+the doubled layout and training (4.2), decoding (4.3), the network, the grounding part (this
+toy's stand-in for a pre-trained VLM, off by default), and last TBDVLA, which puts them together.
+policy.py puts LeRobot's runtime around it.
 Imports: torch and the standard library.
 
 Dimensions (the shape comments use them):
@@ -26,49 +27,50 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-DECODE_KEYS = ("n_d", "decoding", "mode_window", "temperature")   # one decode call may set these
-CHOICES = {"decoding": ("expectation", "argmax", "mode"), "mask_rule": ("token", "block")}
-REALS = ("temperature", "target_sigma", "p_full", "p_full_first")      # finite and >= 0
-
 
 @dataclass
 class TBDConfig:
-    # chunking (the paper's shared hyperparameters: H_p = 16, m = 4, n_d = 2)
-    H_p: int = 16              # timesteps per chunk
-    m: int = 4                 # timesteps per block
-    D_a: int = 2               # action dims
-    D_s: int = 4               # state dims
-    N_b: int = 64              # bins per dimension (paper: 512)
-    n_d: int = 2               # denoising steps per block at inference
-    H_a: int = 8               # executed timesteps per chunk (paper: 8-12)
-    # decoding: 'expectation' (paper), 'argmax' (its ablation), 'mode' (near the commit)
+    """The model's arguments. Each field says whose it is: [paper] the paper's choice (its value
+    where this one differs), [toy] what this toy needs and the paper does not say or has not,
+    [variant] an option no default uses. The defaults are the measured Reach2D recipe but for
+    the prompt: the grounding part is off here (the paper's prompt), and data/reach2d.py's
+    MODEL_OPTIONS turn it on for the toy worlds."""
+    # chunking
+    H_p: int = 16              # [paper] timesteps per chunk
+    m: int = 4                 # [paper] timesteps per block
+    D_a: int = 2               # [paper] action dims (the robot's)
+    D_s: int = 4               # [paper] state dims (the robot's)
+    N_b: int = 64              # [paper: 512] bins per dimension
+    n_d: int = 2               # [paper] denoising steps per block at inference
+    H_a: int = 8               # [paper: 8-12] executed timesteps per chunk
+    # decoding: 'expectation' [paper], 'argmax' [paper's ablation], 'mode' [variant]
     decoding: str = "expectation"
-    mode_window: int = 3       # 'mode': the bins within this many of the committed bin
-    temperature: float = 0.0   # 0: commit each token's most likely bin (paper); > 0: sample
+    mode_window: int = 3       # [variant] 'mode': the bins within this many of the committed one
+    temperature: float = 0.0   # [variant] > 0: sample; 0: each token's most likely bin [paper]
     # inputs
-    image_size: int = 32       # the vision encoder's square RGB input
-    cameras: tuple = ()        # camera names, each with its own embedding; (): one camera
-    vision_layers: int = 3     # stride-2 convs: (image_size / 2**vision_layers)**2 tokens
-    max_text: int = 12         # instruction words, one token each
-    words: tuple = ()          # the vocabulary; other words hash to unknown_buckets tokens
-    unknown_buckets: int = 256
-    # the grounding part (all off: the paper's prompt)
+    image_size: int = 32       # [toy] the vision encoder's square RGB input
+    cameras: tuple = ()        # [toy] camera names, each with its own embedding; (): one camera
+    vision_layers: int = 3     # [toy] stride-2 convs: (image_size / 2**vision_layers)**2 tokens
+    max_text: int = 12         # [toy] instruction words, one token each
+    words: tuple = ()          # [toy] the vocabulary; other words hash to unknown_buckets tokens
+    unknown_buckets: int = 256  # [toy]
+    # the grounding part [toy], all off: the paper's prompt
     ground_colours: tuple = ()    # "where is the <colour> target?"
     goal_query: bool = False      # "where is the named target?"
     goal_offset: bool = False     # the prompt also states (answer - agent) / 2
     agent_query: bool = False     # "where is the agent?": the offset's agent
     obstacle_query: bool = False  # "where is the obstacle?" (and its offset)
-    # transformer
+    ground_weight: float = 1.0    # the grounding loss's weight beside the action loss
+    # transformer [toy]: a small stand-in for the VLM backbone
     d_model: int = 64
     n_layer: int = 3
     n_head: int = 4
     mlp_ratio: int = 4
     # forward process and loss
-    mask_rule: str = "block"   # 'token': t ~ U(0, 1) per token (paper); 'block': per block
-    p_full: float = 0.25       # 'block': probability that a block is fully masked
-    p_full_first: float = 0.5  # 'block': a further probability that block 0 is
-    ground_weight: float = 1.0
-    target_sigma: float = 2.0  # soft target width in bins; 0: one-hot (paper)
+    mask_rule: str = "block"   # [toy; paper: 'token', t ~ U(0, 1) per token] one t per block
+    p_full: float = 0.25       # [toy] 'block': probability that a block is fully masked
+    p_full_first: float = 0.5  # [toy] 'block': a further probability that block 0 is
+    target_sigma: float = 2.0  # [toy; paper: 0, one-hot] soft target width in bins
 
     def __post_init__(self):
         for f in fields(self):          # the types, once, for a config from JSON or a command line
@@ -84,26 +86,28 @@ class TBDConfig:
             raise ValueError("invalid TBDConfig: " + "; ".join(problems))
 
     def rules(self):
-        """(holds, message) for each constraint on the fields."""
-        small = [f.name for f in fields(self) if type(f.default) is int
-                 and f.name != "mode_window" and getattr(self, f.name) < 1]
-        if small:                                   # the rules below divide by these
-            return [(False, f"{n}={getattr(self, n)} must be >= 1") for n in small]
+        """(holds, message) for each constraint on the fields, one sentence each. A count below 1
+        fails its own rule, and the rules that divide by it then hold vacuously."""
+        counts = [f.name for f in fields(self)
+                  if type(f.default) is int and f.name != "mode_window"]
         B = self.m * self.D_a
         reals = {k: getattr(self, k) for k in REALS}
-        names = all(type(n) is str and n for n in self.cameras)
-        return [(getattr(self, k) in v, f"{k}={getattr(self, k)!r} is not one of {v}")
-                for k, v in CHOICES.items()] + [
-            (self.H_p % self.m == 0, f"H_p={self.H_p} is not divisible by m={self.m}"),
+        at_least_one = all(getattr(self, n) >= 1 for n in counts)
+        return [(getattr(self, n) >= 1, f"{n}={getattr(self, n)} must be >= 1") for n in counts] + [
+            (getattr(self, k) in v, f"{k}={getattr(self, k)!r} is not one of {v}")
+            for k, v in CHOICES.items()] + [
+            (not at_least_one or self.H_p % self.m == 0,
+             f"H_p={self.H_p} is not divisible by m={self.m}"),
             (self.H_a <= self.H_p, f"H_a={self.H_a} must lie in [1, H_p={self.H_p}]"),
             (self.n_d <= B, f"n_d={self.n_d} must lie in [1, B={B}]"),
             (self.mode_window >= 0, f"mode_window={self.mode_window} must be >= 0"),
             (all(0 <= v < math.inf for v in reals.values()), f"{reals} must be finite, >= 0"),
-            (self.d_model % 8 == 0 and self.d_model % (2 * self.n_head) == 0,
+            (not at_least_one or self.d_model % 8 == 0 and self.d_model % (2 * self.n_head) == 0,
              f"d_model={self.d_model} must be divisible by 8 (GroupNorm) and by 2*n_head"),
-            (self.image_size % 2 ** self.vision_layers == 0,
+            (not at_least_one or self.image_size % 2 ** self.vision_layers == 0,
              "image_size must be divisible by 2**vision_layers"),
-            (len(set(self.cameras)) == len(self.cameras) and names,
+            (len(set(self.cameras)) == len(self.cameras)
+             and all(type(n) is str and n for n in self.cameras),
              f"cameras={self.cameras} must be distinct non-empty names"),
             (self.goal_query or not self.goal_offset, "goal_offset=True needs goal_query=True"),
             (self.goal_query or not self.obstacle_query, "obstacle_query needs goal_query=True"),
@@ -123,6 +127,11 @@ class TBDConfig:
     def to_dict(self):
         """Plain types only (tuples as lists), for JSON and weights_only checkpoints."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+DECODE_KEYS = ("n_d", "decoding", "mode_window", "temperature")   # one decode call may set these
+CHOICES = {"decoding": ("expectation", "argmax", "mode"), "mask_rule": ("token", "block")}
+REALS = ("temperature", "target_sigma", "p_full", "p_full_first")      # finite and >= 0
 
 
 # ------------------------------------------------------------------------------------------------
@@ -153,8 +162,11 @@ def prompt_layout(cfg):
     One placeholder per block says how many action tokens follow. The grounding spans
     (colour_queries, goal_queries, answer) are empty unless that part is on."""
     V = max(1, len(cfg.cameras)) * (cfg.image_size // 2 ** cfg.vision_layers) ** 2
-    n_q = 2 * cfg.goal_query * (1 + cfg.agent_query + cfg.obstacle_query)   # x, y per query
-    n_ans = n_q + 2 * cfg.goal_offset * (1 + cfg.obstacle_query)           # answers, offsets
+    asked = [cfg.goal_query, cfg.goal_query and cfg.agent_query,       # the target, the agent,
+             cfg.goal_query and cfg.obstacle_query]                     # the obstacle
+    offsets = [cfg.goal_offset, cfg.goal_offset and cfg.obstacle_query]  # from the agent to them
+    n_q = 2 * sum(asked)                                                # x, y per query
+    n_ans = n_q + 2 * sum(offsets)                                      # the answers, the offsets
     sizes = [("visual", V), ("colour_queries", 2 * len(cfg.ground_colours)), ("State:", 1),
              ("state", cfg.D_s), (", Task:", 2), ("task", cfg.max_text), ("goal_queries", n_q),
              ("answer", n_ans), (", Actions:", 2), ("placeholders", cfg.H_p // cfg.m)]
@@ -532,6 +544,90 @@ class VisionEncoder(nn.Module):
         return self.net(x).flatten(2).transpose(1, 2)          # [N, d, h', w'] -> [N, V, d]
 
 
+# ------------------------------------------------------------------------------------------------
+# The grounding part: not in the paper, on in both toy worlds. A VLM backbone comes pre-trained to
+# say where things are and this toy's small network does not, so the prompt asks "where is the
+# <colour> target?" (read from the image alone) and "where is the named target / the agent / the
+# obstacle?", whose answer (and the offsets target - agent, obstacle - agent) the model writes into
+# the prompt before the actions, which then read an answer instead of re-deriving it. Without it
+# the toy rarely reaches the named target (docs/results.md). TBDVLA reaches it at three steps:
+# the answer in the prompt (embed_prefix: answer_bins), the loss (goal_label, grounding_loss) and
+# decoding (ground).
+
+def answer_bins(model, goal, state):
+    """Bins [N, n_ans] of the answer to the goal queries, goal [N, n_q] (the target's x y, then
+    the agent's, the obstacle's), quantized as at inference; then (goal_offset) (target - agent)
+    / 2 and (obstacle - agent) / 2, the agent being its answer (agent_query) or state[:2]."""
+    c = model.cfg
+    goal = model.centres[to_bins(goal.to(state.device).float().clamp(-1, 1), c.N_b)]
+    agent = goal[:, 2:4] if c.agent_query else state[:, :2].float()
+    offsets = [goal[:, :2]] + ([goal[:, -2:]] if c.obstacle_query else [])
+    parts = [goal] + ([(xy - agent) / 2 for xy in offsets] if c.goal_offset else [])
+    return to_bins(torch.cat(parts, 1).clamp(-1, 1), c.N_b)
+
+
+def goal_label(model, labels):
+    """The goal queries' label [N, n_q]: labels['ground.goal'] (then .agent, .obstacle), or None."""
+    c = model.cfg
+    keys = [k for k, on in (("ground.goal", c.goal_query), ("ground.agent", c.agent_query),
+                            ("ground.obstacle", c.obstacle_query)) if on]
+    for key in keys:
+        if key not in labels:
+            raise ValueError(f"goal_query / agent_query / obstacle_query need the grounding label "
+                             f"{key!r} (where the named target / the agent / the obstacle is); "
+                             "without it train with goal_query=False")
+    return torch.cat([labels[k] for k in keys], 1) if keys else None
+
+
+def grounding_loss(model, h, labels, goal, reduction="mean"):
+    """Cross-entropy of the queries' answers from their hidden states h [N, G + n_q, d] (colour
+    queries, then goal queries) against soft targets; a colour not in the scene is ABSENT. None
+    when the labels hold nothing the model asks for."""
+    c = model.cfg
+    G = 2 * len(c.ground_colours)
+    pairs = []                                                          # (logits, target)
+    if c.ground_colours and "ground.xy" in labels:
+        tokens = F.pad(model.bin_tokens, (0, 1), value=model.tok.ABSENT)
+        g = model.bin_logits(h[:, :G], tokens)                          # [N, G, N_b + 1]
+        xy = soft_bin_targets(labels["ground.xy"].flatten(1), c.N_b, c.target_sigma)
+        present = labels["ground.present"].bool().repeat_interleave(2, 1)[..., None]  # [N, G, 1]
+        absent = F.one_hot(torch.tensor(c.N_b, device=g.device), c.N_b + 1).float()
+        pairs.append((g, torch.where(present, F.pad(xy, (0, 1)), absent)))
+    if c.goal_query:
+        g = model.bin_logits(h[:, G:])                                  # [N, n_q, N_b]
+        pairs.append((g, soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)))
+    if not pairs:
+        return None
+    if reduction == "none":                                 # each sample's mean over its queries
+        return sum(F.cross_entropy(g.transpose(1, 2), t.transpose(1, 2), reduction="none").mean(1)
+                   for g, t in pairs)
+    return sum(F.cross_entropy(g.flatten(0, 1), t.flatten(0, 1)) for g, t in pairs)
+
+
+def ground(model, prefix, state, goal=None, cache=None):
+    """At inference (goal_query): one causal pass over the prefix up to the answer (written to
+    the cache) answers the goal queries with argmax bins, or `goal` [N, n_q] does (an oracle);
+    the answer goes into the prompt. -> (prefix [N, P, d], answer in [-1, 1] or None, passes)."""
+    if not model.cfg.goal_query:
+        return prefix, None, 0
+    A = model.spans["answer"].start
+    passes = 0
+    if goal is None:
+        queries = model.spans["goal_queries"]
+        h = model.forward(prefix[:, :A], list(range(A)), cache, A, out=queries)
+        goal_bins = model.bin_logits(h).argmax(-1)                      # [N, n_q]
+        passes = 1
+    else:
+        goal_bins = to_bins(goal.to(prefix.device).float().clamp(-1, 1), model.cfg.N_b)
+    answer = answer_bins(model, model.centres[goal_bins], state)
+    rest = prefix[:, model.spans["answer"].stop:]
+    prefix = torch.cat([prefix[:, :A], model.embed(model.tok.bin_token(answer)), rest], 1)
+    return prefix, model.centres[goal_bins], passes
+
+
+# ------------------------------------------------------------------------------------------------
+# The model: the layout's buffers, the network, training (Sec. 4.2) and decoding (Sec. 4.3).
+
 class TBDVLA(nn.Module):
     def __init__(self, cfg):
         super().__init__()
@@ -805,81 +901,3 @@ class TBDVLA(nn.Module):
         u = expectation_decode(probs, self.centres.float(), window, bins)       # [N, K_exec*B]
         u = u.view(u.shape[0], -1, c.D_a)                                  # -> [N, K_exec*m, D_a]
         return denormalize(u, self.action_lo, self.action_hi)
-
-
-# ------------------------------------------------------------------------------------------------
-# The grounding part: not in the paper, on in both toy worlds. A VLM backbone comes pre-trained to
-# say where things are and this toy's small network does not, so the prompt asks "where is the
-# <colour> target?" (read from the image alone) and "where is the named target / the agent / the
-# obstacle?", whose answer (and the offsets target - agent, obstacle - agent) the model writes into
-# the prompt before the actions, which then read an answer instead of re-deriving it.
-
-def answer_bins(model, goal, state):
-    """Bins [N, n_ans] of the answer to the goal queries, goal [N, n_q] (the target's x y, then
-    the agent's, the obstacle's), quantized as at inference; then (goal_offset) (target - agent)
-    / 2 and (obstacle - agent) / 2, the agent being its answer (agent_query) or state[:2]."""
-    c = model.cfg
-    goal = model.centres[to_bins(goal.to(state.device).float().clamp(-1, 1), c.N_b)]
-    agent = goal[:, 2:4] if c.agent_query else state[:, :2].float()
-    offsets = [goal[:, :2]] + ([goal[:, -2:]] if c.obstacle_query else [])
-    parts = [goal] + ([(xy - agent) / 2 for xy in offsets] if c.goal_offset else [])
-    return to_bins(torch.cat(parts, 1).clamp(-1, 1), c.N_b)
-
-
-def goal_label(model, labels):
-    """The goal queries' label [N, n_q]: labels['ground.goal'] (then .agent, .obstacle), or None."""
-    c = model.cfg
-    keys = [k for k, on in (("ground.goal", c.goal_query), ("ground.agent", c.agent_query),
-                            ("ground.obstacle", c.obstacle_query)) if on]
-    for key in keys:
-        if key not in labels:
-            raise ValueError(f"goal_query / agent_query / obstacle_query need the grounding label "
-                             f"{key!r} (where the named target / the agent / the obstacle is); "
-                             "without it train with goal_query=False")
-    return torch.cat([labels[k] for k in keys], 1) if keys else None
-
-
-def grounding_loss(model, h, labels, goal, reduction="mean"):
-    """Cross-entropy of the queries' answers from their hidden states h [N, G + n_q, d] (colour
-    queries, then goal queries) against soft targets; a colour not in the scene is ABSENT. None
-    when the labels hold nothing the model asks for."""
-    c = model.cfg
-    G = 2 * len(c.ground_colours)
-    pairs = []                                                          # (logits, target)
-    if c.ground_colours and "ground.xy" in labels:
-        tokens = F.pad(model.bin_tokens, (0, 1), value=model.tok.ABSENT)
-        g = model.bin_logits(h[:, :G], tokens)                          # [N, G, N_b + 1]
-        xy = soft_bin_targets(labels["ground.xy"].flatten(1), c.N_b, c.target_sigma)
-        present = labels["ground.present"].bool().repeat_interleave(2, 1)[..., None]  # [N, G, 1]
-        absent = F.one_hot(torch.tensor(c.N_b, device=g.device), c.N_b + 1).float()
-        pairs.append((g, torch.where(present, F.pad(xy, (0, 1)), absent)))
-    if c.goal_query:
-        g = model.bin_logits(h[:, G:])                                  # [N, n_q, N_b]
-        pairs.append((g, soft_bin_targets(goal.to(g.device).float(), c.N_b, c.target_sigma)))
-    if not pairs:
-        return None
-    if reduction == "none":                                 # each sample's mean over its queries
-        return sum(F.cross_entropy(g.transpose(1, 2), t.transpose(1, 2), reduction="none").mean(1)
-                   for g, t in pairs)
-    return sum(F.cross_entropy(g.flatten(0, 1), t.flatten(0, 1)) for g, t in pairs)
-
-
-def ground(model, prefix, state, goal=None, cache=None):
-    """At inference (goal_query): one causal pass over the prefix up to the answer (written to
-    the cache) answers the goal queries with argmax bins, or `goal` [N, n_q] does (an oracle);
-    the answer goes into the prompt. -> (prefix [N, P, d], answer in [-1, 1] or None, passes)."""
-    if not model.cfg.goal_query:
-        return prefix, None, 0
-    A = model.spans["answer"].start
-    passes = 0
-    if goal is None:
-        queries = model.spans["goal_queries"]
-        h = model.forward(prefix[:, :A], list(range(A)), cache, A, out=queries)
-        goal_bins = model.bin_logits(h).argmax(-1)                      # [N, n_q]
-        passes = 1
-    else:
-        goal_bins = to_bins(goal.to(prefix.device).float().clamp(-1, 1), model.cfg.N_b)
-    answer = answer_bins(model, model.centres[goal_bins], state)
-    rest = prefix[:, model.spans["answer"].stop:]
-    prefix = torch.cat([prefix[:, :A], model.embed(model.tok.bin_token(answer)), rest], 1)
-    return prefix, model.centres[goal_bins], passes
