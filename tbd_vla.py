@@ -424,9 +424,9 @@ def expectation_decode(probs, centres, window=None, around=None):
 class KVCache:
     """The prefix KV cache (paper Sec. 4.3): per layer the keys and values [N, h, C, hd] of the
     tokens run so far (None while empty), and `idx`, their C layout indices.
-    Write-ahead: a token the cache still lacks (the prefix, a committed block) is staged, and the
-    next denoising pass carries it ahead of its query and writes it, so no pass is spent on
-    writing alone and a query never enters the cache."""
+    Write-ahead, here and only here: decode_chunk stages a token the cache still lacks (the
+    prefix, a committed block); the next denoising pass takes what is staged, runs it ahead of
+    its query and writes it, so no pass is spent on writing alone and a query never enters."""
 
     def __init__(self, n_layer):
         self.k = [None] * n_layer
@@ -439,6 +439,14 @@ class KVCache:
         """Tokens at layout indices idx, embeddings x [N, len(idx), d], for the next pass."""
         self.staged_idx = self.staged_idx + idx
         self.staged_x = self.staged_x + [x]
+
+    def take_staged(self):
+        """(layout indices, list of their embeddings [N, n, d]) of the staged tokens, unstaged now."""
+        idx = self.staged_idx
+        x = self.staged_x
+        self.staged_idx = []
+        self.staged_x = []
+        return idx, x
 
 
 # ------------------------------------------------------------------------------------------------
@@ -824,9 +832,10 @@ class TBDVLA(nn.Module):
             cache.stage(list(range(C, self.P)), prefix[:, C:])
             cache.stage(self.slot(0), self.embed(torch.full_like(bins[:, :self.B], self.tok.MASK)))
         trace = []
+        chunk = {"bins": bins, "probs": probs, "prior": prior, "trace": trace}
         K_exec = bins.shape[1] // self.B
         for k in range(K_exec):
-            self.decode_block(k, bins, probs, prior, prefix, cache, c, generator, trace)
+            self.decode_block(k, chunk, prefix, cache, c, generator)
             if cache is not None and k + 1 < K_exec:           # block k becomes clean slot k+1
                 cache.stage(self.slot(k + 1), self.embed(self.tok.bin_token(bins[:, self.blk(k)])))
         return {"actions": self.read_out(probs, bins, c), "tokens": bins, "probs": probs,
@@ -857,10 +866,14 @@ class TBDVLA(nn.Module):
             prior = F.pad(prior, (0, 0, 0, bins.shape[1] - F_))
         return bins, probs, prior
 
-    def decode_block(self, k, bins, probs, prior, prefix, cache, c, generator, trace):
+    def decode_block(self, k, chunk, prefix, cache, c, generator):
         """Block k in c.n_d passes, each committing the most confident ceil(remaining / steps
-        left) masked tokens; fills bins and probs in place. A fully frozen block costs no pass.
-        prior [N, K_exec*B, N_b] or None: a log-prior added to the logits (soft in-painting)."""
+        left) masked tokens. A fully frozen block costs no pass. chunk (empty_chunk's, filled in
+        place): bins [N, K_exec*B] (-1: masked), probs [N, K_exec*B, N_b] at commit, the soft
+        in-painting log-prior [N, K_exec*B, N_b] or None, and the trace, a dict per pass."""
+        bins = chunk["bins"]
+        probs = chunk["probs"]
+        prior = chunk["prior"]
         blk = self.blk(k)
         for s in range(c.n_d):
             masked = bins[:, blk] < 0                                         # [N, B]
@@ -874,7 +887,8 @@ class TBDVLA(nn.Module):
             commit, best = confidence_commit(p, masked, n, c.temperature, generator)
             bins[:, blk] = torch.where(commit, best, bins[:, blk])
             probs[:, blk] = torch.where(commit[..., None], p, probs[:, blk])
-            trace.append({"block": k, "step": s, "tokens": bins.clone(), "logits": logits})
+            chunk["trace"].append({"block": k, "step": s, "tokens": bins.clone(),
+                                   "logits": logits})
 
     def denoise_pass(self, query, k, prefix, bins, cache):
         """Logits [N, B, N_b] of noisy block k's query [N, B, d]: through the cache (carrying the
@@ -882,12 +896,10 @@ class TBDVLA(nn.Module):
         idx = self.slot(k, noisy=True)
         rows = slice(-self.B, None)                                # only the query's rows
         if cache is not None:
-            x = torch.cat(cache.staged_x + [query], 1)
-            n_write = len(cache.staged_idx)
-            idx = cache.staged_idx + idx
-            cache.staged_idx = []
-            cache.staged_x = []
-            return self.bin_logits(self.forward(x, idx, cache, n_write, out=rows))
+            staged_idx, staged_x = cache.take_staged()
+            x = torch.cat(staged_x + [query], 1)
+            return self.bin_logits(self.forward(x, staged_idx + idx, cache, len(staged_idx),
+                                                out=rows))
         ids = self.tok.bin_token(bins[:, :(k + 1) * self.B])
         clean = self.embed(temporal_shift(ids, self.B, self.tok.MASK))
         idx = list(range(self.P + (k + 1) * self.B)) + idx
