@@ -441,7 +441,7 @@ class KVCache:
         self.staged_x = self.staged_x + [x]
 
     def take_staged(self):
-        """(layout indices, their embeddings: a list of [N, n, d]) of what is staged, now unstaged."""
+        """(layout indices, a list of their embeddings [N, n, d]) of the staged, now unstaged."""
         idx = self.staged_idx
         x = self.staged_x
         self.staged_idx = []
