@@ -247,6 +247,9 @@ def test_without_grounding_labels_the_policy_trains_without_the_grounding_part(t
     loss, logs = policy(pre(batch))
     assert not cfg.goal_query and not cfg.ground_colours
     assert "ground_loss" not in logs and torch.isfinite(loss)
+    off = TBDVLAConfig(device="cpu", grounding="off")                 # the labels there, the part off
+    make_policy(off, ds_meta=chunk_dataset(toy[1]).meta)
+    assert not off.goal_query and set(off.words) >= {"reach", "target"}
 
 
 # ---- lerobot-train, from_pretrained, select_action

@@ -2,9 +2,9 @@
 
 Its fields are LeRobot's (PreTrainedConfig), every field of tbd_vla.TBDConfig but the three that
 the dataset's features give (D_s, D_a and the cameras), the runtime's options (policy.py's
-TBDPolicy) and the training recipe of train.py. The vocabulary (`words`) and the grounding part
-come from the dataset when the policy is first made (`grounding='auto'`) and are written back
-here, so a checkpoint reloads without the dataset.
+TBDPolicy) and the training recipe of train.py. The vocabulary (`words`, unless given) and the
+grounding part (`grounding='auto'`) come from the dataset when the policy is first made and are
+written back here, so a checkpoint reloads without the dataset.
 
 Normalization has one owner: LeRobot's processors. They map state and action to [-1, 1] (MIN_MAX,
 the only mode the tokenizer's N_b bins of [-1, 1] take exactly) and the model bins what arrives.
@@ -74,7 +74,7 @@ class TBDVLAConfig(PreTrainedConfig, ModelFields):
     freeze: str = "executed"
     seed: int = 0
     image_fit: str = "pad"
-    # 'auto': the vocabulary from the dataset's tasks, the grounding part when it has the labels
+    # 'auto': the grounding part when the dataset has its labels (observation.ground.*); 'off'
     grounding: str = "auto"
     # train.py's share of instructions re-pointed at another target in the scene (policy.repoint)
     repoint_frac: float = 0.3

@@ -17,19 +17,25 @@ from .runtime import TBDPolicy, repoint, task_words
 
 
 def dataset_tasks(meta):
-    """The task strings of a LeRobotDatasetMetadata (v3: a DataFrame indexed by the task)."""
+    """The task strings of a LeRobotDatasetMetadata (v3: a DataFrame indexed by the task; v2: a
+    dict from task index to task)."""
     tasks = meta.tasks
-    return [str(t) for t in (tasks.index if hasattr(tasks, "index") else tasks)]
+    if hasattr(tasks, "iloc"):
+        tasks = tasks.index
+    elif isinstance(tasks, dict):
+        tasks = tasks.values()
+    return [str(t) for t in tasks]
 
 
 def fill_from_dataset(config, meta):
-    """grounding='auto': the vocabulary from the dataset's tasks and, when it has the toy's labels
-    (observation.ground.goal), the grounding part as train.py turns it on for such a file; written
-    into the config, so a checkpoint carries them."""
+    """The vocabulary from the dataset's tasks, unless the config gives one, and, with
+    grounding='auto', the grounding part as train.py turns it on for a file with the toy's labels
+    (observation.ground.goal); written into the config, so a checkpoint carries them."""
+    if not config.words:
+        config.words = list(task_words(dataset_tasks(meta)))
     if config.grounding != "auto":
         return
     features = meta.features
-    config.words = list(task_words(dataset_tasks(meta)))
     has_goal = GROUND + "goal" in features
     agent = has_goal and GROUND + "agent" in features
     config.goal_query = has_goal
