@@ -98,11 +98,9 @@ def fit_of(x, lo, hi):
 
 
 def repoint(batch, colours, rng, frac):
-    """Re-point a share `frac` of a batch's instructions at another target in the scene, in place:
-    the colour word becomes another present colour's, ground.goal that target's position
-    (ground.xy [N, C, 2]), and every action is marked padded (the recorded ones go to the old
-    target). In recorded episodes each scene comes with one instruction, so its image alone tells
-    the goal, and a run can learn that instead of the word. rng: a numpy Generator."""
+    """Re-point a share `frac` of a batch's instructions, in place, at another target in the scene
+    (its colour word, its ground.goal from ground.xy [N, C, 2]), every action padded: a recorded
+    scene has one instruction, so a run can learn its goal from the image. rng: numpy's."""
     for i in [i for i, r in enumerate(rng.random(len(batch["task"]))) if r < frac]:
         words = batch["task"][i].split()
         named = [j for j, w in enumerate(words) if w in colours]
@@ -119,6 +117,13 @@ def repoint(batch, colours, rng, frac):
 def task_words(tasks):
     """The word vocabulary (TBDConfig.words) of a dataset's task strings."""
     return tuple(sorted({w for t in tasks for w in Tokenizer.words_of(str(t))}))
+
+
+def grounding_options(has_goal, has_agent, D_s):
+    """The grounding part's TBDConfig flags for recorded data with or without these labels."""
+    agent = has_goal and has_agent
+    return {"goal_query": has_goal, "agent_query": agent,
+            "goal_offset": has_goal and (agent or D_s >= 2)}
 
 
 def lerobot_ranges(stats, normalized_by=None):
@@ -181,10 +186,9 @@ class TBDPolicy(nn.Module):
     (paper Sec. 4.3) as a deployed robot runs it: a chunk takes `latency` steps to compute, so
     the next one starts when `latency` queued actions are left, which run meanwhile. rtc: 'none'
     executes the new chunk from index 0; 'naive' from index `latency`; 'rtc' also freezes those
-    actions as its first timesteps (hard in-painting): the executed values' bins
-    (freeze='executed') or the previous chunk's tokens ('tokens'); soft=(steps, width): the last
-    `steps` of them a prior of `width` bins (soft in-painting). decode: DECODE_KEYS; a sampling
-    decoder draws from the policy's generator, seeded with `seed`."""
+    actions as its first timesteps (hard in-painting): the executed values' bins (freeze=
+    'executed') or the previous chunk's tokens ('tokens'); soft=(steps, width): the last `steps`
+    a prior of `width` bins. decode: DECODE_KEYS, sampling from a generator seeded by `seed`."""
     name = "tbd_vla"
 
     def __init__(self, model, H_a=None, latency=0, rtc="rtc", freeze="executed", seed=0,
@@ -221,17 +225,15 @@ class TBDPolicy(nn.Module):
         self._last = None              # the decoder's output for the newest chunk, and its start
 
     def last_chunk(self):
-        """The newest chunk since reset() (a new one is a new dict), or None: the decoder's
-        output (actions [N, start + H_a, D_a], tokens, trace, passes) and 'start', its first
-        queued index."""
+        """The newest chunk since reset() (a new one is a new dict), or None: the decoder's output
+        (actions [N, start + H_a, D_a], tokens, trace, passes), 'start' its first queued index."""
         return self._last
 
     def set_stats(self, stats, normalized_by=None):
         """MinMax ranges from LeRobot's dataset_stats; normalized_by: what its normalizer did.
-        The ranges of the other spaces the stats allow are kept, so that a batch that fits one
-        of them better than the declared one is refused (check_space)."""
+        The other spaces' ranges are kept, to refuse a batch that fits one better (check_space)."""
         self.model.set_stats(*lerobot_ranges(stats, normalized_by))
-        z = all("mean" in stats[k] and "std" in stats[k] for k in ("observation.state", "action"))
+        z = all({"mean", "std"} <= set(stats[k]) for k in ("observation.state", "action"))
         self.spaces = {m: lerobot_ranges(stats, m) for m in NORMALIZED_BY if z or m != "MEAN_STD"}
         self.declared = normalized_by
 
@@ -242,19 +244,16 @@ class TBDPolicy(nn.Module):
                              "'MEAN_STD' or 'MIN_MAX' behind LeRobot's normalizer")
 
     def check_space(self, name, x, which):
-        """A training batch with over 5% of its values outside the range of a dataset's stats
-        (set_stats; 50% of ranges from a sample, model.set_stats) is refused: clipped, they are
-        stats of another space. So is one of >= 8 rows that spans under 3/4 of the declared
-        range and a quarter more of another space's, none of it outside (the wrong normalized_by:
-        its values would use a few of the bins). A sliver warns."""
+        """Refused: a training batch over 5% outside a dataset's stats (set_stats; 50% for ranges
+        from a sample, model.set_stats), stats of another space; one of >= 8 rows spanning under
+        3/4 of the declared range and a quarter more of another space's, none of it outside (the
+        wrong normalized_by: a few of the bins used). A sliver warns."""
         m = self.model
-        lo, hi = ((m.state_lo, m.state_hi), (m.action_lo, m.action_hi))[which]
         x = x.reshape(-1, x.shape[-1]).float()                  # [..., D] -> [M, D]
-        outside, span = fit_of(x, lo, hi)
-        fix = ("give set_stats the statistics of the values as they arrive (normalized_by= "
-               "behind LeRobot's normalizer)")
+        outside, span = fit_of(x, *((m.state_lo, m.state_hi), (m.action_lo, m.action_hi))[which])
         msg = (f"{outside:.0%} of the batch's {name} values lie outside the normalization range "
-               f"and are clipped, and they span {span:.1%} of it: {fix}")
+               f"and are clipped, and they span {span:.1%} of it: give set_stats the statistics "
+               "of the values as they arrive (normalized_by= behind LeRobot's normalizer)")
         if outside > (0.05 if self.spaces else 0.5):
             raise ValueError(msg)
         for mode, ranges in self.spaces.items():
@@ -331,8 +330,7 @@ class TBDPolicy(nn.Module):
         if not torch.is_tensor(left) or left.ndim != 3 or left.shape[1] < inference_delay:
             raise ValueError(f"inference_delay={inference_delay} needs prev_chunk_left_over [N, "
                              f">= {inference_delay}, D_a], got {list(getattr(left, 'shape', []))}")
-        u = normalize(left[:, :inference_delay].float(), self.model.action_lo, self.model.action_hi)
-        return to_bins(u, self.model.cfg.N_b).flatten(1)            # -> [N, d * D_a]
+        return self.action_bins(left[:, :inference_delay])
 
     @torch.no_grad()
     def select_action(self, batch, **kwargs):
@@ -360,9 +358,8 @@ class TBDPolicy(nn.Module):
         start = 0 if self._last is None or self.rtc == "none" else self.latency
         frozen = self.frozen_prefix() if start and self.rtc == "rtc" else None
         out = self.model.decode_chunk(*model_inputs(self.model, batch, self.image_fit),
-                                      horizon=start + self.H_a,
-                                      frozen=frozen, soft=self.soft, generator=self.generator,
-                                      **self.decode)
+                                      horizon=start + self.H_a, frozen=frozen, soft=self.soft,
+                                      generator=self.generator, **self.decode)
         self._last = {**out, "start": start}
         self.queue += list(out["actions"][:, start:start + self.H_a].unbind(1))
 
@@ -372,9 +369,12 @@ class TBDPolicy(nn.Module):
             D_a = self.model.cfg.D_a
             end = self._last["start"] + self.H_a
             return self._last["tokens"][:, (end - self.latency) * D_a:end * D_a]
-        queued = torch.stack(self.queue, 1)                           # [N, latency, D_a]
-        u = normalize(queued, self.model.action_lo, self.model.action_hi)
-        return to_bins(u, self.model.cfg.N_b).flatten(1)              # -> [N, latency * D_a]
+        return self.action_bins(torch.stack(self.queue, 1))          # [N, latency, D_a] queued
+
+    def action_bins(self, actions):
+        """Bins [N, T * D_a] of actions [N, T, D_a] as this policy gives them (hard in-painting)."""
+        u = normalize(actions.float(), self.model.action_lo, self.model.action_hi)
+        return to_bins(u, self.model.cfg.N_b).flatten(1)
 
     def save_pretrained(self, directory):
         """directory/config.json (the model's config and these options) and model.pt (weights

@@ -25,7 +25,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
-from policy import TBDPolicy, lerobot_ranges, task_words, warmup_stable_decay
+from policy import TBDPolicy, grounding_options, lerobot_ranges, task_words, warmup_stable_decay
 from sample import (format_result, grounding_misses, load_checkpoint, parse_config, pick_device,
                     run_eval, save_checkpoint, to_torch)
 from tbd_vla import TBDConfig, TBDVLA
@@ -162,11 +162,9 @@ def build_model(dev, a):
     if dataset:
         words = task_words(np.unique(a["task"]))
         has_goal, colours = "ground.goal" in a, tuple(str(c) for c in a.get("ground.colours", ()))
-        agent = has_goal and "ground.agent" in a
-        offset = has_goal and (agent or a["observation.state"].shape[1] >= 2)
+        flags = grounding_options(has_goal, "ground.agent" in a, a["observation.state"].shape[1])
         dims = {k: v for k, v in episodes.file_dims(a).items() if k not in ("D_a", "D_s")}
-        cfg = TBDConfig.from_dict({"words": words, "ground_colours": colours, "goal_query": has_goal,
-                                   "goal_offset": offset, "agent_query": agent,
+        cfg = TBDConfig.from_dict({"words": words, "ground_colours": colours, **flags,
                                    "D_a": int(a["action"].shape[1]),
                                    "D_s": int(a["observation.state"].shape[1]), **dims, **model_overrides})
         model = TBDVLA(cfg).to(dev)

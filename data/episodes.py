@@ -345,10 +345,9 @@ def to_lerobot(npz_path, root, repo_id=None, fps=10, log=print):
     ds = LeRobotDataset.create(repo_id, fps, features, root=root, use_videos=False)
     for e in np.unique(a["episode_index"]):
         for i in np.flatnonzero(a["episode_index"] == e):
-            frame = {k: a[k.removeprefix("observation.") if k.startswith("observation.ground.") else k][i]
-                     for k in features}
-            frame = {k: v.reshape(-1).astype(np.float32) if k.startswith("observation.ground.") else v
-                     for k, v in frame.items()}
+            frame = {k: a[k][i] for k in features if not k.startswith("observation.ground.")}
+            for k in features.keys() - frame.keys():                     # the labels, flat float32
+                frame[k] = a[k.removeprefix("observation.")][i].reshape(-1).astype(np.float32)
             ds.add_frame({**frame, "task": str(a["task"][i])})
         ds.save_episode()
     ds.finalize()

@@ -13,7 +13,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from tbd_vla import TBDVLA
 
 from .configuration_tbd_vla import GROUND, TBDVLAConfig
-from .runtime import TBDPolicy, repoint, task_words
+from .runtime import TBDPolicy, grounding_options, repoint, task_words
 
 
 def dataset_tasks(meta):
@@ -36,11 +36,10 @@ def fill_from_dataset(config, meta):
     if config.grounding != "auto":
         return
     features = meta.features
-    has_goal = GROUND + "goal" in features
-    agent = has_goal and GROUND + "agent" in features
-    config.goal_query = has_goal
-    config.agent_query = agent
-    config.goal_offset = has_goal and (agent or features["observation.state"]["shape"][0] >= 2)
+    flags = grounding_options(GROUND + "goal" in features, GROUND + "agent" in features,
+                              features["observation.state"]["shape"][0])
+    for name, on in flags.items():
+        setattr(config, name, on)
     colours = (features.get(GROUND + "xy") or {}).get("names") or {}
     config.ground_colours = list(colours.get("colours", [])) if isinstance(colours, dict) else []
 
@@ -60,9 +59,8 @@ class TBDVLAPolicy(PreTrainedPolicy):
         if dataset_stats is not None:     # then a raw batch (no processor in front) is told apart
             self.runtime.set_stats(dataset_stats, normalized_by="MIN_MAX")
         else:                             # from_pretrained: the weights bring the [-1, 1] ranges
-            ones = [torch.ones(n) for n in (model.cfg.D_s, model.cfg.D_s, model.cfg.D_a, model.cfg.D_a)]
-            model.set_stats(-ones[0], ones[1], -ones[2], ones[3])
-            self.runtime.declared = "MIN_MAX"
+            model.set_stats(model.state_lo, model.state_hi, model.action_lo, model.action_hi)
+            self.runtime.declared = "MIN_MAX"             # a new TBDVLA's ranges are [-1, 1]
         self.rng = np.random.default_rng(config.seed)        # re-pointing's draws
 
     def get_optim_params(self):
