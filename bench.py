@@ -6,8 +6,8 @@
 Parts: design, decoders, latency, training, robustness (the paper's analyses); modes, detour (the detour
 world's, with --world=detour), rtc_diagnosis, paper_recipe, demos (this project's); speed, growth and
 step_speed (timings, in bench_speed.py). Every success rate is over the same held-out episode seeds
-(0..episodes-1; the latency part's from --seed_offset), with its 95% Wilson interval. Checkpoints are
-trained with train.py into --runs, and reused when they exist unless --retrain.
+(0..episodes-1; the latency part's from --seed_offset), with its 95% Wilson interval. Checkpoints are trained
+with train.py into --runs, and reused when they exist unless --retrain.
 """
 import ast
 import json
@@ -28,7 +28,8 @@ from bench_speed import decode
 from data import reach2d
 from policy import TBDPolicy
 from sample import load_checkpoint, pick_device, to_batch, wilson_interval
-from tbd_vla import TBDConfig, denormalize, expectation_decode
+from tbd_vla import denormalize, expectation_decode
+from tbd_variants import TBDConfig, TBDVLA, mode_expectation
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 
@@ -170,7 +171,6 @@ def part_design(args):
 
 
 # ---- 1a. decoders side by side on the same checkpoints ----------------------------------------------------
-# (row, decoding options): the paper's rule, its ablation, and the rules that commit to one way
 def decoder(decoding, n_d, temperature=0.0, **kw):
     return dict(decoding=decoding, temperature=temperature, n_d=n_d, **kw)
 
@@ -266,9 +266,9 @@ def part_modes(args):
         if args.world == "detour":                             # expectation, mode-local, argmax (window 0)
             across = []
             for window in (None, model.cfg.mode_window, 0):
-                a0 = denormalize(expectation_decode(p0, model.centres.cpu(), window), model.action_lo.cpu(),
-                                 model.action_hi.cpu())
-                # |lateral| per episode
+                c = model.centres.cpu()
+                u0 = expectation_decode(p0, c) if window is None else mode_expectation(p0, c, window)
+                a0 = denormalize(u0, model.action_lo.cpu(), model.action_hi.cpu())  # |lateral| per episode:
                 across.append(f"{np.abs((a0.numpy() * normals).sum(-1)).mean():.4f}")
             cells = " / ".join(across) + f" ({np.abs((expert * normals).sum(-1)).mean():.4f})"
         print(f"| {seed} | {bimodal_first} of {firsts.shape[0]} | {bimodal} of {p0.shape[0] * p0.shape[1]} | "
@@ -277,8 +277,7 @@ def part_modes(args):
 
 # ---- 1c. the detour world: does the policy go round where only one way exists? -------------------------
 def sideways(start, actions, goal):
-    """Signed distance [N, T] of the path start + cumsum(actions) [N, T, 2] from the straight line
-    start-goal."""
+    """Signed distance [N, T] of the path start + cumsum(actions) [N, T, 2] from the line start-goal."""
     d = goal - start
     normal = np.stack([-d[:, 1], d[:, 0]], -1) / np.linalg.norm(d, axis=-1, keepdims=True)
     return ((np.cumsum(actions, 1)) * normal[:, None]).sum(-1)
@@ -618,13 +617,13 @@ PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, 
 
 
 def parse_decode(text):
-    """'key=value,...' -> {key: value} over tbd_vla.DECODE_KEYS (values are Python literals or bare words)."""
-    from tbd_vla import DECODE_KEYS
+    """'key=value,...' -> {key: value} over TBDVLA.decode_keys (values are Python literals or bare words)."""
     out = {}
     for item in filter(None, text.split(",")):
         key, _, val = item.partition("=")
-        if key not in DECODE_KEYS or not val:
-            raise SystemExit(f"--decode: {item!r} is not key=value with a key from {', '.join(DECODE_KEYS)}")
+        if key not in TBDVLA.decode_keys or not val:
+            keys = ", ".join(TBDVLA.decode_keys)
+            raise SystemExit(f"--decode: {item!r} is not key=value with a key from {keys}")
         try:
             out[key] = ast.literal_eval(val)
         except (ValueError, SyntaxError):
@@ -653,7 +652,7 @@ CONFIG = dict(
     latencies="",            # latency: the delays L (default 0,1,2,4,6,8; --quick: 0,4)
     seed_offset=0,           # latency: its first held-out episode seed (10000: the second block)
     plot="runs/latency.json",  # latency: where to write success against latency, for docs/figures.py
-    before="",               # step_speed: an older tbd_vla.py to time side by side
+    before="",               # step_speed: an older checkout (or its tbd_vla.py) to time side by side
     torch_compile=False,     # speed: add a torch.compile row to the breakdown
     device="cpu",
     train_args="",           # extra train.py flags for every run, e.g. '--max_iters=500'

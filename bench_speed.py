@@ -7,6 +7,7 @@ import inspect
 import math
 import os
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -15,7 +16,7 @@ import torch
 from data import reach2d
 from policy import TBDPolicy, model_inputs, model_loss
 from sample import to_batch, to_torch
-from tbd_vla import TBDConfig, TBDVLA
+from tbd_variants import TBDConfig, TBDVLA
 
 
 def decode(model, obs, **kw):
@@ -102,20 +103,30 @@ def timed_step(model, opt, next_batch, loss_fn=None, autocast=None):
 
 
 
-def load_module_from(path, name):
-    """Import a file as a module of its own (an older tbd_vla.py, to time side by side with this one)."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def load_model_module(path):
+    """The model module of an older checkout, to time beside this one: path is its directory or its
+    tbd_vla.py; the module is its tbd_variants.py (the model with the grounding part), or tbd_vla.py where
+    it has none (before the split into three files). This checkout's modules are left as they were."""
+    import importlib
+    directory = os.path.abspath(path if os.path.isdir(path) else os.path.dirname(path))
+    names = ("tbd_vla", "tbd_grounding", "tbd_variants")
+    saved = {n: sys.modules.pop(n) for n in names if n in sys.modules}
+    sys.path.insert(0, directory)
+    try:
+        top = "tbd_variants" if os.path.exists(os.path.join(directory, "tbd_variants.py")) else "tbd_vla"
+        return importlib.import_module(top)
+    finally:
+        sys.path.remove(directory)
+        for n in names:
+            sys.modules.pop(n, None)
+        sys.modules.update(saved)
 
 
 def part_step_speed(args):
     """One default training step in several ways, side by side in one process, in turn step by step (so the
     machine's drift hits them alike), on the same prepared batches (data excluded, timed apart):
-    --before=<an older tbd_vla.py> (today's step), this tbd_vla.py eagerly, with 1 thread, with bf16 autocast,
-    and compiled as train.py --torch_compile=True compiles it (its compile time apart)."""
+    --before=<an older checkout or its tbd_vla.py> (today's step), this model eagerly, with 1 thread, with
+    bf16 autocast, and compiled as train.py --torch_compile=True compiles it (its compile time apart)."""
     model, opt, next_batch = default_training_setup(args.device)
     n = 4 if args.quick else args.repeats
     data_ms = median_ms(next_batch, n, warmup=2)
@@ -124,7 +135,7 @@ def part_step_speed(args):
     # (name, model, optimizer, step kwargs, context)
     rows = []
     if args.before:
-        old = load_module_from(args.before, "tbd_vla_before")
+        old = load_model_module(args.before)
         torch.manual_seed(0)
         m0 = old.TBDVLA(old.TBDConfig.from_dict(reach2d.WORLD_OPTIONS["reach2d"])).to(args.device).train()
         m0.load_state_dict(model.state_dict(), strict=False)              # an older file may lack stats_set

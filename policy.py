@@ -17,7 +17,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, Tokenizer, normalize, to_bins
+from tbd_vla import TBDVLA, Tokenizer, normalize, to_bins
 
 FORMAT_VERSION = 3      # 3: policy.py apart from tbd_vla.py, and stats_set among the weights
 NORMALIZED_BY = (None, "MIN_MAX", "MEAN_STD")
@@ -84,9 +84,9 @@ def model_loss(model, batch, reduction="mean", generator=None, fit="pad"):
     """TBDVLA.loss of a batch ('ground.*' or, from LeRobot's processors, which pass only
     observation keys on, 'observation.ground.*': the toy's labels; 'action.prefix_steps': RTC's)."""
     labels = {k.removeprefix("observation."): v for k, v in batch.items()
-              if k.removeprefix("observation.").startswith("ground.")}
+              if k.removeprefix("observation.").startswith(("ground.", "action.prefix_steps"))}
     return model.loss(*model_inputs(model, batch, fit), batch["action"], batch.get("action_is_pad"),
-                      batch.get("action.prefix_steps"), labels, generator, reduction)
+                      labels, generator, reduction)
 
 
 def fit_of(x, lo, hi):
@@ -187,24 +187,23 @@ class TBDPolicy(nn.Module):
     the next one starts when `latency` queued actions are left, which run meanwhile. rtc: 'none'
     executes the new chunk from index 0; 'naive' from index `latency`; 'rtc' also freezes those
     actions as its first timesteps (hard in-painting): the executed values' bins (freeze=
-    'executed') or the previous chunk's tokens ('tokens'); soft=(steps, width): the last `steps`
-    a prior of `width` bins. decode: DECODE_KEYS, sampling from a generator seeded by `seed`."""
+    'executed') or the previous chunk's tokens ('tokens'). decode: the model's decode_keys
+    (tbd_variants.py's soft=(steps, width) among them), sampling from a generator of `seed`."""
     name = "tbd_vla"
 
     def __init__(self, model, H_a=None, latency=0, rtc="rtc", freeze="executed", seed=0,
-                 soft=None, image_fit="pad", **decode):
+                 image_fit="pad", **decode):
         super().__init__()
-        unknown = sorted(set(decode) - set(DECODE_KEYS))
+        unknown = sorted(set(decode) - set(model.decode_keys))
         if unknown:
-            raise ValueError(f"unknown policy options {unknown}; decoding options: {DECODE_KEYS}")
+            raise ValueError(f"unknown policy options {unknown}; decoding: {model.decode_keys}")
         self.model = model
         self.H_a = H_a or model.cfg.H_a
         self.options = {"H_a": self.H_a, "latency": latency, "rtc": rtc, "freeze": freeze,
-                        "seed": seed, "soft": soft, "image_fit": image_fit, **decode}
+                        "seed": seed, "image_fit": image_fit, **decode}
         self.latency = latency
         self.rtc = rtc
         self.freeze = freeze
-        self.soft = soft
         self.image_fit = image_fit
         self.spaces = {}              # set_stats: the ranges of each space the values may arrive in
         self.declared = None          # set_stats: the space they are said to arrive in
@@ -358,7 +357,7 @@ class TBDPolicy(nn.Module):
         start = 0 if self._last is None or self.rtc == "none" else self.latency
         frozen = self.frozen_prefix() if start and self.rtc == "rtc" else None
         out = self.model.decode_chunk(*model_inputs(self.model, batch, self.image_fit),
-                                      horizon=start + self.H_a, frozen=frozen, soft=self.soft,
+                                      horizon=start + self.H_a, frozen=frozen,
                                       generator=self.generator, **self.decode)
         self._last = {**out, "start": start}
         self.queue += list(out["actions"][:, start:start + self.H_a].unbind(1))
@@ -385,7 +384,7 @@ class TBDPolicy(nn.Module):
         atomic_save(json.dumps(config, indent=2), os.path.join(directory, "config.json"))
 
     @classmethod
-    def from_pretrained(cls, directory, device="cpu"):
+    def from_pretrained(cls, directory, device="cpu", model_class=TBDVLA):   # tbd_variants.TBDVLA
         path = os.path.join(directory, "config.json")
         try:
             with open(path) as f:
@@ -394,7 +393,7 @@ class TBDPolicy(nn.Module):
             raise ValueError(f"cannot read {path}: {e}") from None
         if not isinstance(config, dict) or config.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"{path} is not a TBD-VLA policy of format {FORMAT_VERSION}")
-        model = TBDVLA(TBDConfig.from_dict(config["model"]))
+        model = model_class(model_class.config_class.from_dict(config["model"]))
         weights = os.path.join(directory, "model.pt")
         load_weights(model, torch.load(weights, map_location="cpu", weights_only=True), weights)
         return cls(model.to(device).eval(), **config["policy"])

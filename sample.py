@@ -29,7 +29,11 @@ import torch
 from data import reach2d
 from data.perturb import Perturbation
 from policy import FORMAT_VERSION, TBDPolicy, atomic_save, load_weights, model_inputs
-from tbd_vla import DECODE_KEYS, TBDConfig, TBDVLA, denormalize, ground
+from tbd_grounding import ground
+from tbd_vla import denormalize
+from tbd_variants import TBDConfig, TBDVLA
+
+DECODE_KEYS = [k for k in TBDVLA.decode_keys if k in TBDConfig.__dataclass_fields__]  # config-backed
 
 
 # Checkpoints (train.py writes them, sample.py and bench.py read them): the model's config, weights

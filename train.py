@@ -28,7 +28,7 @@ from data import episodes, reach2d
 from policy import TBDPolicy, grounding_options, lerobot_ranges, task_words, warmup_stable_decay
 from sample import (format_result, grounding_misses, load_checkpoint, parse_config, pick_device,
                     run_eval, save_checkpoint, to_torch)
-from tbd_vla import TBDConfig, TBDVLA
+from tbd_variants import TBDConfig, TBDVLA
 
 _names_before_config = set(globals())
 # ---- config ------------------------------------------------------------------------------------------

@@ -204,7 +204,7 @@ def draw_latency(results, path, size=(420, 300)):
 
 # ---- config (python docs/figures.py --key=value) ------------------------------------------------------
 CONFIG = dict(
-    P=prompt_layout(TBDConfig())["placeholders"].stop,   # the mask: the prefix length (default config)
+    P=sum(n for _, n in prompt_layout(TBDConfig())),   # the mask: the prefix length (default config)
     K=TBDConfig().H_p // TBDConfig().m,                  # its blocks
     B=TBDConfig().m * TBDConfig().D_a,                   # tokens per block
     out="",                  # default: docs/mask.png, or docs/training_curve.png with --curve

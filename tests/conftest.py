@@ -8,7 +8,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from policy import model_inputs, model_loss  # noqa: E402
-from tbd_vla import TBDConfig, TBDVLA  # noqa: E402
+from tbd_variants import TBDConfig, TBDVLA  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # subprocesses (train.py, sample.py, torchrun) import the repo and use one thread, so runs are reproducible
@@ -27,8 +27,17 @@ def batch_loss(model, batch, **kw):
     return model_loss(model, batch, **kw)
 
 
+def goal_labels(model, goal):
+    """The 'ground.*' labels of a goal answer [N, n_q]: the target's x y, then the agent's and the obstacle's
+    where the model asks for them."""
+    keys = [k for k, on in (("ground.goal", True), ("ground.agent", model.cfg.agent_query),
+                            ("ground.obstacle", model.cfg.obstacle_query)) if on]
+    return {k: goal[:, 2 * i:2 * i + 2] for i, k in enumerate(keys)}
+
+
 def prefix_of(model, obs, goal=None):
-    return model.embed_prefix(*model_inputs(model, obs), goal)
+    """The prefix embeddings, the grounding answer teacher-forced to goal [N, n_q] (None: MASK there)."""
+    return model.embed_prefix(*model_inputs(model, obs), None if goal is None else goal_labels(model, goal))
 
 
 def tiny_config(**kw):

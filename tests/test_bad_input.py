@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from conftest import batch_loss, decode, make_obs, prefix_of, tiny_config
-from tbd_vla import TBDConfig
+from tbd_variants import TBDConfig
 
 
 def test_images_in_neither_convention_or_out_of_range_are_refused_by_name(model, obs):
@@ -49,7 +49,7 @@ def test_an_empty_instruction_is_one_of_no_words_and_a_too_long_one_is_refused(m
     torch.testing.assert_close(empty, marks)
     torch.testing.assert_close(empty[0, task], pad.expand(task.stop - task.start, -1))
     assert decode(model, {**obs, "task": ["", "", ""]})["actions"].shape[0] == 3
-    with pytest.raises(ValueError, match="24 words, not 0..max_text=12"):
+    with pytest.raises(ValueError, match="24 words, more than TBDConfig.max_text=12"):
         decode(model, {**obs, "task": ["reach the " + "very " * 20 + "red target"] * 3})
     with pytest.raises(ValueError, match="task must be a string"):
         decode(model, {**obs, "task": [None, "a", "b"]})

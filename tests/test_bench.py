@@ -90,7 +90,7 @@ def test_design_table_block_sizes_make_valid_configs_on_both_worlds():
     tokens, so its m = 1 run trains with n_d = B (a config that train.py would otherwise refuse)."""
     import bench
     from data import reach2d
-    from tbd_vla import TBDConfig
+    from tbd_variants import TBDConfig
     for world in reach2d.WORLDS:
         for m in (1, 4, 16):
             over = bench.design_overrides(world, m)

@@ -1,12 +1,14 @@
 """Checkpoints: plain types, atomic writes, weights_only loading, and clear errors for bad files."""
 
+import os
+
 import pytest
 import torch
 
-from conftest import decode, make_model
+from conftest import ROOT, decode, make_model
 from policy import FORMAT_VERSION
 from sample import load_checkpoint, save_checkpoint
-from tbd_vla import TBDConfig, TBDVLA
+from tbd_variants import TBDConfig, TBDVLA
 
 
 def test_round_trip_gives_the_same_policy(tmp_path, obs):
@@ -130,3 +132,20 @@ def test_a_checkpoint_of_the_previous_format_still_loads_and_decodes_the_same(tm
     torch.save(ckpt, path)
     with pytest.raises(ValueError, match="commit_noise"):
         load_checkpoint(path)
+
+
+def test_a_format_3_checkpoint_of_the_single_model_file_loads_and_decodes_as_it_did():
+    """tests/fixtures/format3_tiny.pt was written at commit 0a457a2, before the grounding part and the
+    variants left tbd_vla.py (its model_args carry mode_window and temperature); format3_tiny_expected.pt
+    holds what that code decoded from it: every pass's logits, the grounding answer, the tokens, the
+    actions."""
+    model, ckpt = load_checkpoint(os.path.join(ROOT, "tests", "fixtures", "format3_tiny.pt"))
+    want = torch.load(os.path.join(ROOT, "tests", "fixtures", "format3_tiny_expected.pt"), weights_only=True)
+    assert ckpt["format_version"] == 3
+    assert {"mode_window", "temperature", "goal_query"} <= set(ckpt["model_args"])
+    out = decode(model.eval(), want["obs"], horizon=16)
+    logits = torch.stack([t["logits"] for t in out["trace"]])        # [passes, N, B, N_b]
+    torch.testing.assert_close(logits, want["logits"], atol=1e-5, rtol=0)
+    assert torch.equal(out["tokens"], want["tokens"])
+    torch.testing.assert_close(out["goal"], want["goal"], atol=0, rtol=0)
+    torch.testing.assert_close(out["actions"], want["actions"], atol=1e-6, rtol=0)

@@ -167,7 +167,7 @@ def test_the_obstacle_answer_is_where_the_image_shows_the_obstacle(monkeypatch, 
 def test_the_detour_prompt_asks_where_the_obstacle_is_and_states_its_offset_from_the_agent():
     import torch
     from conftest import make_model
-    from tbd_vla import answer_bins
+    from tbd_grounding import answer_bins
     model = make_model(agent_query=True, obstacle_query=True)
     spans, c = model.spans, model.centres
     # target, agent, obstacle: x y each

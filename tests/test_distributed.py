@@ -8,7 +8,7 @@ import torch
 
 from conftest import ROOT_ENV
 from data import reach2d as R
-from tbd_vla import TBDConfig, TBDVLA
+from tbd_variants import TBDConfig, TBDVLA
 from train import rank_rng
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -3,11 +3,12 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 from conftest import decode
+from tbd_variants import mode_expectation
 from tbd_vla import bin_centres, denormalize, expectation_decode
 
 
 def argmax_decode(p, c):
-    return expectation_decode(p, c, window=0)
+    return mode_expectation(p, c, 0)
 
 
 @settings(deadline=None, max_examples=30)
@@ -45,7 +46,7 @@ def test_expectation_interpolates_between_bins_where_argmax_cannot():
 def test_window_zero_is_exactly_the_centre_of_the_most_likely_bin(N_b, seed):
     p = (torch.randn(6, N_b, generator=torch.Generator().manual_seed(seed)) * 3).softmax(-1)
     c = bin_centres(N_b)
-    assert torch.equal(expectation_decode(p, c, window=0), c[p.argmax(-1)])
+    assert torch.equal(mode_expectation(p, c, 0), c[p.argmax(-1)])
 
 
 def test_mode_local_expectation_keeps_one_mode_where_the_expectation_averages_two():
@@ -55,7 +56,7 @@ def test_mode_local_expectation_keeps_one_mode_where_the_expectation_averages_tw
     p = torch.zeros(64)
     p[[8, 9, 10]] = torch.tensor([0.1, 0.3, 0.15])           # mode A, with the most likely bin (9)
     p[[50, 51]] = torch.tensor([0.2, 0.25])                  # mode B
-    plain, local = expectation_decode(p, c).item(), expectation_decode(p, c, window=3).item()
+    plain, local = expectation_decode(p, c).item(), mode_expectation(p, c, 3).item()
     assert c[11] < plain < c[49]                              # between the modes
     assert c[8] <= local <= c[10] and local != c[9].item()    # inside mode A, not its bin centre
     torch.testing.assert_close(torch.tensor(local), (p[8:11] @ c[8:11]) / p[8:11].sum())
@@ -84,7 +85,11 @@ def test_each_decoding_rule_decodes_the_committed_distributions_the_decoder_retu
     for decoding, window in (("expectation", None), ("argmax", 0), ("mode", model.cfg.mode_window)):
         out = decode(model, obs, horizon=8, decoding=decoding)
         # [N, K_exec*B] -> [N, K_exec*m, D_a]
-        u = expectation_decode(out["probs"], model.centres, window).view(3, 8, 2)
+        probs = out["probs"]
+        if window is None:
+            u = expectation_decode(probs, model.centres).view(3, 8, 2)
+        else:
+            u = mode_expectation(probs, model.centres, window, out["tokens"]).view(3, 8, 2)
         torch.testing.assert_close(out["actions"],
                                    (u + 1) / 2 * (model.action_hi - model.action_lo) + model.action_lo)
         # each token is its distribution's argmax

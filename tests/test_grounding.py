@@ -7,7 +7,9 @@ import pytest
 import torch
 
 from conftest import batch_loss, decode, make_model, make_obs
-from tbd_vla import TBDConfig, TBDVLA, answer_bins, bin_embedding_init
+from tbd_grounding import answer_bins
+from tbd_variants import TBDConfig, TBDVLA
+from tbd_vla import bin_embedding_init
 from test_no_leakage import layout_logits, setup
 
 

@@ -12,7 +12,8 @@ import torch
 from conftest import batch_loss, tiny_config
 from data import reach2d as R
 from sample import to_torch
-from tbd_vla import TBDVLA, mask_tokens, normalize, soft_bin_targets, to_bins
+from tbd_variants import TBDVLA
+from tbd_vla import mask_tokens, normalize, soft_bin_targets, to_bins
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

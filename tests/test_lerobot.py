@@ -9,7 +9,9 @@ from hypothesis import given, settings, strategies as st
 
 from conftest import batch_loss, decode, make_model, prefix_of
 from policy import TBDPolicy, lerobot_ranges, prepare_image, task_words
-from tbd_vla import TBDConfig, TBDVLA, normalize, prompt_layout
+from tbd_variants import TBDConfig, TBDVLA
+from tbd_grounding import prompt_layout
+from tbd_vla import normalize
 
 CAMS = ("top", "wrist")
 TASKS = ["pick up the red cube", "open the drawer", "put the cube in the drawer"]
@@ -111,7 +113,7 @@ def test_two_cameras_double_the_visual_span_and_the_layout_follows():
     V = one.spans["visual"].stop
     assert two.spans["visual"] == slice(0, 2 * V) and two.P == one.P + V
     assert two.attn_mask.shape == (two.P + 2 * two.K * two.B,) * 2
-    assert prompt_layout(two.cfg)["placeholders"].stop == two.P
+    assert sum(n for _, n in prompt_layout(two.cfg)) == two.P
     assert two.camera.shape == (2, two.cfg.d_model) and not hasattr(one, "camera")
 
 
@@ -273,7 +275,7 @@ def test_a_task_longer_than_max_text_names_the_option():
     policy = robot_policy()
     batch = robot_batch(policy.model.cfg)
     long_task = " ".join(["pick"] * 17)
-    with pytest.raises(ValueError, match=r"17 words, not 0..max_text=12 \(TBDConfig\(max_text=...\)"):
+    with pytest.raises(ValueError, match=r"17 words, more than TBDConfig.max_text=12"):
         policy({**batch, "task": [long_task] * 4})
 
 
@@ -381,7 +383,7 @@ def test_get_optim_params_decays_the_matrices_only_and_covers_every_parameter():
 def test_save_pretrained_and_from_pretrained_give_a_policy_that_acts_the_same(tmp_path):
     policy = robot_policy(H_a=4, latency=2, rtc="naive", temperature=1.0, decoding="mode")
     policy.save_pretrained(tmp_path / "policy")
-    loaded = TBDPolicy.from_pretrained(tmp_path / "policy")
+    loaded = TBDPolicy.from_pretrained(tmp_path / "policy", model_class=TBDVLA)
     assert loaded.options == policy.options and loaded.model.cfg == policy.model.cfg
     obs = observation(robot_batch(policy.model.cfg))
     a = [policy.select_action(obs) for _ in range(9)]                     # re-plans, sampling from the seed
@@ -396,7 +398,7 @@ def test_from_pretrained_refuses_weights_that_do_not_match_the_config(tmp_path):
     TBDPolicy(TBDVLA(TBDConfig(D_s=14, D_a=6, cameras=CAMS))).save_pretrained(tmp_path / "other")
     (tmp_path / "model.pt").write_bytes((tmp_path / "other" / "model.pt").read_bytes())
     with pytest.raises(ValueError, match="does not match"):
-        TBDPolicy.from_pretrained(tmp_path)
+        TBDPolicy.from_pretrained(tmp_path, model_class=TBDVLA)
     with pytest.raises(ValueError, match="config.json"):
         TBDPolicy.from_pretrained(tmp_path / "nowhere")
 

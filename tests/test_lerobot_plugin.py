@@ -23,7 +23,7 @@ from data import episodes as E  # noqa: E402
 from data.episodes import build_reach2d, load_episodes, to_lerobot  # noqa: E402
 from lerobot_policy_tbd_vla import TBDVLAConfig, TBDVLAPolicy  # noqa: E402
 from policy import TBDPolicy  # noqa: E402
-from tbd_vla import TBDVLA  # noqa: E402
+from tbd_variants import TBDVLA  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 KEYS = ("observation.image", "observation.state", "action", "task", "episode_index", "frame_index")

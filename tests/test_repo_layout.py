@@ -44,6 +44,38 @@ def test_the_two_files_have_no_line_over_100_characters_and_no_function_over_45_
         assert not big, f"{name}: functions over 45 lines: {big}"
 
 
+def test_tbd_vla_is_a_few_hundred_short_lines_of_short_functions():
+    """The paper's method in one readable file: at most 700 lines and 38,000 bytes, its non-blank lines 60
+    characters long on average (nanoGPT's model.py: 55), no function over 45 lines or 8 parameters (self
+    aside, *args and **kwargs counted)."""
+    text = open(f"{ROOT}/tbd_vla.py", encoding="utf-8").read()
+    lines = text.splitlines()
+    filled = [line for line in lines if line.strip()]
+    assert len(lines) <= 700 and len(text.encode()) <= 38_000, (len(lines), len(text.encode()))
+    assert sum(map(len, filled)) / len(filled) <= 60, sum(map(len, filled)) / len(filled)
+    funcs = [n for n in ast.walk(ast.parse(text)) if isinstance(n, ast.FunctionDef)]
+    params = {n.name: len(n.args.args) + len(n.args.kwonlyargs) + (n.args.vararg is not None)
+              + (n.args.kwarg is not None) - (n.args.args[:1] != [] and n.args.args[0].arg == "self")
+              for n in funcs}
+    assert len(params) > 30 and not {k: v for k, v in params.items() if v > 8}, params
+
+
+def test_tbd_vla_names_none_of_the_variants_and_no_file_of_the_project():
+    """The four research variants (mode-local decoding, temperature sampling, soft in-painting, training-time
+    RTC's given prefix) live in tbd_variants.py, the grounding part in tbd_grounding.py; tbd_vla.py names
+    neither file's code, and the extensions import it, never the other way round."""
+    text = open(f"{ROOT}/tbd_vla.py", encoding="utf-8").read()
+    words = set(re.findall(r"\w+", text))
+    theirs = {"mode_window", "temperature", "in_paint_prefix", "in_painting_prior", "soft_in_painting",
+              "given", "prefix_steps", "mode_expectation", "sampled_commit", "goal_query", "answer_bins",
+              "ground_colours"}
+    assert not theirs & words, theirs & words
+    assert not re.search(r"""\bsoft\s*=|["'](soft|mode)["']""", text)   # the options soft=, decoding='mode'
+    assert len(words) > 500 and re.search(r"""["']argmax["']""", text)    # the checks see the file
+    assert {"tbd_vla"} <= {n.split(".")[0] for n in imports(f"{ROOT}/tbd_grounding.py")}
+    assert {"tbd_grounding"} <= {n.split(".")[0] for n in imports(f"{ROOT}/tbd_variants.py")}
+
+
 def test_policy_fits_in_400_lines():
     """300 before LeRobot's own keywords (RTC's inference_delay), padded images and the guard that no
     normalized_by is silently wrong."""

@@ -9,7 +9,8 @@ from hypothesis import given, settings, strategies as st
 
 from conftest import ROOT, batch_loss, decode, make_model, make_obs, prefix_of
 from policy import TBDPolicy
-from tbd_vla import in_paint_prefix, normalize, to_bins
+from tbd_variants import in_paint_prefix
+from tbd_vla import normalize, to_bins
 
 
 @torch.no_grad()

@@ -11,7 +11,7 @@ import torch
 from conftest import ROOT, decode, make_model, make_obs
 from data import reach2d
 from policy import model_loss
-from tbd_vla import TBDConfig, TBDVLA
+from tbd_variants import TBDConfig, TBDVLA
 from sample import to_torch
 
 BEFORE = json.load(open(os.path.join(ROOT, "tests", "fixtures", "before_split.json")))

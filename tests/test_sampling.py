@@ -5,7 +5,8 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 from conftest import decode, make_model, make_obs
-from tbd_vla import bin_centres, confidence_commit, expectation_decode
+from tbd_variants import mode_expectation, sampled_commit
+from tbd_vla import bin_centres
 
 
 def test_sampling_with_a_fixed_generator_repeats_exactly(model, obs):
@@ -26,12 +27,12 @@ def test_sampled_tokens_follow_the_distribution():
     """Oracle: with temperature 1 a token is drawn with its probability (two bins, 0.7 / 0.3)."""
     probs = torch.zeros(4000, 1, 8)
     probs[..., 2], probs[..., 6] = 0.7, 0.3
-    _, tokens = confidence_commit(probs, torch.ones(4000, 1, dtype=torch.bool), 1, temperature=1.0,
-                                  generator=torch.Generator().manual_seed(0))
+    _, tokens = sampled_commit(probs, torch.ones(4000, 1, dtype=torch.bool), 1, 1.0,
+                               generator=torch.Generator().manual_seed(0))
     assert set(tokens.unique().tolist()) == {2, 6}
     assert abs((tokens == 2).float().mean().item() - 0.7) < 0.03
-    _, hot = confidence_commit(probs, torch.ones(4000, 1, dtype=torch.bool), 1, temperature=4.0,
-                               generator=torch.Generator().manual_seed(0))
+    _, hot = sampled_commit(probs, torch.ones(4000, 1, dtype=torch.bool), 1, 4.0,
+                            generator=torch.Generator().manual_seed(0))
     # (0.7^.25) / (0.7^.25 + 0.3^.25) = 0.553
     assert 0.5 < (hot == 2).float().mean().item() < 0.62
 
@@ -45,16 +46,16 @@ def test_the_local_expectation_stays_inside_the_committed_bins_window(seed, wind
     probs = probs / probs.sum(-1, keepdim=True)
     around = torch.randint(0, N_b, (64,), generator=g)
     c = bin_centres(N_b)
-    a = expectation_decode(probs, c, window, around)
+    a = mode_expectation(probs, c, window, around)
     lo, hi = c[(around - window).clamp(0, N_b - 1)], c[(around + window).clamp(0, N_b - 1)]
     assert ((a >= lo - 1e-6) & (a <= hi + 1e-6)).all()
-    assert torch.equal(expectation_decode(probs, c, 0, around), c[around])
+    assert torch.equal(mode_expectation(probs, c, 0, around), c[around])
 
 
 def test_a_window_without_mass_decodes_to_the_committed_bins_centre():
     probs = torch.tensor([[0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
-    assert expectation_decode(probs, bin_centres(8), 1,
-                              torch.tensor([6])).item() == pytest.approx(bin_centres(8)[6].item())
+    assert mode_expectation(probs, bin_centres(8), 1,
+                            torch.tensor([6])).item() == pytest.approx(bin_centres(8)[6].item())
 
 
 @pytest.mark.parametrize("decoding,window", [("argmax", 0), ("mode", 3)])

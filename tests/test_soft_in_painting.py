@@ -12,7 +12,7 @@ def random_bins(model, steps, seed):
     g = torch.Generator().manual_seed(seed)
     return torch.randint(0, model.cfg.N_b, (3, steps * model.cfg.D_a), generator=g)
 from policy import TBDPolicy
-from tbd_vla import in_painting_prior, soft_in_painting
+from tbd_variants import TBDVLA, in_painting_prior, soft_in_painting
 
 
 @settings(deadline=None, max_examples=25)
@@ -94,4 +94,4 @@ def test_the_policy_passes_soft_on_to_each_in_painted_chunk_and_saves_it(tmp_pat
     assert [kw["soft"] for kw in seen] == [(2, 3.0), (2, 3.0)]
     assert seen[0]["frozen"] is None and seen[1]["frozen"].shape == (2, 4 * model.cfg.D_a)
     policy.save_pretrained(tmp_path)
-    assert tuple(TBDPolicy.from_pretrained(tmp_path).soft) == (2, 3.0)
+    assert tuple(TBDPolicy.from_pretrained(tmp_path, model_class=TBDVLA).decode["soft"]) == (2, 3.0)

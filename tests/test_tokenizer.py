@@ -5,8 +5,9 @@ import zlib
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import tiny_config
+from conftest import make_model, tiny_config
 from data import reach2d as R
+from tbd_grounding import Tokenizer as GroundingTokenizer, answer_bins
 from tbd_vla import TBDConfig, Tokenizer, bin_centres, denormalize, normalize, one_edit, to_bins
 
 lo, hi = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 10.0])
@@ -103,7 +104,7 @@ def test_twelve_word_instructions_fit_the_default_prompt():
 
 
 def test_special_tokens_are_distinct_and_outside_the_bins():
-    tok = Tokenizer(tiny_config())
+    tok = GroundingTokenizer(tiny_config())
     specials = {tok.ABSENT, tok.MASK, tok.PAD, tok.PH, tok.where0, tok.goal0}
     assert len(specials) == 6 and tok.PAD != tok.MASK
     assert all(s >= tok.bin0 + tok.cfg.N_b for s in specials)
@@ -111,7 +112,7 @@ def test_special_tokens_are_distinct_and_outside_the_bins():
 
 def test_prompt_follows_the_paper_template():
     cfg = tiny_config()
-    tok = Tokenizer(cfg)
+    tok = GroundingTokenizer(cfg)
     ids = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["reach the red target"])[0].tolist()
     G = 2 * len(cfg.ground_colours)
     body = ids[G:]
@@ -124,7 +125,14 @@ def test_prompt_follows_the_paper_template():
     assert body[9 + cfg.max_text: 13 + cfg.max_text] == [tok.MASK] * 4
     assert body[13 + cfg.max_text: 15 + cfg.max_text] == [tok.word_id[","], tok.word_id["Actions:"]]
     assert body[15 + cfg.max_text:] == [tok.PH] * (cfg.H_p // cfg.m)
-    answered = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["reach the red target"],
-                              torch.tensor([[5, 6, 7, 8]]))[0]
-    assert answered[G + 9 + cfg.max_text: G + 13 + cfg.max_text].tolist() == [tok.bin0
-                                                                              + b for b in (5, 6, 7, 8)]
+    # the grounding part's prompt step writes the (teacher-forced) answer there, and nothing else
+    model = make_model()
+    state = torch.zeros(1, cfg.D_s)
+    goal = torch.tensor([[0.5, -0.25]])
+    plain = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["reach the red target"])
+    answered = model.ground_prompt(plain.clone(), state, {"ground.goal": goal})[0]
+    span = slice(G + 9 + cfg.max_text, G + 13 + cfg.max_text)
+    assert answered[span].tolist() == tok.bin_token(answer_bins(model, goal, state))[0].tolist()
+    keep = torch.ones_like(answered, dtype=torch.bool)
+    keep[span] = False
+    assert torch.equal(answered[keep], plain[0][keep])

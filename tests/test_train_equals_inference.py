@@ -3,7 +3,7 @@ import torch
 
 from conftest import batch_loss, decode, prefix_of
 from policy import model_inputs
-from tbd_vla import (KVCache, goal_label, mask_tokens, masked_cross_entropy, normalize, soft_bin_targets,
+from tbd_vla import (KVCache, mask_tokens, masked_cross_entropy, normalize, soft_bin_targets,
                      temporal_shift, to_bins)
 from test_no_leakage import layout_logits
 
@@ -15,7 +15,8 @@ def cached_block_losses(model, obs, x0, xt, masked, target=None):
     tok = model.tok
     B = model.B
     cache = KVCache(len(model.blocks))
-    prefix = model.embed_prefix(*model_inputs(model, obs), goal_label(model, obs))
+    labels = {k: v for k, v in obs.items() if k.startswith("ground.")}
+    prefix = model.embed_prefix(*model_inputs(model, obs), labels)
     anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
     idx = list(range(model.P)) + model.slot(0)
     model.forward(torch.cat([prefix, anchor], 1), idx, cache, len(idx))        # prefill: prefix and anchor

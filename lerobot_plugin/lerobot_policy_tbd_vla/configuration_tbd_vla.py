@@ -1,7 +1,7 @@
 """TBDVLAConfig: `--policy.type=tbd_vla`, everything a reload needs in one config.json.
 
-Its fields are LeRobot's (PreTrainedConfig), every field of tbd_vla.TBDConfig but the three that
-the dataset's features give (D_s, D_a and the cameras), the runtime's options (policy.py's
+Its fields are LeRobot's (PreTrainedConfig), every field of tbd_variants.TBDConfig but the three
+that the dataset's features give (D_s, D_a and the cameras), the runtime's options (policy.py's
 TBDPolicy) and the training recipe of train.py. The vocabulary (`words`, unless given) and the
 grounding part (`grounding='auto'`) come from the dataset when the policy is first made and are
 written back here, so a checkpoint reloads without the dataset.
@@ -17,7 +17,7 @@ from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import LRSchedulerConfig
 from torch.optim.lr_scheduler import LambdaLR
 
-from tbd_vla import TBDConfig
+from tbd_variants import TBDConfig
 
 from .runtime import IMAGE_FITS, warmup_stable_decay
 

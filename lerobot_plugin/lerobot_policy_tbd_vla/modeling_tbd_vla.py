@@ -1,4 +1,4 @@
-"""TBDVLAPolicy: tbd_vla.TBDVLA and policy.py's runtime (batches, the action queue, real-time
+"""TBDVLAPolicy: tbd_variants.TBDVLA and policy.py's runtime (batches, the action queue, real-time
 chunking) behind LeRobot's PreTrainedPolicy, so that make_policy, lerobot-train and from_pretrained
 build, train and load it.
 
@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 
-from tbd_vla import TBDVLA
+from tbd_variants import TBDVLA
 
 from .configuration_tbd_vla import GROUND, TBDVLAConfig
 from .runtime import TBDPolicy, grounding_options, repoint, task_words
