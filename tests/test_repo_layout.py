@@ -125,3 +125,39 @@ def test_the_readme_line_counts_are_the_files():
     out = subprocess.run(cmd, shell=True, cwd=ROOT, capture_output=True, text=True, check=True).stdout
     squash = lambda s: [line.split() for line in s.strip().splitlines()]
     assert squash(pasted) == squash(out), f"re-paste the output of `{cmd}`:\n{out}"
+
+
+def test_tbd_vla_copied_alone_trains_and_decodes_the_papers_model(tmp_path):
+    """The copy-paste promise: tbd_vla.py in an empty folder builds the paper's model (no grounding part),
+    fits a fixed batch (its loss falls) and decodes a chunk, with no other file of the project."""
+    import shutil
+    shutil.copy(f"{ROOT}/tbd_vla.py", tmp_path / "tbd_vla.py")
+    script = """
+import torch
+from tbd_vla import TBDConfig, TBDVLA
+torch.manual_seed(0)
+cfg = TBDConfig(d_model=32, n_layer=2, n_head=2, N_b=16, target_sigma=0.0, words=("reach", "red"))
+model = TBDVLA(cfg)                     # one-hot targets (the paper's): the loss can fall towards 0
+images = [torch.rand(4, 3, 32, 32)]
+state = torch.rand(4, 4) * 2 - 1
+tasks = ["reach red", "reach blue", "reach red", "reach blue"]
+action = torch.linspace(-0.8, 0.8, 16)[None, :, None].expand(4, 16, 2).contiguous()
+opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+losses = []
+for step in range(40):
+    out = model.loss(images, state, tasks, action, generator=torch.Generator().manual_seed(step))
+    opt.zero_grad()
+    out["loss"].backward()
+    opt.step()
+    losses.append(out["loss"].item())
+chunk = model.eval().decode_chunk(images, state, tasks)
+print(sum(losses[:5]) / 5, sum(losses[-5:]) / 5, list(chunk["actions"].shape), "ground_loss" in out)
+"""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    run = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env={**env, "OMP_NUM_THREADS": "1"},
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    first = float(run.stdout.split()[0])
+    last = float(run.stdout.split()[1])
+    assert last < 0.7 * first, run.stdout
+    assert "[4, 8, 2] False" in run.stdout, run.stdout     # H_a = 8 actions of D_a = 2; no grounding loss
