@@ -1,0 +1,82 @@
+"""The Meta-World world (data/metaworld.py): its contract, unseen evaluation configurations, the experts'
+success, a demonstration file round trip and a short training on it. Skipped, with the reason, where
+Meta-World is not installed (bash data/metaworld_setup.sh VENV installs it)."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, ROOT_ENV
+from data import metaworld as MW
+
+ok, why = MW.available()
+pytestmark = pytest.mark.skipif(not ok, reason=why)
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = MW.MetaWorld("push-v3", "test")
+    yield w
+    w.close()
+
+
+def test_observations_have_the_lerobot_keys_shapes_and_the_tasks_instruction(world):
+    obs = world.reset(MW.EVAL_SEED)
+    assert obs["observation.image"].dtype == np.uint8 and obs["observation.image"].shape == (64, 64, 3)
+    assert obs["observation.state"].dtype == np.float32 and obs["observation.state"].shape == (39,)
+    assert obs["task"] == MW.TASKS["push-v3"]
+    assert obs["observation.image"].std() > 5                      # a scene, not a blank frame
+    obs2, reward, done, truncated, info = world.step(np.zeros(4))
+    assert set(info) == {"is_success"} and not done and not truncated and reward == 0.0
+    with pytest.raises(ValueError, match="4 finite values"):
+        world.step(np.array([0.0, np.nan, 0.0, 0.0]))
+
+
+def test_a_reset_seed_gives_the_same_scene_and_another_seed_another_configuration(world):
+    a = world.reset(MW.EVAL_SEED)["observation.state"]
+    b = world.reset(MW.EVAL_SEED)["observation.state"]
+    c = world.reset(MW.EVAL_SEED + 1)["observation.state"]
+    assert np.array_equal(a, b) and not np.allclose(a[-3:], c[-3:])  # the goal (last 3) moves
+
+
+def test_no_evaluation_configuration_is_a_demonstrations_one():
+    """Distinct, not far: drawer-open's configuration is one number (the drawer's x, 0.2 m of range), which
+    50 training draws cover to a few mm, so its nearest test configuration lies 0.02 mm from a training one;
+    the tasks with 2-D goals and objects keep 0.8-23 mm (data/metaworld.py's docstring)."""
+    for task in MW.TASKS:
+        train = MW.rand_vecs(task, "train")
+        test = MW.rand_vecs(task, "test")
+        assert train.shape == test.shape == (50, train.shape[1])
+        assert MW.unseen_margin(task) > (1e-6 if task == "drawer-open-v3" else 5e-4), task
+
+
+@pytest.mark.parametrize("task", list(MW.TASKS))
+def test_the_scripted_expert_solves_unseen_configurations(task):
+    world = MW.MetaWorld(task, "test")
+    for seed in (MW.EVAL_SEED, MW.EVAL_SEED + 7):
+        world.reset(seed)
+        for _ in range(world.max_steps):
+            _, _, done, truncated, info = world.step(world.expert())
+            if done or truncated:
+                break
+        assert info["is_success"], (task, seed)
+    world.close()
+
+
+def test_demonstrations_round_trip_through_the_episode_format_and_train(tmp_path):
+    from data.episodes import EpisodeDataset, load_episodes
+    path = MW.build_metaworld(str(tmp_path / "mw.npz"), episodes_per_task=1, tasks=("reach-v3", "push-v3"),
+                              log=lambda *a: None)
+    a = load_episodes(path)
+    assert sorted(np.unique(a["task"])) == sorted([MW.TASKS["reach-v3"], MW.TASKS["push-v3"]])
+    assert a["observation.state"].shape[1] == 39 and a["action"].shape[1] == 4
+    assert str(a["world"]) == "metaworld"
+    assert np.abs(a["action"]).max() <= 1.0 and list(np.unique(a["episode_index"])) == [0, 1]
+    batch = EpisodeDataset(a, horizon=16).batch(np.random.default_rng(0), 4)
+    assert batch["action"].shape == (4, 16, 4)
+    run = subprocess.run([sys.executable, "train.py", f"--dataset={path}", "--max_iters=3", "--batch_size=4",
+                          "--d_model=32", "--n_layer=1", f"--out_dir={tmp_path / 'out'}", "--log_interval=1"],
+                         cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    assert "D_a=4, D_s=39" in run.stdout and (tmp_path / "out" / "ckpt.pt").exists()
