@@ -31,13 +31,14 @@ WORLDS = ("reach2d", "detour")
 MODEL_OPTIONS = dict(words=VOCAB, ground_colours=COLOUR_NAMES, goal_query=True, goal_offset=True,
                      agent_query=True)
 # the detour world also asks "where is the obstacle?" (and states its offset from the agent), uses a wider and
-# deeper model, decodes each token's most likely bin, one token per step, and executes one block (H_a = m = 4)
-# before it re-plans: there each beats the Reach2D choice (docs/results.md, the detour world; on Reach2D
-# H_a = 4 gains nothing clean and loses background robustness, docs/results.md, "One block per chunk")
+# deeper model, decodes each token's most likely bin, one token per step, and executes half a block (H_a = 2)
+# before it re-plans: there each beats the Reach2D choice (docs/results.md, the detour world; "Every training
+# seed" for H_a = 2, which lifts the worst seeds; on Reach2D H_a = 4 gains nothing clean and loses background
+# robustness, docs/results.md, "One block per chunk")
 WORLD_OPTIONS = {"reach2d": MODEL_OPTIONS,
                  "detour": dict(MODEL_OPTIONS, obstacle_query=True, d_model=96, n_layer=4,
                                 decoding="argmax", n_d=8,
-                                H_a=4)}
+                                H_a=2)}
 
 
 class Reach2D:

@@ -50,7 +50,7 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
 
 def test_bench_quick_runs_the_detour_parts(tmp_path):
     """The decoders side by side, the going-round probes and the latency table run end to end on the detour
-    world; the latency table executes --latency_H_a steps, so it reaches L=6 past the checkpoint's H_a=4,
+    world; the latency table executes --latency_H_a steps, so it reaches L=6 past the checkpoint's H_a=2,
     on the held-out block --seed_offset names."""
     r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
                         "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", "--seeds=0",
