@@ -84,13 +84,16 @@ class Tokenizer(tbd_vla.Tokenizer):
         super().__init__(cfg)
         self.where0 = self.PH + 1  # x, y queries per colour
         self.goal0 = self.where0 + 2 * len(cfg.ground_colours)  # x, y per goal query
-        self.vocab_size = self.goal0 + query_counts(cfg)[0]
+        queries = self.spans["goal_queries"]
+        self.vocab_size = self.goal0 + queries.stop - queries.start
+        answer = self.spans["answer"]
+        self.unknown_answer = [self.MASK] * (answer.stop - answer.start)
 
     def parts(self, state_bins, text):
         return {**super().parts(state_bins, text),
                 "colour_queries": list(range(self.where0, self.goal0)),
                 "goal_queries": list(range(self.goal0, self.vocab_size)),
-                "answer": [self.MASK] * query_counts(self.cfg)[1]}
+                "answer": self.unknown_answer}
 
 
 def answer_bins(model, goal, state):

@@ -87,7 +87,6 @@ class MetaWorld:
     rule) or after max_steps."""
 
     def __init__(self, task, split="test", image_size=IMAGE_SIZE, camera=CAMERA, max_steps=MAX_STEPS):
-        import metaworld
         import mujoco
         from metaworld.policies import ENV_POLICY_MAP
         self.task = task
@@ -96,7 +95,7 @@ class MetaWorld:
         self.max_steps = max_steps
         self.configs = configurations(task, split)
         self.policy = ENV_POLICY_MAP[task]()
-        self.env = metaworld.MT1(task, seed=0).train_classes[task]()
+        self.env = pickle.loads(self.configs[0].data)["env_cls"]()     # the task's class, MT1's
         self.env.max_path_length = max_steps
         self.env.model.vis.quality.offsamples = 0            # no multisampling: most of a frame's cost
         self.renderer = mujoco.Renderer(self.env.model, image_size, image_size)
