@@ -64,7 +64,7 @@ prefix_noise = 0.0           # 0: the expert's prefix; > 0: a perturbed expert's
 # logging, checkpoints, evaluation
 log_interval = 100
 ckpt_interval = 1000
-eval_episodes = 200
+eval_episodes = 200          # held-out toy episodes (a Meta-World file: 50 a task; 0: none)
 eval_block2 = 10000          # the final evaluation also runs seeds eval_block2.. (held-out block 2; -1: skip)
 dataset = ""                 # a .npz episode file (data/episodes.py); "" = fresh Reach2D scenes every batch
 world = "reach2d"            # 'reach2d', or 'detour': an obstacle with two ways round it (data/detour.py)
@@ -230,6 +230,25 @@ def final_evaluation(model, it, train_seconds, dev):
     return result
 
 
+def metaworld_evaluation(model, a, dev):
+    """A Meta-World file: success per task over the unseen test configurations (data/metaworld.evaluate,
+    metaworld.EVAL_EPISODES a task), written to out_dir/eval_metaworld.json."""
+    from data import metaworld
+    ok, why = metaworld.available()
+    if not ok:
+        print(f"no closed-loop evaluation: {why}")
+        return None
+    texts = set(str(t) for t in np.unique(a["task"]))
+    tasks = tuple(t for t, text in metaworld.TASKS.items() if text in texts)
+    r = metaworld.evaluate(TBDPolicy(model.eval()), tasks, device=dev, image_size=model.cfg.image_size)
+    lo, hi = r["pooled_ci95"]
+    print(f"eval: mean success over {len(tasks)} Meta-World tasks {r['mean_success']:.1%} (pooled 95% CI "
+          f"{lo:.1%}-{hi:.1%}), {r['chunk_ms_median']:.1f} ms per chunk")
+    with open(os.path.join(out_dir, "eval_metaworld.json"), "w") as f:
+        json.dump(r, f, indent=2)
+    return r
+
+
 def make_optimizer(policy, ckpt):
     """AdamW over the policy's groups (weight decay on the matrices only), resumed from the checkpoint if
     any."""
@@ -330,6 +349,8 @@ def main():
             eval_time += time.time() - t1
     log(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {ckpt_path()}")
     result = final_evaluation(model, iter_num, time.time() - t0 - eval_time, dev) if closed_loop else None
+    if master and eval_episodes > 0 and dataset and str(a.get("world", "")) == "metaworld":
+        result = metaworld_evaluation(model, a, dev)
     if world_size > 1:
         dist.barrier()
         dist.destroy_process_group()

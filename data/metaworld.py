@@ -20,8 +20,11 @@ CPU: `bash data/metaworld_setup.sh VENV` installs both. Rendering follows the me
 mujoco.Renderer without shadows, reflections, skybox or multisampling (about 12-15 ms a 64 x 64 frame,
 against 150-210 ms for env.render()), the `corner` views turned upright.
 """
+import json
 import os
 import pickle
+import sys
+import time
 
 import numpy as np
 
@@ -176,3 +179,134 @@ def build_metaworld(path, episodes_per_task=100, tasks=tuple(TASKS), image_size=
     frames["world"] = np.asarray("metaworld")
     write_episodes(path, frames)
     return path
+
+
+EVAL_EPISODES = 50                                 # per task: each of the 50 test configurations once
+
+
+def rollout(policy, task, episodes=EVAL_EPISODES, device="cpu", image_size=IMAGE_SIZE, camera=CAMERA,
+            seed_offset=EVAL_SEED, max_steps=MAX_STEPS, batch=25):
+    """Closed loop on unseen episodes of one task, the same code for every policy: this project's
+    TBDPolicy, or a LeRobot policy between its processors (lerobot_plugin/evaluate.Processed). Each step
+    the policy gets LeRobot's batch (sample.to_batch) and returns one action per episode; `batch`
+    episodes run at a time, in lockstep. Episode i: test configuration i % 50, reset seed seed_offset + i.
+    Returns [(success, steps)] per episode."""
+    from sample import to_batch
+    worlds = [MetaWorld(task, "test", image_size, camera, max_steps) for _ in range(min(batch, episodes))]
+    out = []
+    for start in range(0, episodes, batch):
+        seeds = range(seed_offset + start, seed_offset + min(episodes, start + batch))
+        obs = [w.reset(s) for w, s in zip(worlds, seeds)]
+        ended = [None] * len(obs)                                    # (success, steps) once it ends
+        policy.reset()
+        while any(e is None for e in ended):
+            actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
+            for i in range(len(obs)):
+                if ended[i] is None:
+                    obs[i], _, done, truncated, info = worlds[i].step(actions[i])
+                    ended[i] = (info["is_success"], worlds[i].t) if done or truncated else None
+        out += ended
+    for w in worlds:
+        w.close()
+    return out
+
+
+def chunk_ms(policy, task, device="cpu", image_size=IMAGE_SIZE, camera=CAMERA, repeats=20):
+    """Median wall time of one predict_action_chunk call at batch 1 on a test scene, after one
+    select_action (which fills the observation queue of the policies that keep one)."""
+    from sample import to_batch
+    world = MetaWorld(task, "test", image_size, camera)
+    b = to_batch([world.reset(EVAL_SEED)], device)
+    world.close()
+    policy.reset()
+    policy.select_action(b)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        policy.predict_action_chunk(b)
+        times.append(time.perf_counter() - t0)
+    return 1000 * float(np.median(times))
+
+
+def evaluate(policy, tasks=tuple(TASKS), episodes=EVAL_EPISODES, device="cpu", image_size=IMAGE_SIZE,
+             camera=CAMERA, log=print, max_steps=MAX_STEPS):
+    """Success per task over `episodes` unseen episodes (rollout), its Wilson interval, the steps of the
+    successful ones, the mean over the tasks and the time per chunk (chunk_ms, on the first task)."""
+    from sample import wilson_interval
+    r = {"tasks": {}, "episodes_per_task": episodes, "image_size": image_size, "camera": camera}
+    for task in tasks:
+        t0 = time.time()
+        ends = rollout(policy, task, episodes, device, image_size, camera, max_steps=max_steps)
+        wins = sum(s for s, _ in ends)
+        steps = [n for s, n in ends if s]
+        r["tasks"][task] = {"successes": wins, "episodes": episodes, "success_rate": wins / episodes,
+                            "ci95": list(wilson_interval(wins, episodes)),
+                            "mean_steps": float(np.mean(steps)) if steps else None}
+        lo, hi = r["tasks"][task]["ci95"]
+        log(f"{task}: success {wins}/{episodes} = {wins / episodes:.0%} (95% CI {lo:.0%}-{hi:.0%}), "
+            f"{time.time() - t0:.0f}s")
+    rates = [v["success_rate"] for v in r["tasks"].values()]
+    wins = sum(v["successes"] for v in r["tasks"].values())
+    r["mean_success"] = float(np.mean(rates))
+    r["pooled_ci95"] = list(wilson_interval(wins, episodes * len(tasks)))
+    r["chunk_ms_median"] = chunk_ms(policy, tasks[0], device, image_size, camera)
+    return r
+
+
+def load_policy(ckpt="", lerobot="", device="cpu", **decode):
+    """(policy, image_size): a train.py checkpoint as a TBDPolicy (with the decoding options `decode`:
+    H_a, n_d, ...), or a LeRobot pretrained_model folder (any policy type) between its saved processors."""
+    if bool(ckpt) == bool(lerobot):
+        raise SystemExit("give one of --ckpt=<train.py checkpoint> or --lerobot=<pretrained_model folder>")
+    if ckpt:
+        from policy import TBDPolicy
+        from sample import load_checkpoint
+        model, _ = load_checkpoint(ckpt, device)
+        return TBDPolicy(model.eval(), **decode), model.cfg.image_size
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                    "lerobot_plugin"))
+    from evaluate import load
+    runner = load(lerobot, device)
+    return runner, runner.policy.config.input_features["observation.image"].shape[-1]
+
+
+def main(argv=None):
+    """python -m data.metaworld --build=FILE | --ckpt=CKPT | --lerobot=DIR [--episodes=50 --json=OUT]"""
+    from sample import parse_config
+    args = {"build": "", "ckpt": "", "lerobot": "", "episodes": EVAL_EPISODES, "tasks": ",".join(TASKS),
+            "json": "", "device": "cpu", "episodes_per_task": 100, "image_size": IMAGE_SIZE, "camera": CAMERA,
+            "H_a": None, "n_d": None, "decoding": None}                 # None: the checkpoint's
+    argv = sys.argv[1:] if argv is None else argv
+    if "-h" in argv or "--help" in argv:
+        print(USAGE + "\nkeys (--key=value): " + ", ".join(f"{k}={v!r}" for k, v in args.items()))
+        raise SystemExit(0)
+    parse_config(args, argv)
+    tasks = tuple(args["tasks"].split(","))
+    if args["build"]:
+        t0 = time.time()
+        build_metaworld(args["build"], args["episodes_per_task"], tasks, args["image_size"], args["camera"])
+        print(f"wrote {args['build']} in {time.time() - t0:.0f}s")
+        return None
+    decode = {k: args[k] for k in ("H_a", "n_d", "decoding") if args[k] is not None}
+    if decode and not args["ckpt"]:
+        raise SystemExit(f"{sorted(decode)}: decoding options of a --ckpt (train.py's), not of --lerobot")
+    policy, size = load_policy(args["ckpt"], args["lerobot"], args["device"], **decode)
+    r = evaluate(policy, tasks, args["episodes"], args["device"], size, args["camera"])
+    lo, hi = r["pooled_ci95"]
+    print(f"mean success over {len(tasks)} tasks: {r['mean_success']:.1%} (pooled 95% CI {lo:.1%}-{hi:.1%}), "
+          f"{r['chunk_ms_median']:.1f} ms per chunk (batch 1)")
+    if args["json"]:
+        with open(args["json"], "w") as f:
+            json.dump({**r, "ckpt": args["ckpt"], "lerobot": args["lerobot"], "decode": decode}, f, indent=2)
+    return r
+
+
+USAGE = """Record the experts' demonstrations, or evaluate a policy on the unseen test configurations.
+
+    python -m data.metaworld --build=runs/metaworld/demos.npz      # 100 per task, the five tasks
+    python -m data.metaworld --ckpt=out/ckpt.pt --json=eval.json   # a train.py checkpoint
+    python -m data.metaworld --lerobot=OUT/checkpoints/last/pretrained_model   # act, diffusion, tbd_vla
+"""
+
+if __name__ == "__main__":
+    main()

@@ -44,12 +44,21 @@ class Processed:
         runtime = getattr(self.policy, "runtime", None)             # tbd_vla's: passes per chunk
         return runtime.last_chunk() if runtime is not None else None
 
-    @torch.no_grad()
-    def select_action(self, batch):
+    @staticmethod
+    def images(batch):
         batch = dict(batch)
         for k in [k for k in batch if k.startswith("observation.image")]:
             batch[k] = batch[k].permute(0, 3, 1, 2).float() / 255     # [N, H, W, 3] -> [N, 3, H, W]
-        return self.post(self.policy.select_action(self.pre(batch)))
+        return batch
+
+    @torch.no_grad()
+    def select_action(self, batch):
+        return self.post(self.policy.select_action(self.pre(self.images(batch))))
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch):
+        """The policy's chunk, normalized (the time per chunk: data/metaworld.chunk_ms)."""
+        return self.policy.predict_action_chunk(self.pre(self.images(batch)))
 
 
 def load(directory, device="cpu"):

@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import ROOT, ROOT_ENV
 from data import metaworld as MW
@@ -76,7 +77,51 @@ def test_demonstrations_round_trip_through_the_episode_format_and_train(tmp_path
     batch = EpisodeDataset(a, horizon=16).batch(np.random.default_rng(0), 4)
     assert batch["action"].shape == (4, 16, 4)
     run = subprocess.run([sys.executable, "train.py", f"--dataset={path}", "--max_iters=3", "--batch_size=4",
-                          "--d_model=32", "--n_layer=1", f"--out_dir={tmp_path / 'out'}", "--log_interval=1"],
+                          "--d_model=32", "--n_layer=1", f"--out_dir={tmp_path / 'out'}", "--log_interval=1",
+                          "--eval_episodes=0"],
                          cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     assert "D_a=4, D_s=39" in run.stdout and (tmp_path / "out" / "ckpt.pt").exists()
+    policy, size = MW.load_policy(ckpt=str(tmp_path / "out" / "ckpt.pt"))
+    r = MW.evaluate(policy, ("reach-v3",), episodes=2, image_size=size, log=lambda *a: None, max_steps=4)
+    assert r["tasks"]["reach-v3"]["episodes"] == 2 and r["chunk_ms_median"] > 0 and size == 64
+    assert r["mean_success"] == r["tasks"]["reach-v3"]["success_rate"]
+
+
+class Scripted:
+    """A policy with the interface the rollout calls (reset, select_action on LeRobot's batch): the
+    task's scripted expert reading the batch's states, or a still arm (zero actions); it keeps the states
+    it was given first."""
+
+    def __init__(self, task=None):
+        from metaworld.policies import ENV_POLICY_MAP
+        self.expert = ENV_POLICY_MAP[task]() if task else None
+        self.first = []
+
+    def reset(self):
+        self.first.append(None)
+
+    def select_action(self, batch):
+        states = batch["observation.state"].numpy()
+        if self.first[-1] is None:
+            self.first[-1] = states.copy()
+        if self.expert is None:
+            return torch.zeros(len(states), 4)
+        return torch.tensor(np.clip([self.expert.get_action(s) for s in states], -1, 1))
+
+
+def test_the_rollout_scores_the_expert_a_success_and_a_still_arm_a_timeout():
+    expert = Scripted("reach-v3")
+    ends = MW.rollout(expert, "reach-v3", episodes=3, batch=2)
+    assert [s for s, _ in ends] == [True, True, True] and all(1 < n < 200 for _, n in ends)
+    assert MW.rollout(Scripted(), "reach-v3", episodes=2, max_steps=15) == [(False, 15), (False, 15)]
+
+
+def test_rollout_episode_i_runs_test_configuration_i():
+    """Its goal (the state's last 3 values) is the i-th test configuration's, not a training one's."""
+    still = Scripted()
+    MW.rollout(still, "reach-v3", episodes=4, batch=2, max_steps=1)
+    goals = np.concatenate(still.first)[:, -3:]
+    test = MW.rand_vecs("reach-v3", "test")[:4, -3:]
+    assert np.allclose(goals, test, atol=1e-5)
+    assert not np.allclose(goals, MW.rand_vecs("reach-v3", "train")[:4, -3:], atol=1e-3)
