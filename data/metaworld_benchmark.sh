@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Meta-World side by side (docs/results.md): the experts' demonstrations (100 per task, the five tasks), then
+# per training seed this project (train.py --dataset) and LeRobot's ACT and Diffusion Policy (lerobot-train on
+# the same episodes as a LeRobotDataset, backbones from scratch), each 5400 steps of batch 32, one run at a
+# time; each evaluated by data/metaworld.py's rollout on the unseen test configurations, 50 episodes a task.
+#     bash lerobot_plugin/venv.sh && bash data/metaworld_setup.sh .venv-lerobot
+#     bash data/metaworld_benchmark.sh                       # into runs/metaworld; SEEDS, SYSTEMS, RUNS, VENV
+#     SEEDS="0" SYSTEMS="act" DIFFUSION_ARGS="..." bash data/metaworld_benchmark.sh
+# A run whose eval.json exists is skipped; lerobot-train refuses an output folder that exists. Run from the
+# repository root.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+venv="${VENV:-.venv-lerobot}"
+runs="${RUNS:-runs/metaworld}"
+seeds="${SEEDS-0 1 2}"
+systems="${SYSTEMS-tbd act diffusion}"
+py="$venv/bin/python"
+mkdir -p "$runs"
+if [ ! -f "$runs/demos.npz" ]; then
+  "$py" -m data.metaworld --build="$runs/demos.npz"
+fi
+for s in $seeds; do
+  for sys in $systems; do
+    out="$runs/${sys}_s$s"
+    if [ -f "$out/eval.json" ]; then continue; fi
+    start=$(date +%s)
+    if [ "$sys" = tbd ]; then
+      "$py" train.py --dataset="$runs/demos.npz" --seed="$s" --out_dir="$out" --eval_episodes=0 > "$out.log" 2>&1
+      policy=(--ckpt="$out/ckpt.pt")
+    else
+      if [ ! -d "$runs/demos_lerobot" ]; then
+        "$py" -c "from data.episodes import to_lerobot
+to_lerobot('$runs/demos.npz', '$runs/demos_lerobot', 'local/metaworld')"
+      fi
+      extra=(--policy.pretrained_backbone_weights=null)          # no download here: trained from scratch
+      if [ "$sys" = diffusion ]; then
+        read -r -a extra <<< "${DIFFUSION_ARGS:-}"               # its default backbone is untrained already
+      fi
+      "$venv/bin/lerobot-train" --policy.type="$sys" "${extra[@]}" --dataset.repo_id=local/metaworld \
+        --dataset.root="$runs/demos_lerobot" --steps=5400 --batch_size=32 --seed="$s" --policy.device=cpu \
+        --policy.push_to_hub=false --wandb.enable=false --num_workers=0 --output_dir="$out" --save_freq=5400 \
+        --eval_freq=0 --log_freq=100 > "$out.log" 2>&1
+      policy=(--lerobot="$out/checkpoints/last/pretrained_model")
+    fi
+    echo "$sys seed $s: trained in $(( $(date +%s) - start )) s" | tee -a "$runs/times.txt"
+    "$py" -m data.metaworld "${policy[@]}" --json="$out/eval.json" | tee "$out.eval.log" | tail -n 1
+  done
+done
