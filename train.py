@@ -61,6 +61,7 @@ stats_samples = 2048         # samples used for the MinMax normalization statist
 prefix_frac = 0.0            # training-time RTC: share of samples whose first d ~ U{1..prefix_max} are given
 prefix_max = 8               # the largest latency trained for (L <= H_p - H_a)
 prefix_noise = 0.0           # 0: the expert's prefix; > 0: a perturbed expert's, which the labels correct
+state_noise = 0.0            # a file: Gaussian noise on the state, as a share of each dimension's range
 # logging, checkpoints, evaluation
 log_interval = 100
 ckpt_interval = 1000
@@ -260,6 +261,12 @@ def make_optimizer(policy, ckpt):
 
 
 def get_batch(data, rng, n, cfg, dev):
+    if data and state_noise:                  # the labels stay the expert's for the clean state
+        b = data.batch(rng, n)
+        st = b["observation.state"]
+        span = data.a["observation.state"].max(0) - data.a["observation.state"].min(0)
+        b["observation.state"] = (st + rng.normal(0, state_noise, st.shape) * span).astype(np.float32)
+        return to_torch(b, dev)
     b = data.batch(rng, n) if data else reach2d.training_batch(
         rng, n, cfg.H_p, noise_frac, noise_std, random_vel_frac, labels=labels, augment_frac=augment_frac,
         rephrase_frac=rephrase_frac, filler_frac=filler_frac, prefix_frac=prefix_frac, prefix_max=prefix_max,

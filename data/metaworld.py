@@ -15,6 +15,10 @@ Which configurations (a task's goal and object positions, its `rand_vec`):
   (`unseen_margin`, the smallest over the 50) lies 23 mm off for reach and pick-place, 11 mm for push, 0.8 mm
   for button-press, and 0.02 mm for drawer-open, whose configuration is one number (the drawer's x).
 
+One rollout for every policy (`rollout`, `evaluate`): this project's checkpoints and LeRobot's (ACT, Diffusion
+Policy, tbd_vla) run the same episodes through the same calls; `python -m data.metaworld` records the
+demonstrations or evaluates a checkpoint (data/metaworld_benchmark.sh runs the side-by-side table).
+
 Needs the extras (requirements-metaworld.txt: metaworld, mujoco) and the system's OSMesa for rendering on a
 CPU: `bash data/metaworld_setup.sh VENV` installs both. Rendering follows the measured cheap settings: a
 mujoco.Renderer without shadows, reflections, skybox or multisampling (about 12-15 ms a 64 x 64 frame,
@@ -212,20 +216,19 @@ def rollout(policy, task, episodes=EVAL_EPISODES, device="cpu", image_size=IMAGE
 
 
 def chunk_ms(policy, task, device="cpu", image_size=IMAGE_SIZE, camera=CAMERA, repeats=20):
-    """Median wall time of one predict_action_chunk call at batch 1 on a test scene, after one
-    select_action (which fills the observation queue of the policies that keep one)."""
+    """Median wall time of planning one chunk at batch 1 on a test scene: the first select_action after
+    reset(), which plans for every policy here (its action queue is empty), LeRobot's ones included."""
     from sample import to_batch
     world = MetaWorld(task, "test", image_size, camera)
     b = to_batch([world.reset(EVAL_SEED)], device)
     world.close()
-    policy.reset()
-    policy.select_action(b)
     times = []
-    for _ in range(repeats):
+    for _ in range(repeats + 1):                       # the first one warms up
+        policy.reset()
         t0 = time.perf_counter()
-        policy.predict_action_chunk(b)
+        policy.select_action(b)
         times.append(time.perf_counter() - t0)
-    return 1000 * float(np.median(times))
+    return 1000 * float(np.median(times[1:]))
 
 
 def evaluate(policy, tasks=tuple(TASKS), episodes=EVAL_EPISODES, device="cpu", image_size=IMAGE_SIZE,
@@ -275,7 +278,8 @@ def main(argv=None):
     from sample import parse_config
     args = {"build": "", "ckpt": "", "lerobot": "", "episodes": EVAL_EPISODES, "tasks": ",".join(TASKS),
             "json": "", "device": "cpu", "episodes_per_task": 100, "image_size": IMAGE_SIZE, "camera": CAMERA,
-            "H_a": None, "n_d": None, "decoding": None}                 # None: the checkpoint's
+            "H_a": None, "n_d": None, "decoding": None,                 # None: the checkpoint's
+            "max_steps": MAX_STEPS}
     argv = sys.argv[1:] if argv is None else argv
     if "-h" in argv or "--help" in argv:
         print(USAGE + "\nkeys (--key=value): " + ", ".join(f"{k}={v!r}" for k, v in args.items()))
@@ -291,7 +295,8 @@ def main(argv=None):
     if decode and not args["ckpt"]:
         raise SystemExit(f"{sorted(decode)}: decoding options of a --ckpt (train.py's), not of --lerobot")
     policy, size = load_policy(args["ckpt"], args["lerobot"], args["device"], **decode)
-    r = evaluate(policy, tasks, args["episodes"], args["device"], size, args["camera"])
+    r = evaluate(policy, tasks, args["episodes"], args["device"], size, args["camera"],
+                 max_steps=args["max_steps"])
     lo, hi = r["pooled_ci95"]
     print(f"mean success over {len(tasks)} tasks: {r['mean_success']:.1%} (pooled 95% CI {lo:.1%}-{hi:.1%}), "
           f"{r['chunk_ms_median']:.1f} ms per chunk (batch 1)")

@@ -5,7 +5,7 @@
 # time; each evaluated by data/metaworld.py's rollout on the unseen test configurations, 50 episodes a task.
 #     bash lerobot_plugin/venv.sh && bash data/metaworld_setup.sh .venv-lerobot
 #     bash data/metaworld_benchmark.sh                       # into runs/metaworld; SEEDS, SYSTEMS, RUNS, VENV
-#     SEEDS="0" SYSTEMS="act" DIFFUSION_ARGS="..." bash data/metaworld_benchmark.sh
+#     SEEDS="0" SYSTEMS="act" ACT_ARGS="..." bash data/metaworld_benchmark.sh   # sizes: ACT_ARGS, DIFFUSION_ARGS
 # A run whose eval.json exists is skipped; lerobot-train refuses an output folder that exists. Run from the
 # repository root.
 set -euo pipefail
@@ -15,6 +15,14 @@ runs="${RUNS:-runs/metaworld}"
 seeds="${SEEDS-0 1 2}"
 systems="${SYSTEMS-tbd act diffusion}"
 py="$venv/bin/python"
+# The baselines' sizes. Their defaults would not finish 5400 steps in about two hours on 2 cores (ACT's 52M
+# parameters about 5 s a step, Diffusion Policy's 265M about 6 s: docs/results.md), so both are smaller: ACT
+# at dim_model 256 with chunks of 16 actions executing 8 (this project's H_p and H_a, and Diffusion Policy's
+# own horizon), Diffusion Policy's U-Net at a quarter of its widths. ACT's ResNet starts untrained (no
+# download here); Diffusion Policy's default backbone is untrained already.
+act_small="--policy.pretrained_backbone_weights=null --policy.dim_model=256 --policy.dim_feedforward=1024"
+ACT_ARGS="${ACT_ARGS-"$act_small --policy.chunk_size=16 --policy.n_action_steps=8"}"
+DIFFUSION_ARGS="${DIFFUSION_ARGS-"--policy.down_dims=[128,256,512]"}"
 mkdir -p "$runs"
 if [ ! -f "$runs/demos.npz" ]; then
   "$py" -m data.metaworld --build="$runs/demos.npz"
@@ -32,9 +40,10 @@ for s in $seeds; do
         "$py" -c "from data.episodes import to_lerobot
 to_lerobot('$runs/demos.npz', '$runs/demos_lerobot', 'local/metaworld')"
       fi
-      extra=(--policy.pretrained_backbone_weights=null)          # no download here: trained from scratch
-      if [ "$sys" = diffusion ]; then
-        read -r -a extra <<< "${DIFFUSION_ARGS:-}"               # its default backbone is untrained already
+      if [ "$sys" = act ]; then
+        read -r -a extra <<< "$ACT_ARGS"
+      else
+        read -r -a extra <<< "$DIFFUSION_ARGS"
       fi
       "$venv/bin/lerobot-train" --policy.type="$sys" "${extra[@]}" --dataset.repo_id=local/metaworld \
         --dataset.root="$runs/demos_lerobot" --steps=5400 --batch_size=32 --seed="$s" --policy.device=cpu \

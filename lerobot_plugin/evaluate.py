@@ -55,11 +55,6 @@ class Processed:
     def select_action(self, batch):
         return self.post(self.policy.select_action(self.pre(self.images(batch))))
 
-    @torch.no_grad()
-    def predict_action_chunk(self, batch):
-        """The policy's chunk, normalized (the time per chunk: data/metaworld.chunk_ms)."""
-        return self.policy.predict_action_chunk(self.pre(self.images(batch)))
-
 
 def load(directory, device="cpu"):
     """(policy, preprocessor, postprocessor) of a pretrained_model folder."""
