@@ -264,8 +264,8 @@ def get_batch(data, rng, n, cfg, dev):
     if data and state_noise:                  # the labels stay the expert's for the clean state
         b = data.batch(rng, n)
         st = b["observation.state"]
-        span = data.a["observation.state"].max(0) - data.a["observation.state"].min(0)
-        b["observation.state"] = (st + rng.normal(0, state_noise, st.shape) * span).astype(np.float32)
+        noise = rng.normal(0, state_noise, st.shape) * data.state_span
+        b["observation.state"] = (st + noise).astype(np.float32)
         return to_torch(b, dev)
     b = data.batch(rng, n) if data else reach2d.training_batch(
         rng, n, cfg.H_p, noise_frac, noise_std, random_vel_frac, labels=labels, augment_frac=augment_frac,

@@ -189,6 +189,8 @@ class EpisodeDataset:
         self.dims = file_dims(arrays)                  # what a model trained on it must match
         self.cameras = self.dims["cameras"]            # (): the one camera at 'observation.image'
         self.camera_keys = camera_keys(arrays)          # the file's image keys, once
+        st = arrays["observation.state"]
+        self.state_span = st.max(0) - st.min(0)         # each state dimension's range (state_noise)
 
     def batch(self, rng, n):
         """The same dict as reach2d.training_batch, LeRobot's keys (ground.* only when the file has them)."""
