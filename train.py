@@ -261,12 +261,6 @@ def make_optimizer(policy, ckpt):
 
 
 def get_batch(data, rng, n, cfg, dev):
-    if data and state_noise:                  # the labels stay the expert's for the clean state
-        b = data.batch(rng, n)
-        st = b["observation.state"]
-        noise = rng.normal(0, state_noise, st.shape) * data.state_span
-        b["observation.state"] = (st + noise).astype(np.float32)
-        return to_torch(b, dev)
     b = data.batch(rng, n) if data else reach2d.training_batch(
         rng, n, cfg.H_p, noise_frac, noise_std, random_vel_frac, labels=labels, augment_frac=augment_frac,
         rephrase_frac=rephrase_frac, filler_frac=filler_frac, prefix_frac=prefix_frac, prefix_max=prefix_max,
@@ -300,7 +294,8 @@ def main():
     if words > cfg.max_text:
         raise SystemExit(f"{dataset}: the task {task!r} is {words} words, more than the model's max_text="
                          f"{cfg.max_text}; train with --max_text={words} (one token per word)")
-    data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac, repoint_frac) if dataset else None
+    data = episodes.EpisodeDataset(a, cfg.H_p, augment_frac, filler_frac, repoint_frac,
+                                   state_noise) if dataset else None
     if data is not None and any(v != getattr(cfg, k) for k, v in data.dims.items()):
         raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")
     policy = TBDPolicy(model)                                 # LeRobot's forward(batch) -> (loss, logs)

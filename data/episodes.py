@@ -179,8 +179,9 @@ def check(a, path="episodes"):
 class EpisodeDataset:
     """Random training samples from a loaded file: frames, and the chunk of the next `horizon` actions."""
 
-    def __init__(self, arrays, horizon, augment_frac=0.0, filler_frac=0.0, repoint_frac=0.0):
+    def __init__(self, arrays, horizon, augment_frac=0.0, filler_frac=0.0, repoint_frac=0.0, state_noise=0.0):
         self.a, self.horizon, self.augment_frac, self.filler_frac = arrays, horizon, augment_frac, filler_frac
+        self.state_noise = state_noise      # Gaussian noise on the state, a share of each dimension's range
         self.repoint_frac = repoint_frac if all(k in arrays for k in COLOUR_KEYS + ("ground.goal",)) else 0.0
         _, first, inverse, counts = np.unique(arrays["episode_index"], return_index=True, return_inverse=True,
                                               return_counts=True)
@@ -190,7 +191,7 @@ class EpisodeDataset:
         self.cameras = self.dims["cameras"]            # (): the one camera at 'observation.image'
         self.camera_keys = camera_keys(arrays)          # the file's image keys, once
         st = arrays["observation.state"]
-        self.state_span = st.max(0) - st.min(0)         # each state dimension's range (state_noise)
+        self.state_span = st.max(0) - st.min(0)         # each state dimension's range
 
     def batch(self, rng, n):
         """The same dict as reach2d.training_batch, LeRobot's keys (ground.* only when the file has them)."""
@@ -223,6 +224,9 @@ class EpisodeDataset:
             repoint(out, [str(c) for c in self.a["ground.colours"]], rng, self.repoint_frac)
         if self.filler_frac > 0:
             out["task"] = A.rephrase(out["task"], [None] * n, rng, 0.0, self.filler_frac)
+        if self.state_noise > 0:                    # the labels stay the expert's for the clean state
+            noise = rng.normal(0, self.state_noise, out["observation.state"].shape) * self.state_span
+            out["observation.state"] = (out["observation.state"] + noise).astype(np.float32)
         return out
 
 

@@ -44,16 +44,12 @@ class Processed:
         runtime = getattr(self.policy, "runtime", None)             # tbd_vla's: passes per chunk
         return runtime.last_chunk() if runtime is not None else None
 
-    @staticmethod
-    def images(batch):
+    @torch.no_grad()
+    def select_action(self, batch):
         batch = dict(batch)
         for k in [k for k in batch if k.startswith("observation.image")]:
             batch[k] = batch[k].permute(0, 3, 1, 2).float() / 255     # [N, H, W, 3] -> [N, 3, H, W]
-        return batch
-
-    @torch.no_grad()
-    def select_action(self, batch):
-        return self.post(self.policy.select_action(self.pre(self.images(batch))))
+        return self.post(self.policy.select_action(self.pre(batch)))
 
 
 def load(directory, device="cpu"):

@@ -400,15 +400,11 @@ def test_a_file_trains_file_iters_by_default_and_the_command_line_wins(tmp_path)
     assert config()["max_iters"] == train.max_iters                        # fresh scenes: unchanged
 
 
-def test_state_noise_moves_the_state_by_its_share_of_each_range_and_leaves_the_labels(tmp_path, monkeypatch):
-    import train
+def test_state_noise_moves_the_state_by_its_share_of_each_range_and_leaves_the_labels(tmp_path):
     a = load_episodes(build_reach2d(str(tmp_path / "d.npz"), episodes=4))
-    data = EpisodeDataset(a, horizon=16)
-    cfg = type("Cfg", (), {"H_p": 16})()
-    clean = train.get_batch(data, np.random.default_rng(0), 256, cfg, "cpu")
-    monkeypatch.setattr(train, "state_noise", 0.1)
-    noisy = train.get_batch(data, np.random.default_rng(0), 256, cfg, "cpu")
-    assert torch.equal(clean["action"], noisy["action"])                  # the same frames, the same labels
+    clean = EpisodeDataset(a, horizon=16).batch(np.random.default_rng(0), 256)
+    noisy = EpisodeDataset(a, horizon=16, state_noise=0.1).batch(np.random.default_rng(0), 256)
+    assert np.array_equal(clean["action"], noisy["action"])               # the same frames, the same labels
     span = a["observation.state"].max(0) - a["observation.state"].min(0)
-    ratio = (noisy["observation.state"] - clean["observation.state"]).std(0).numpy() / span
+    ratio = (noisy["observation.state"] - clean["observation.state"]).std(0) / span
     assert np.allclose(ratio, 0.1, rtol=0.25), ratio
