@@ -4,9 +4,10 @@
     python bench.py --quick                 # a smoke run of every part (tiny models, 2 steps, 3 episodes)
 
 Parts: design, decoders, latency, training, robustness (the paper's analyses); modes, detour (the detour
-world's, with --world=detour), rtc_diagnosis, paper_recipe, demos (this project's); speed, growth and
-step_speed (timings, in bench_speed.py). Every success rate is over the same held-out episode seeds
-(0..episodes-1; the latency part's from --seed_offset), with its 95% Wilson interval. Checkpoints are trained
+world's, with --world=detour), rtc_diagnosis (bench_rtc.py), paper_recipe, demos (this project's); speed,
+growth and step_speed (timings, in bench_speed.py). The latency part also measures continuity at chunk
+boundaries. Every success rate is over the same held-out episode seeds (0..episodes-1; the latency part's
+from --seed_offset), with its 95% Wilson interval. Checkpoints are trained
 with train.py into --runs, and reused when they exist unless --retrain.
 """
 import ast
@@ -22,11 +23,11 @@ import types
 import numpy as np
 import torch
 
+import bench_rtc
 import bench_speed
 import sample
 from bench_speed import decode
 from data import reach2d
-from policy import TBDPolicy
 from sample import load_checkpoint, pick_device, to_batch, wilson_interval
 from tbd_vla import denormalize, expectation_decode
 from tbd_variants import TBDConfig, TBDVLA, mode_expectation
@@ -372,14 +373,17 @@ LATENCY_ROWS = [  # (row, train overrides, policy settings)
 
 
 def part_latency(args):
+    """Success per rule and delay L; then continuity at chunk boundaries (sample.boundary_continuity: what
+    RTC promises a robot, Black et al.) and, on the detour world, side switches and obstacle hits."""
     first = args.seed_offset                                     # 10000: the second held-out block
     print(f"\n### Latency and real-time chunking (delay L in environment steps, H_a = {args.latency_H_a}; "
           f"training seeds {args.seeds}, {args.episodes} episodes each on seeds {first}-"
           f"{first + args.episodes - 1}; pooled success [95% CI] (each seed))\n")
-    print("| method | " + " | ".join(f"lat={L}" for L in args.latencies) + " |")
-    print("|---|" + "---|" * len(args.latencies))
+    header = "| method | " + " | ".join(f"lat={L}" for L in args.latencies) + " |\n|---|"
+    header += "---|" * len(args.latencies)
+    print(header)
     results = {}
-    switches = {}
+    extra = {}                                   # (table, row, L) -> cell of the tables after the first
     for row, over, ev in LATENCY_ROWS:
         if not wanted(args, row) and (row, over, ev) not in LATENCY_ROWS[:3]:
             continue                                      # --rows picks rows; the three baselines always run
@@ -392,17 +396,21 @@ def part_latency(args):
         for L in args.latencies:
             rs = [evaluate(args, m, latency=L, H_a=args.latency_H_a, seed_offset=first, **ev) for m in models]
             results[row, L] = sum(r["success_rate"] for r in rs) / len(rs) if rs else float("nan")
-            hits = f"{sum(r['side_switches'] for r in rs)} / {sum(r['obstacle'] for r in rs)}"
-            switches[row, L] = hits if rs else "-"
+            mean = lambda k: np.nanmean([r[k] for r in rs]) if rs else float("nan")
+            extra["continuity", label, L] = (f"{mean('boundary_change'):.4f} / {mean('inner_change'):.4f} "
+                                             f"({mean('largest_boundary_change'):.4f})")
+            total = lambda k: sum(r[k] for r in rs)
+            extra["switches", label, L] = f"{total('side_switches')} / {total('obstacle')}"
             cells.append(pooled(rs) if rs else "not trained")
         print(f"| {label} | " + " | ".join(cells) + " |", flush=True)
-    if args.world == "detour":                                # did a new chunk change sides? did it hit?
-        print("\nSide switches between consecutive chunks / obstacle hits, summed over the seeds' "
-              "episodes:\n")
-        print("| method | " + " | ".join(f"lat={L}" for L in args.latencies) + " |")
-        print("|---|" + "---|" * len(args.latencies))
-        for row in dict.fromkeys(r for r, _ in switches):
-            print(f"| {row} | " + " | ".join(switches[row, L] for L in args.latencies) + " |")
+    titles = {"continuity": "Continuity at chunk boundaries: the mean |a_t - a_t-1| at the first step of a "
+              "new chunk / between steps inside a chunk (each episode's largest first-step change, mean), "
+              "in action units, averaged over the seeds",
+              "switches": "Side switches between consecutive chunks / obstacle hits, over its episodes"}
+    for table in ("continuity", "switches")[:1 + (args.world == "detour")]:
+        print(f"\n{titles[table]}:\n\n{header}")
+        for row in dict.fromkeys(r for k, r, _ in extra if k == table):
+            print(f"| {row} | " + " | ".join(extra[table, row, L] for L in args.latencies) + " |")
     none, naive, rtc = (r[0] for r in LATENCY_ROWS[:3])
     for L in args.latencies:
         cost = results[none, 0] - results[none, L] if 0 in args.latencies else float("nan")
@@ -414,68 +422,12 @@ def part_latency(args):
                   f"{share(naive)}; best in-painting row: {best} ({share(best)}).")
     if args.plot:                                       # python docs/figures.py --latency_table=... draws it
         os.makedirs(os.path.dirname(os.path.abspath(args.plot)), exist_ok=True)
+        n = args.episodes * len(args.seeds)                 # episodes behind each point, pooled over seeds
+        counts = {L: [round(results[k, L] * n) for k in (none, naive, rtc)] for L in args.latencies}
         with open(args.plot, "w") as f:
-            json.dump({L: [results[none, L], results[naive, L], results[rtc, L]] for L in args.latencies}, f)
+            json.dump({"world": args.world, "seeds": args.seeds, "episodes": n,
+                       "rows": ["no RTC", "naive", "RTC"], "successes": counts}, f)
         print(f"\n(table written to {args.plot} for docs/figures.py)")
-
-
-# ---- 2a. where real-time chunking loses: the executed actions against the expert, by position in the chunk
-# ----
-def rtc_trace(args, model, seeds, latency, rtc):
-    """Closed loop on `seeds` with rtc at `latency`: each executed action's distance to the clean expert's
-    action from the same state, by how many steps after its chunk took over it ran, and each episode's end
-    ('parked': a timeout at rest within two target radii of the goal's centre)."""
-    envs = [reach2d.Reach2D(world=args.world) for _ in seeds]
-    obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
-    policy = TBDPolicy(model, H_a=args.latency_H_a, latency=latency, rtc=rtc, **args.decode)
-    done = [False] * len(envs)
-    err = {}                                                # position in the chunk -> [distances]
-    ends = [None] * len(envs)
-    t = 0
-    while not all(done):
-        actions = policy.select_action(to_batch(obs, args.device)).float().cpu().numpy()
-        pos = t % policy.H_a                    # every chunk runs H_a actions: 0 is a new chunk's first
-        for i, env in enumerate(envs):
-            if done[i]:
-                continue
-            err.setdefault(pos, []).append(float(np.linalg.norm(actions[i] - env.expert())))
-            obs[i], _, term, trunc, info = env.step(actions[i])
-            if term or trunc:
-                done[i] = True
-                near = np.linalg.norm(env.goal - env.pos) < 2 * reach2d.R_TARGET   # at rest, short of it?
-                parked = near and np.linalg.norm(env.vel) < reach2d.V_STOP
-                touched = "touched" if info["touched_distractor"] else "parked" if parked else "timeout"
-                ends[i] = "success" if info["is_success"] else touched
-        t += 1
-    return err, ends
-
-
-def part_rtc_diagnosis(args):
-    """At each latency, naive switching against RTC on the same checkpoints and seeds: success, how failures
-    end, and the executed actions' distance to the expert by position in the chunk (0: the first action of a
-    new chunk, after the `latency` actions that ran while it was computed)."""
-    models = [m for m in (train_run(args, {}, args.budget, s)[0] for s in args.seeds) if m is not None]
-    H = args.latency_H_a
-    print(f"\n### Where RTC loses to naive switching ({args.world}, H_a = {H}, training seeds {args.seeds}, "
-          f"{args.episodes} episodes each; action error: mean distance to the expert's action, arena "
-          "units)\n")
-    positions = " ".join(map(str, range(H)))
-    print(f"| latency | rule | success | timeouts (at rest within 2 target radii) / touched | error at chunk "
-          f"positions {positions} |")
-    print("|---|---|---|---|---|")
-    for L in [L for L in args.latencies if L > 0]:
-        for rtc in ("naive", "rtc"):
-            errs = {}
-            ends = []
-            for m in models:
-                e, en = rtc_trace(args, m, list(range(args.episodes)), L, rtc)
-                ends += en
-                for k, v in e.items():
-                    errs.setdefault(k, []).extend(v)
-            row = " ".join(f"{np.mean(errs[k]):.4f}" for k in range(H) if k in errs)
-            parked = ends.count("parked")
-            ended = f"{ends.count('timeout') + parked} ({parked}) / {ends.count('touched')}"
-            print(f"| {L} | {rtc} | {ends.count('success') / len(ends):.1%} | {ended} | {row} |", flush=True)
 
 
 # ---- 5. training: the recipe over seeds ------------------------------------------------------------
@@ -611,9 +563,8 @@ def formed_at(log_path, miss=5):
 
 DETOUR_ONLY = ("detour",)              # parts that need the obstacle
 PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, "detour": part_detour,
-         "latency": part_latency, "rtc_diagnosis": part_rtc_diagnosis, "training": part_training,
-         "paper_recipe": part_paper_recipe, "robustness": part_robustness, "demos": part_demos,
-         **bench_speed.PARTS}
+         "latency": part_latency, "training": part_training, "paper_recipe": part_paper_recipe,
+         "robustness": part_robustness, "demos": part_demos, **bench_rtc.PARTS, **bench_speed.PARTS}
 
 
 def parse_decode(text):
@@ -673,7 +624,8 @@ def main(argv=None):
         raise SystemExit(f"--world={args.world!r} is not one of {reach2d.WORLDS}")
     args.decode = parse_decode(args.decode)
     args.device = pick_device(args.device)
-    args.default_model = lambda: train_run(args, {}, args.budget)[0]      # the speed parts time it
+    # the default checkpoint of a training seed: what the timing parts and the RTC diagnosis run
+    args.default_model = lambda seed=0: train_run(args, {}, args.budget, seed)[0]
     unknown = set(args.part.split(",")) - set(PARTS)
     if unknown:
         raise SystemExit(f"unknown part(s) {sorted(unknown)}; choose from {', '.join(PARTS)}")

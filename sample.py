@@ -126,18 +126,25 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
     """Run one episode per seed, all in one batch, and return (successes, per-episode success list).
     `outcomes` (a dict) receives how each failure ended: 'touched' (a distractor), 'obstacle' (detour
     world) or 'timeout', with the final distance to the named target; the chunks planned and their
-    denoising and grounding passes; and, on the detour world, under 'side_switches', how often a new chunk
-    passed the obstacle on the other side than the chunk before."""
+    denoising and grounding passes; on the detour world, under 'side_switches', how often a new chunk
+    passed the obstacle on the other side than the chunk before; and each episode's executed actions
+    ('actions', [T_i, D_a] each) with the steps at which a new chunk's first action runs ('boundaries':
+    a chunk planned at step t takes over at t + latency, once the queued actions have run)."""
     envs = [reach2d.Reach2D(max_steps, perturb, world, start_offset) for _ in seeds]
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
     done, success = [False] * len(envs), [False] * len(envs)
     sides, switches = [0] * len(envs), 0
     counts = {"chunks": 0, "passes": 0, "grounding_passes": 0}
+    executed = [[] for _ in envs]
+    boundaries = []
     policy.reset()
+    t = 0
     while not all(done):
         before = policy.last_chunk()
         actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
         chunk = policy.last_chunk()
+        if chunk is not before and before is not None:                   # a re-plan: when does it take over?
+            boundaries.append(t + getattr(policy, "latency", 0))     # a LeRobot policy: no delay
         if chunk is not before:                                          # a new chunk: count its passes
             counts["chunks"] += 1
             counts["passes"] += chunk["passes"]
@@ -151,15 +158,38 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
         for i, env in enumerate(envs):
             if done[i]:
                 continue
+            executed[i].append(actions[i])
             obs[i], _, terminated, truncated, info = env.step(actions[i])
             done[i], success[i] = terminated or truncated, info["is_success"]
             if done[i] and outcomes is not None:
                 end = ("success" if success[i] else "obstacle" if info.get("hit_obstacle") else
                        "touched" if info["touched_distractor"] else "timeout")
                 outcomes.setdefault(end, []).append(float(np.linalg.norm(env.pos - env.goal)))
+        t += 1
     if outcomes is not None:
-        outcomes.update(counts, side_switches=switches)
+        outcomes.update(counts, side_switches=switches, actions=[np.stack(a) for a in executed],
+                        boundaries=boundaries)
     return sum(success), success
+
+
+def boundary_continuity(actions, boundaries):
+    """How much the executed action changes where a new chunk takes over, against inside a chunk
+    (real-time chunking's promise, Black et al.): actions, one [T_i, D_a] array per episode; boundaries,
+    the steps at which a new chunk's first action runs. -> the mean change |a_t - a_{t-1}| at boundary
+    steps, at the other steps, and the mean over episodes of each one's largest boundary change (nan where
+    no episode has a step of that kind)."""
+    at = set(boundaries)
+    jumps, inner, largest = [], [], []
+    for a in actions:
+        change = np.linalg.norm(np.diff(a, axis=0), axis=-1)             # [T_i - 1]: step t against t - 1
+        is_boundary = np.array([t + 1 in at for t in range(len(change))], dtype=bool)
+        jumps += list(change[is_boundary])
+        inner += list(change[~is_boundary])
+        if is_boundary.any():
+            largest.append(change[is_boundary].max())
+    mean = lambda xs: float(np.mean(xs)) if xs else float("nan")
+    return {"boundary_change": mean(jumps), "inner_change": mean(inner),
+            "largest_boundary_change": mean(largest)}
 
 
 def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0,
@@ -215,7 +245,8 @@ def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", 
             # how the failures ended
             "touched": len(outcomes.get("touched", [])), "timeout": len(timeouts),
             "timeout_near": sum(d < 2 * reach2d.R_TARGET for d in timeouts), "world": world,
-            "obstacle": len(outcomes.get("obstacle", [])), "side_switches": outcomes["side_switches"]}
+            "obstacle": len(outcomes.get("obstacle", [])), "side_switches": outcomes["side_switches"],
+            **boundary_continuity(outcomes["actions"], outcomes["boundaries"])}
 
 
 @torch.no_grad()

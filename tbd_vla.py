@@ -593,7 +593,7 @@ class TBDVLA(nn.Module):
         return self.ground_loss(out, h[:, :n_prompt], labels, reduction)
 
     def action_loss(self, h, u, masked, reduction="mean"):
-        """Eq. 1's loss on the noisy stream's states h [N, K*B, d] (and each block's, to log)."""
+        """The loss displayed after Eq. 1, on the noisy stream's h [N, K*B, d] (and per block)."""
         target = soft_bin_targets(u, self.cfg.N_b, self.cfg.target_sigma)  # [N, K*B, N_b]
         logits = self.bin_logits(h)  # [N, K*B, N_b]
         loss = masked_cross_entropy(logits, target, masked, reduction)

@@ -2,14 +2,16 @@
 
     python docs/figures.py            # writes docs/mask.png (the default config's layout)
     python docs/figures.py --P=6 --K=3 --B=2 --out=/tmp/mask.png   # a small layout, easier to read
-    python docs/figures.py --curve=runs/s0.log,runs/s1.log,runs/s2.log   # docs/training_curve.png
+    python docs/figures.py --curve=runs/s0.log,runs/s1.log --curve_labels="seed 0,seed 1"   # the curve
+    python docs/figures.py --curve_table=docs/training_curve.json      # the same from a table of its points
     python docs/figures.py --latency_table=runs/latency.json      # docs/latency.png (bench.py --part=latency)
 
-A curve is read from the EVAL lines of `python train.py --eval_interval=500` logs (success on the held-out
-seeds against seconds of training, evaluations excluded). The rollout GIFs come from `sample.py --gif`;
+A curve is read from the EVAL lines of `python train.py --eval_interval=300` logs (success on the held-out
+seeds against training steps). The rollout GIFs come from `sample.py --gif`;
 the latency GIF runs naive switching and RTC side by side on the same episodes:
 
     python docs/figures.py --latency_gif=runs/detour/ckpt.pt --world=detour --latency=4 --gif_seeds=0,1
+    python docs/figures.py --continuity=runs/s0/ckpt.pt --world=reach2d --latency=4 --seed=0  # continuity.png
 """
 import json
 import os
@@ -69,34 +71,45 @@ def draw_mask(P, K, B, path, cell=None):
     return L
 
 
-def draw_curve(logs, path, W=640, H=400):
-    """Success against training seconds, one line per log (its EVAL lines), with a 98% guide line."""
-    runs = []
-    for log in logs:
+def read_curves(logs, labels):
+    """{label: [(step, success), ...]} from the EVAL lines of train.py logs (--eval_interval=N)."""
+    names = labels.split(",") if labels else [os.path.splitext(os.path.basename(log))[0] for log in logs]
+    if len(names) != len(logs):
+        raise SystemExit(f"--curve_labels names {len(names)} curves for {len(logs)} logs")
+    curves = {}
+    for name, log in zip(names, logs):
         evals = [json.loads(line[5:]) for line in open(log) if line.startswith("EVAL ")]
         if not evals:
-            raise SystemExit(f"{log} has no EVAL lines (train with --eval_interval=500)")
-        runs.append([(0.0, 0.0)] + [(e["train_seconds"], e["success_rate"]) for e in evals])
-    x_max = max(t for run in runs for t, _ in run) * 1.05
+            raise SystemExit(f"{log} has no EVAL lines (train with --eval_interval=300)")
+        curves[name] = [(e["iter"], e["success_rate"]) for e in evals]
+    return curves
+
+
+def draw_curve(curves, path, title, W=640, H=400):
+    """Success against training steps, one line per run {label: [(step, success), ...]}, a 98% guide."""
+    runs = {name: [(0, 0.0)] + [tuple(p) for p in points] for name, points in curves.items()}
+    x_max = max(step for run in runs.values() for step, _ in run)
     img = Image.new("RGB", (W, H), "white")
     d = draw_on(img)
-    x0, y0, x1, y1 = 60, 30, W - 20, H - 50
-    px = lambda t: x0 + (x1 - x0) * t / x_max
+    x0, y0, x1, y1 = 110, 40, W - 50, H - 60       # margins for the y label, "100%" and the guide's label
+    px = lambda step: x0 + (x1 - x0) * step / x_max
     py = lambda s: y1 - (y1 - y0) * s
     d.rectangle([x0, y0, x1, y1], outline="black")
     for s in (0.0, 0.25, 0.5, 0.75, 1.0):
-        d.text((x0 - 40, py(s) - 6), f"{s:.0%}", fill="black")
-    for t in range(0, int(x_max) + 1, 60):
-        d.text((px(t) - 10, y1 + 6), f"{t}s", fill="black")
+        d.text((x0 - 42, py(s) - 7), f"{s:.0%}", fill="black")
+    tick = 600 if x_max > 2400 else 300
+    for step in range(0, x_max + 1, tick):
+        d.text((px(step) - 12, y1 + 6), str(step), fill="black")
+    d.text(((x0 + x1) // 2 - 40, y1 + 26), "training step", fill="black")
+    d.text((8, (y0 + y1) // 2 - 7), "success", fill="black")
     d.line([(x0, py(0.98)), (x1, py(0.98))], fill=(180, 180, 180))
-    d.text((x1 - 30, py(0.98) - 14), "98%", fill=(120, 120, 120))
+    d.text((x1 + 6, py(0.98) - 7), "98%", fill=(120, 120, 120))           # outside the box: never covered
     colours = [(70, 110, 170), (200, 110, 50), (60, 150, 90), (150, 60, 150), (40, 40, 40), (190, 60, 60)]
-    for i, (log, run) in enumerate(zip(logs, runs)):
+    for i, (name, run) in enumerate(runs.items()):
         rgb = colours[i % len(colours)]
-        d.line([(px(t), py(s)) for t, s in run], fill=rgb, width=2)
-        d.text((x0 + 10, y0 + 10 + 14 * i), os.path.splitext(os.path.basename(log))[0], fill=rgb)
-    d.text((x0, 8), "success on held-out seeds 0-199 against seconds of training (evaluations excluded)",
-           fill="black")
+        d.line([(px(step), py(s)) for step, s in run], fill=rgb, width=2)
+        d.text((x1 - 90, y1 - 20 - 16 * (len(runs) - 1 - i)), name, fill=rgb)   # legend, bottom right
+    d.text((x0, 12), title, fill="black")
     img.save(path)
 
 
@@ -178,27 +191,78 @@ def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
     return gaps
 
 
-def draw_latency(results, path, size=(420, 300)):
-    """Success against latency, one line per mode: results {latency: [no RTC, naive, RTC]} (the table
-    that `python bench.py --part=latency` writes)."""
+def continuity_traces(ckpt, seed, latency, world="reach2d", H_a=8, rules=("naive", "rtc")):
+    """{rule: (actions [T, D_a], boundaries)}: one held-out episode under each rule at `latency`, through
+    sample.evaluate (the steps at which a new chunk's first action runs are its boundaries)."""
+    from policy import TBDPolicy
+    from sample import evaluate, load_checkpoint
+    model, _ = load_checkpoint(ckpt)
+    out = {}
+    for rule in rules:
+        outcomes = {}
+        evaluate(TBDPolicy(model.eval(), H_a=H_a, latency=latency, rtc=rule), [seed], outcomes=outcomes,
+                 world=world)
+        out[rule] = (outcomes["actions"][0], outcomes["boundaries"])
+    return out
+
+
+def draw_continuity(traces, path, title, W=640, panel=170):
+    """One panel per rule: each action component against the step, a grey line where a new chunk takes
+    over (its first executed action), so a jump at a chunk boundary shows as a step at a grey line."""
+    img = Image.new("RGB", (W, 30 + len(traces) * (panel + 40)), "white")
+    d = draw_on(img)
+    d.text((60, 6), title, fill="black")
+    T = max(len(a) for a, _ in traces.values())
+    top = max(float(abs(a).max()) for a, _ in traces.values()) or 1.0
+    for k, (rule, (actions, boundaries)) in enumerate(traces.items()):
+        x0, y0, x1 = 60, 48 + k * (panel + 40), W - 20
+        y1 = y0 + panel
+        px = lambda t: x0 + (x1 - x0) * t / max(1, T - 1)
+        py = lambda v: (y0 + y1) / 2 - (y1 - y0) / 2 * v / top
+        d.rectangle([x0, y0, x1, y1], outline="black")
+        for b in boundaries:
+            if b < len(actions):
+                d.line([(px(b), y0), (px(b), y1)], fill=(200, 200, 200))
+        for i, rgb in enumerate(((70, 110, 170), (200, 110, 50))[:actions.shape[1]]):
+            d.line([(px(t), py(v)) for t, v in enumerate(actions[:, i])], fill=rgb, width=2)
+        d.text((x0, y0 - 18), f"{'RTC (hard in-painting)' if rule == 'rtc' else rule}: action x (blue), "
+               "y (orange); grey: a new chunk takes over", fill="black")
+        d.text((x0 - 50, py(top) - 7), f"{top:.3f}", fill="black")
+        d.text((x0 - 50, py(-top) - 7), f"{-top:.3f}", fill="black")
+        d.text((x1 - 40, y1 + 4), f"step {T - 1}", fill="black")
+    img.save(path)
+
+
+def draw_latency(table, path, size=(520, 360)):
+    """Success against latency, one line per mode, each point with its 95% Wilson interval: the table
+    that `python bench.py --part=latency --plot=F` writes (world, seeds, episodes per point, successes)."""
+    from sample import wilson_interval
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     img = Image.new("RGB", size, "white")
     d = draw_on(img)
-    x0, y0, x1, y1 = 50, 20, size[0] - 20, size[1] - 40
+    x0, y0, x1, y1 = 115, 50, size[0] - 20, size[1] - 50
     d.rectangle([x0, y0, x1, y1], outline="black")
-    Ls = sorted(results)
+    successes = {int(L): counts for L, counts in table["successes"].items()}
+    n = table["episodes"]
+    Ls = sorted(successes)
     px = lambda L: x0 + (x1 - x0) * (L - Ls[0]) / max(1, Ls[-1] - Ls[0])
     py = lambda s: y1 - (y1 - y0) * s
-    for s in (0, 0.5, 1):
-        d.text((8, py(s) - 6), f"{s:.0%}", fill="black")
+    for s in (0, 0.25, 0.5, 0.75, 1):
+        d.text((x0 - 42, py(s) - 7), f"{s:.0%}", fill="black")
     for L in Ls:
         d.text((px(L) - 3, y1 + 6), str(L), fill="black")
-    d.text(((x0 + x1) // 2 - 40, size[1] - 18), "latency (steps)", fill="black")
-    for i, (name,
-            rgb) in enumerate((("no RTC", (200, 40, 40)), ("naive", (230, 150, 0)), ("RTC", (30, 120, 220)))):
-        pts = [(px(L), py(results[L][i])) for L in Ls]
-        d.line(pts, fill=rgb, width=2)
-        d.text((x0 + 8, y1 - 48 + 14 * i), name, fill=rgb)               # legend, bottom left
+    d.text(((x0 + x1) // 2 - 50, y1 + 24), "latency (steps)", fill="black")
+    d.text((8, (y0 + y1) // 2 - 7), "success", fill="black")
+    seeds = ", ".join(str(s) for s in table["seeds"])
+    d.text((x0, 8), f"{table['world']}: success against latency, training seeds {seeds}", fill="black")
+    d.text((x0, 26), f"{n} episodes a point, 95% Wilson intervals", fill="black")
+    colours = ((200, 40, 40), (230, 150, 0), (30, 120, 220))
+    for i, (name, rgb) in enumerate(zip(table["rows"], colours)):
+        d.line([(px(L), py(successes[L][i] / n)) for L in Ls], fill=rgb, width=2)
+        for L in Ls:
+            low, high = wilson_interval(successes[L][i], n)
+            d.line([(px(L) + 2 * (i - 1), py(low)), (px(L) + 2 * (i - 1), py(high))], fill=rgb, width=1)
+        d.text((x0 + 8, y1 - 52 + 15 * i), name, fill=rgb)               # legend, bottom left
     img.save(path)
 
 
@@ -209,10 +273,15 @@ CONFIG = dict(
     B=TBDConfig().m * TBDConfig().D_a,                   # tokens per block
     out="",                  # default: docs/mask.png, or docs/training_curve.png with --curve
     curve="",                # comma-separated train.py logs: draw the training curve instead
+    curve_labels="",         # --curve: a legend name per log, comma-separated (default: the file names)
+    curve_table="",          # or a JSON {"title": ..., "curves": {label: [[step, success], ...]}}
+    curve_title="success on held-out seeds 0-199 against training steps",   # --curve: the title
     latency_gif="",          # a checkpoint: draw docs/latency.gif (naive against RTC) instead
-    world="detour",          # --latency_gif: the world
-    latency=4,               # --latency_gif: the delay, in environment steps
+    world="detour",          # --latency_gif, --continuity: the world
+    latency=4,               # --latency_gif, --continuity: the delay, in environment steps
     latency_table="",        # bench.py --part=latency's runs/latency.json: draw docs/latency.png instead
+    continuity="",           # a checkpoint: draw docs/continuity.png (one episode's actions, naive and RTC)
+    seed=0,                  # --continuity: the held-out episode seed
     gif_seeds="0,1",         # --latency_gif: comma-separated held-out episode seeds
 )
 # ------------------------------------------------------------------------------------------------------------
@@ -229,14 +298,25 @@ def main(argv=None):
         draw_latency_gif(a.latency_gif, out, [int(x) for x in a.gif_seeds.split(",")], a.latency, a.world)
         print(f"wrote {out}")
         return
-    if a.latency_table:
-        out = a.out or os.path.join(here, "latency.png")
-        draw_latency({int(k): v for k, v in json.load(open(a.latency_table)).items()}, out)
+    if a.continuity:
+        out = a.out or os.path.join(here, "continuity.png")
+        traces = continuity_traces(a.continuity, a.seed, a.latency, a.world)
+        title = f"{a.world}, held-out episode {a.seed}, latency {a.latency}, H_a = 8: the executed actions"
+        draw_continuity(traces, out, title)
         print(f"wrote {out}")
         return
-    if a.curve:
+    if a.latency_table:
+        out = a.out or os.path.join(here, "latency.png")
+        draw_latency(json.load(open(a.latency_table)), out)
+        print(f"wrote {out}")
+        return
+    if a.curve or a.curve_table:
         out = a.out or os.path.join(here, "training_curve.png")
-        draw_curve(a.curve.split(","), out)
+        if a.curve_table:
+            table = json.load(open(a.curve_table))
+            draw_curve(table["curves"], out, table["title"])
+        else:
+            draw_curve(read_curves(a.curve.split(","), a.curve_labels), out, a.curve_title)
         print(f"wrote {out}")
         return
     out = a.out or os.path.join(here, "mask.png")

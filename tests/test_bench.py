@@ -16,7 +16,8 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
     out = r.stdout
     for title in ("Design choices", "Latency and real-time chunking", "Inference speed breakdown",
                   "Cost growth", "Training: success against steps", "Robustness", "Recorded demonstrations",
-                  "One default training step, side by side", "Where RTC loses to naive switching"):
+                  "One default training step, side by side", "Where RTC loses to naive switching",
+                  "Continuity at chunk boundaries"):
         assert title in out, title
     design = [l for l in out.split("### Design choices")[1].split("###")[0].splitlines()
               if l.startswith("| m=")]
@@ -29,10 +30,13 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
                         f"--out={tmp_path / 'lat.png'}"], cwd=ROOT, env=ROOT_ENV, capture_output=True,
                        text=True)
     assert r.returncode == 0 and (tmp_path / "lat.png").stat().st_size > 0, r.stderr
-    latency = [l for l in out.split("### Latency")[1].split("###")[0].splitlines() if l.startswith("| ")
-               and "lat=" not in l]
+    section = out.split("### Latency")[1].split("###")[0]
+    rows = lambda text: [l.split("|")[1].strip() for l in text.splitlines() if l.startswith("| ")
+                         and "lat=" not in l]
+    success, continuity = section.split("Continuity at chunk boundaries")
     from bench import LATENCY_ROWS                    # none, naive, RTC x freeze, soft, training-time RTC
-    assert len(latency) == len(LATENCY_ROWS)
+    assert rows(success) == [r[0] for r in LATENCY_ROWS]
+    assert rows(continuity) == rows(success)          # the same rules, the boundary changes of each
     robust = [l for l in out.split("### Robustness")[1].split("###")[0].splitlines() if l.startswith("| ")
               and "level" not in l]
     # every perturbation type, phrasing too

@@ -1,4 +1,4 @@
-"""Masked block-diffusion training: the forward process and the loss over masked tokens only (Eq. 1-2)."""
+"""Masked block-diffusion training: the forward process (Eq. 1) and the loss over masked tokens only."""
 import torch
 from hypothesis import given, settings, strategies as st
 

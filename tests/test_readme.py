@@ -26,3 +26,28 @@ def test_the_readme_is_a_front_door_gif_commands_and_results_first_and_no_commit
     commit = r"\b(?=[0-9a-f]*[0-9])(?=[0-9a-f]*[a-f])[0-9a-f]{7,40}\b"       # hex with a digit and a letter
     hashes = [line for line in lines if re.search(commit, line)]
     assert not hashes, hashes                          # commits live in docs/results.md
+
+
+def _shown(x):
+    """A percentage as the README prints it: one decimal, 100 without one."""
+    return "100" if round(x, 1) == 100 else f"{x:.1f}"
+
+
+def test_every_pooled_rate_and_interval_in_the_readme_is_what_its_per_seed_counts_give():
+    from sample import wilson_interval
+    text = open(f"{ROOT}/README.md", encoding="utf-8").read()
+    cell = r"\*\*([\d.]+)%\*\* \[([\d.]+), ([\d.]+)\] \(([\d.]+(?: / [\d.]+)+)\)"
+    checked = 0
+    for table in re.findall(r"(?:^\|.*\n)+", text, re.M):
+        # per seed: 200 episodes a block in the headline table; 5 tasks x 50 in Meta-World's
+        n = 250 if "5 tasks x 50" in table.splitlines()[0] else 200
+        for pooled, lo, hi, seeds in re.findall(cell, table):
+            rates = [float(r) for r in seeds.split(" / ")]
+            counts = [round(r * n / 100) for r in rates]                   # each rate is whole episodes
+            assert [_shown(100 * c / n) for c in counts] == [_shown(r) for r in rates], seeds
+            total = len(counts) * n
+            low, high = wilson_interval(sum(counts), total)
+            assert (pooled, lo, hi) == (_shown(100 * sum(counts) / total), _shown(100 * low),
+                                        _shown(100 * high)), (pooled, lo, hi, seeds)
+            checked += 1
+    assert checked >= 8, checked

@@ -98,13 +98,13 @@ def test_the_data_modules_import_each_other_without_a_circle():
 
 
 def test_bench_imports_nothing_from_the_tests_and_the_tests_of_the_method_nothing_from_bench():
-    for name in ("bench.py", "bench_speed.py"):
+    for name in ("bench.py", "bench_rtc.py", "bench_speed.py"):
         text = open(f"{ROOT}/{name}", encoding="utf-8").read()
         assert not re.search(r"\btests\b.*sys\.path|import (test_|conftest)|from (test_|conftest)", text)
         assert not any(n.startswith(("test_", "conftest", "tests")) for n in imports(f"{ROOT}/{name}"))
     for path in glob.glob(f"{ROOT}/tests/test_*.py"):
         if not path.endswith("test_bench.py"):                  # the benchmark's own tests
-            assert not {n.split(".")[0] for n in imports(path)} & {"bench", "bench_speed"}, path
+            assert not {n.split(".")[0] for n in imports(path)} & {"bench", "bench_rtc", "bench_speed"}, path
 
 
 def test_no_python_line_is_over_110_characters_and_bench_stays_under_700_lines():
