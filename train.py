@@ -232,8 +232,8 @@ def final_evaluation(model, it, train_seconds, dev):
 
 
 def metaworld_evaluation(model, a, dev):
-    """A Meta-World file: success per task over the unseen test configurations (data/metaworld.evaluate,
-    metaworld.EVAL_EPISODES a task), written to out_dir/eval_metaworld.json."""
+    """A Meta-World file: success per task over both blocks of unseen configurations (metaworld.evaluate,
+    EVAL_EPISODES a task), written to out_dir/eval_metaworld.json ({"test": ..., "test2": ...})."""
     from data import metaworld
     ok, why = metaworld.available()
     if not ok:
@@ -241,10 +241,14 @@ def metaworld_evaluation(model, a, dev):
         return None
     texts = set(str(t) for t in np.unique(a["task"]))
     tasks = tuple(t for t, text in metaworld.TASKS.items() if text in texts)
-    r = metaworld.evaluate(TBDPolicy(model.eval()), tasks, device=dev, image_size=model.cfg.image_size)
-    lo, hi = r["pooled_ci95"]
-    print(f"eval: mean success over {len(tasks)} Meta-World tasks {r['mean_success']:.1%} (pooled 95% CI "
-          f"{lo:.1%}-{hi:.1%}), {r['chunk_ms_median']:.1f} ms per chunk")
+    r = {}
+    for split in metaworld.EVAL_SEEDS:                    # 'test', then the second block 'test2'
+        r[split] = metaworld.evaluate(TBDPolicy(model.eval()), tasks, device=dev, split=split,
+                                      image_size=model.cfg.image_size)
+        lo, hi = r[split]["pooled_ci95"]
+        print(f"eval ({split}): mean success over {len(tasks)} Meta-World tasks "
+              f"{r[split]['mean_success']:.1%} (pooled 95% CI {lo:.1%}-{hi:.1%}), "
+              f"{r[split]['chunk_ms_median']:.1f} ms per chunk")
     with open(os.path.join(out_dir, "eval_metaworld.json"), "w") as f:
         json.dump(r, f, indent=2)
     return r

@@ -8,12 +8,17 @@ project's `.npz` episode format (data/episodes.py).
 Which configurations (a task's goal and object positions, its `rand_vec`):
 - demonstrations: the 50 training configurations of `metaworld.MT1(task, seed=0)`, episode e on
   configuration e % 50, the reset seeded by e;
-- evaluation: the 50 test configurations of `metaworld.ML1(task, seed=0)`, Meta-World's own held-out set,
-  drawn by another generator than the training ones, so no demonstration used them, with reset seeds from
-  EVAL_SEED on, which no demonstration drew. ML1 hides the goal from its test observations; here it stays in
-  the state, as in the demonstrations. Unseen is not far: the nearest training configuration of a test one
-  (`unseen_margin`, the smallest over the 50) lies 23 mm off for reach and pick-place, 11 mm for push, 0.8 mm
-  for button-press, and 0.02 mm for drawer-open, whose configuration is one number (the drawer's x).
+- evaluation, block 1 (split 'test'): the 50 test configurations of `metaworld.ML1(task, seed=0)`,
+  Meta-World's own held-out set, drawn by another generator than the training ones, so no demonstration
+  used them, with reset seeds from EVAL_SEEDS['test'] on, which no demonstration drew;
+- evaluation, block 2 (split 'test2'): the 50 test configurations of `metaworld.ML1(task, seed=1)`, another
+  draw of the same held-out sets, none of them a training or a block-1 configuration, resets from
+  EVAL_SEEDS['test2'] on.
+ML1 hides the goal from its test observations; here it stays in the state, as in the demonstrations. Unseen
+is not far: the nearest training configuration of a block-1 one (`unseen_margin`, the smallest over the 50)
+lies 23 mm off for reach and pick-place, 11 mm for push, 0.8 mm for button-press, and 0.02 mm for
+drawer-open, whose configuration is one number (the drawer's x); of a block-2 one 16 / 4.8 / 16 / 1.4 /
+0.05 mm.
 
 One rollout for every policy (`rollout`, `evaluate`): this project's checkpoints and LeRobot's (ACT, Diffusion
 Policy, tbd_vla) run the same episodes through the same calls; `python -m data.metaworld` records the
@@ -44,7 +49,9 @@ TASKS = {                                          # task -> the instruction, as
 CAMERA = "corner"
 IMAGE_SIZE = 64
 MAX_STEPS = 500                                    # Meta-World's own cap
-EVAL_SEED = 1_000_000                              # evaluation resets are seeded from here (demos: 0..)
+EVAL_SEEDS = {"test": 1_000_000, "test2": 2_000_000}   # evaluation resets, block by block (demos: 0..)
+EVAL_SEED = EVAL_SEEDS["test"]
+SPLITS = {"train": ("MT1", 0), "test": ("ML1", 0), "test2": ("ML1", 1)}   # split -> (benchmark, its seed)
 
 
 def available():
@@ -59,17 +66,18 @@ def available():
 
 def configurations(task, split):
     """The task's 50 configurations (metaworld Task objects), goal observable: split 'train' (MT1's, the
-    demonstrations') or 'test' (ML1's held-out ones, evaluation's)."""
+    demonstrations'), 'test' or 'test2' (the held-out ones of ML1 at seed 0 or 1: evaluation's blocks)."""
     import metaworld
     from metaworld.types import Task
     if task not in TASKS:
         raise ValueError(f"task {task!r} is not one of {list(TASKS)}")
-    if split not in ("train", "test"):
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
-    if split == "train":
-        tasks = metaworld.MT1(task, seed=0).train_tasks
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+    benchmark, seed = SPLITS[split]
+    if benchmark == "MT1":
+        tasks = metaworld.MT1(task, seed=seed).train_tasks
     else:
-        tasks = metaworld.ML1(task, seed=0).test_tasks
+        tasks = metaworld.ML1(task, seed=seed).test_tasks
     out = []
     for t in tasks:
         data = dict(pickle.loads(t.data), partially_observable=False)        # the goal stays in the state
@@ -81,10 +89,11 @@ def rand_vecs(task, split):
     return np.stack([pickle.loads(t.data)["rand_vec"] for t in configurations(task, split)])
 
 
-def unseen_margin(task):
-    """The smallest distance between a test configuration and a training one (goal and object positions)."""
-    train = rand_vecs(task, "train")
-    test = rand_vecs(task, "test")
+def unseen_margin(task, split="test", other="train"):
+    """The smallest distance between a configuration of `split` and one of `other` (goal and object
+    positions)."""
+    train = rand_vecs(task, other)
+    test = rand_vecs(task, split)
     return float(np.linalg.norm(test[:, None] - train[None], axis=-1).min())
 
 
@@ -189,17 +198,18 @@ EVAL_EPISODES = 50                                 # per task: each of the 50 te
 
 
 def rollout(policy, task, episodes=EVAL_EPISODES, device="cpu", image_size=IMAGE_SIZE, camera=CAMERA,
-            seed_offset=EVAL_SEED, max_steps=MAX_STEPS, batch=25):
+            split="test", max_steps=MAX_STEPS, batch=25):
     """Closed loop on unseen episodes of one task, the same code for every policy: this project's
     TBDPolicy, or a LeRobot policy between its processors (lerobot_plugin/evaluate.Processed). Each step
     the policy gets LeRobot's batch (sample.to_batch) and returns one action per episode; `batch`
-    episodes run at a time, in lockstep. Episode i: test configuration i % 50, reset seed seed_offset + i.
-    Returns [(success, steps)] per episode."""
+    episodes run at a time, in lockstep. Episode i: configuration i % 50 of the evaluation block `split`,
+    reset seed EVAL_SEEDS[split] + i. Returns [(success, steps)] per episode."""
     from sample import to_batch
-    worlds = [MetaWorld(task, "test", image_size, camera, max_steps) for _ in range(min(batch, episodes))]
+    worlds = [MetaWorld(task, split, image_size, camera, max_steps) for _ in range(min(batch, episodes))]
+    first = EVAL_SEEDS[split]
     out = []
     for start in range(0, episodes, batch):
-        seeds = range(seed_offset + start, seed_offset + min(episodes, start + batch))
+        seeds = range(first + start, first + min(episodes, start + batch))
         obs = [w.reset(s) for w, s in zip(worlds, seeds)]
         ended = [None] * len(obs)                                    # (success, steps) once it ends
         policy.reset()
@@ -232,14 +242,16 @@ def chunk_ms(policy, task, device="cpu", image_size=IMAGE_SIZE, camera=CAMERA, r
 
 
 def evaluate(policy, tasks=tuple(TASKS), episodes=EVAL_EPISODES, device="cpu", image_size=IMAGE_SIZE,
-             camera=CAMERA, log=print, max_steps=MAX_STEPS):
-    """Success per task over `episodes` unseen episodes (rollout), its Wilson interval, the steps of the
-    successful ones, the mean over the tasks and the time per chunk (chunk_ms, on the first task)."""
+             camera=CAMERA, log=print, max_steps=MAX_STEPS, split="test"):
+    """Success per task over `episodes` unseen episodes of the block `split` (rollout), its Wilson
+    interval, the steps of the successful ones, the mean over the tasks and the time per chunk (chunk_ms,
+    on the first task)."""
     from sample import wilson_interval
-    r = {"tasks": {}, "episodes_per_task": episodes, "image_size": image_size, "camera": camera}
+    r = {"tasks": {}, "episodes_per_task": episodes, "image_size": image_size, "camera": camera,
+         "split": split}
     for task in tasks:
         t0 = time.time()
-        ends = rollout(policy, task, episodes, device, image_size, camera, max_steps=max_steps)
+        ends = rollout(policy, task, episodes, device, image_size, camera, split, max_steps)
         wins = sum(s for s, _ in ends)
         steps = [n for s, n in ends if s]
         r["tasks"][task] = {"successes": wins, "episodes": episodes, "success_rate": wins / episodes,
@@ -279,7 +291,7 @@ def main(argv=None):
     args = {"build": "", "ckpt": "", "lerobot": "", "episodes": EVAL_EPISODES, "tasks": ",".join(TASKS),
             "json": "", "device": "cpu", "episodes_per_task": 100, "image_size": IMAGE_SIZE, "camera": CAMERA,
             "H_a": None, "n_d": None, "decoding": None,                 # None: the checkpoint's
-            "max_steps": MAX_STEPS}
+            "max_steps": MAX_STEPS, "split": "test"}                    # test2: the second block
     argv = sys.argv[1:] if argv is None else argv
     if "-h" in argv or "--help" in argv:
         print(USAGE + "\nkeys (--key=value): " + ", ".join(f"{k}={v!r}" for k, v in args.items()))
@@ -295,10 +307,13 @@ def main(argv=None):
     if decode and not args["ckpt"]:
         raise SystemExit(f"{sorted(decode)}: decoding options of a --ckpt (train.py's), not of --lerobot")
     policy, size = load_policy(args["ckpt"], args["lerobot"], args["device"], **decode)
+    if args["split"] not in EVAL_SEEDS:
+        raise SystemExit(f"--split={args['split']!r}: evaluate on one of {list(EVAL_SEEDS)}")
     r = evaluate(policy, tasks, args["episodes"], args["device"], size, args["camera"],
-                 max_steps=args["max_steps"])
+                 max_steps=args["max_steps"], split=args["split"])
     lo, hi = r["pooled_ci95"]
-    print(f"mean success over {len(tasks)} tasks: {r['mean_success']:.1%} (pooled 95% CI {lo:.1%}-{hi:.1%}), "
+    print(f"{args['split']}: mean success over {len(tasks)} tasks: {r['mean_success']:.1%} (pooled 95% CI "
+          f"{lo:.1%}-{hi:.1%}), "
           f"{r['chunk_ms_median']:.1f} ms per chunk (batch 1)")
     if args["json"]:
         with open(args["json"], "w") as f:
@@ -310,6 +325,7 @@ USAGE = """Record the experts' demonstrations, or evaluate a policy on the unsee
 
     python -m data.metaworld --build=runs/metaworld/demos.npz      # 100 per task, the five tasks
     python -m data.metaworld --ckpt=out/ckpt.pt --json=eval.json   # a train.py checkpoint
+    python -m data.metaworld --ckpt=out/ckpt.pt --split=test2      # the second block of unseen ones
     python -m data.metaworld --lerobot=OUT/checkpoints/last/pretrained_model   # act, diffusion, tbd_vla
 """
 

@@ -41,15 +41,17 @@ def test_a_reset_seed_gives_the_same_scene_and_another_seed_another_configuratio
     assert np.array_equal(a, b) and not np.allclose(a[-3:], c[-3:])  # the goal (last 3) moves
 
 
-def test_no_evaluation_configuration_is_a_demonstrations_one():
+def test_no_evaluation_configuration_is_a_demonstrations_one_nor_the_other_blocks():
     """Distinct, not far: drawer-open's configuration is one number (the drawer's x, 0.2 m of range), which
-    50 training draws cover to a few mm, so its nearest test configuration lies 0.02 mm from a training one;
-    the tasks with 2-D goals and objects keep 0.8-23 mm (data/metaworld.py's docstring)."""
+    50 training draws cover to a few mm, so its nearest test configuration lies 0.01-0.05 mm from a training
+    one; the tasks with 2-D goals and objects keep 0.8-23 mm (data/metaworld.py's docstring)."""
     for task in MW.TASKS:
         train = MW.rand_vecs(task, "train")
-        test = MW.rand_vecs(task, "test")
-        assert train.shape == test.shape == (50, train.shape[1])
-        assert MW.unseen_margin(task) > (1e-6 if task == "drawer-open-v3" else 5e-4), task
+        for split, other in (("test", "train"), ("test2", "train"), ("test2", "test")):
+            assert MW.rand_vecs(task, split).shape == train.shape == (50, train.shape[1])
+            margin = MW.unseen_margin(task, split, other)
+            assert margin > (1e-6 if task == "drawer-open-v3" else 5e-4), (task, split, other, margin)
+    assert list(MW.EVAL_SEEDS) == ["test", "test2"] and min(MW.EVAL_SEEDS.values()) > 100 * 50
 
 
 @pytest.mark.parametrize("task", list(MW.TASKS))
@@ -117,11 +119,43 @@ def test_the_rollout_scores_the_expert_a_success_and_a_still_arm_a_timeout():
     assert MW.rollout(Scripted(), "reach-v3", episodes=2, max_steps=15) == [(False, 15), (False, 15)]
 
 
-def test_rollout_episode_i_runs_test_configuration_i():
-    """Its goal (the state's last 3 values) is the i-th test configuration's, not a training one's."""
+@pytest.mark.parametrize("split", ["test", "test2"])
+def test_rollout_episode_i_runs_configuration_i_of_its_block(split):
+    """Its goal (the state's last 3 values) is the i-th configuration of the block, not a training one's."""
     still = Scripted()
-    MW.rollout(still, "reach-v3", episodes=4, batch=2, max_steps=1)
+    MW.rollout(still, "reach-v3", episodes=4, batch=2, max_steps=1, split=split)
     goals = np.concatenate(still.first)[:, -3:]
-    test = MW.rand_vecs("reach-v3", "test")[:4, -3:]
+    test = MW.rand_vecs("reach-v3", split)[:4, -3:]
     assert np.allclose(goals, test, atol=1e-5)
     assert not np.allclose(goals, MW.rand_vecs("reach-v3", "train")[:4, -3:], atol=1e-3)
+
+
+def test_a_lerobot_policy_runs_the_same_rollout_between_its_processors():
+    """LeRobot's ACT (tiny, untrained) between its own processors, as lerobot_plugin/evaluate.Processed
+    runs every LeRobot checkpoint: the rollout feeds it the same batches, and each step it returns one
+    4-dim action per episode (a still-untrained arm times out)."""
+    pytest.importorskip("lerobot")
+    sys.path.insert(0, f"{ROOT}/lerobot_plugin")
+    from evaluate import Processed
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+    features = {"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
+                "observation.state": PolicyFeature(FeatureType.STATE, (39,))}
+    action = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
+    config = ACTConfig(input_features=features, output_features=action, device="cpu", chunk_size=4,
+                       n_action_steps=4, dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1,
+                       n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None)
+    span = lambda n: {"mean": torch.zeros(n), "std": torch.ones(n), "min": -torch.ones(n),
+                      "max": torch.ones(n)}
+    stats = {"observation.image": {k: v.view(3, 1, 1) for k, v in span(3).items()},
+             "observation.state": span(39), "action": span(4)}
+    pre, post = make_pre_post_processors(config, dataset_stats=stats)
+    policy = Processed(ACTPolicy(config).eval(), pre, post)
+    calls = []
+    original = policy.select_action
+    policy.select_action = lambda batch: calls.append(original(batch)) or calls[-1]
+    assert MW.rollout(policy, "reach-v3", episodes=2, batch=2, max_steps=5) == [(False, 5), (False, 5)]
+    assert len(calls) == 5 and all(a.shape == (2, 4) and torch.isfinite(a).all() for a in calls)
+    assert MW.chunk_ms(policy, "reach-v3", repeats=2) > 0
