@@ -39,6 +39,9 @@ def test_a_reset_seed_gives_the_same_scene_and_another_seed_another_configuratio
     b = world.reset(MW.EVAL_SEED)["observation.state"]
     c = world.reset(MW.EVAL_SEED + 1)["observation.state"]
     assert np.array_equal(a, b) and not np.allclose(a[-3:], c[-3:])  # the goal (last 3) moves
+    # the configuration fixes the scene: seed 50 later is the same episode, so a second evaluation block
+    # needs other configurations (split 'test2'), not other reset seeds
+    assert np.array_equal(a, world.reset(MW.EVAL_SEED + 50)["observation.state"])
 
 
 def test_no_evaluation_configuration_is_a_demonstrations_one_nor_the_other_blocks():
