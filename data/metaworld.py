@@ -92,9 +92,9 @@ def rand_vecs(task, split):
 def unseen_margin(task, split="test", other="train"):
     """The smallest distance between a configuration of `split` and one of `other` (goal and object
     positions)."""
-    train = rand_vecs(task, other)
-    test = rand_vecs(task, split)
-    return float(np.linalg.norm(test[:, None] - train[None], axis=-1).min())
+    mine = rand_vecs(task, split)
+    theirs = rand_vecs(task, other)
+    return float(np.linalg.norm(mine[:, None] - theirs[None], axis=-1).min())
 
 
 class MetaWorld:
