@@ -40,7 +40,7 @@ def part_speed(args):
     """The decoder's speed-ups one at a time on the default checkpoint: decode only the blocks needed,
     then the prefix KV cache (and torch.compile with --compile)."""
     model = args.default_model()
-    env = reach2d.Reach2D()
+    env = reach2d.Reach2D(world=args.world)
     obs = to_batch([env.reset(0)], args.device)
     c = model.cfg
     cached = lambda obs, **kw: decode(model, obs, **kw)
@@ -67,6 +67,15 @@ def part_speed(args):
     print(f"\nDecode-as-needed: {times[0] / times[1]:.2f}x measured; the pass count alone predicts "
           "K/ceil(H_a/m) = "
           f"{K / K_exec:.2f}x.")
+    # exactness of the cache on the held-out first observations, one batch: the same tokens, the same probs
+    held_out = to_batch([env.reset(s) for s in range(args.episodes)], args.device)
+    with torch.no_grad():
+        fast = cached(held_out, horizon=c.H_a)
+        slow = uncached(held_out, horizon=c.H_a)
+    same = (fast["tokens"] == slow["tokens"]).all(dim=1).sum().item()
+    gap = (fast["probs"] - slow["probs"]).abs().max().item()
+    print(f"KV cache against recomputing, the first chunk of held-out seeds 0-{args.episodes - 1}: "
+          f"{same} of {args.episodes} chunks the same tokens; largest |probability difference| {gap:.1e}.")
 
 
 

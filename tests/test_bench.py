@@ -1,4 +1,5 @@
 """bench.py runs end to end on a tiny budget, and its pass column is counted, equal to ceil(H_a/m) * n_d."""
+import re
 import subprocess
 import sys
 
@@ -19,6 +20,8 @@ def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
                   "One default training step, side by side", "Where RTC loses to naive switching",
                   "Continuity at chunk boundaries"):
         assert title in out, title
+    same = re.search(r"(\d+) of (\d+) chunks the same tokens", out)
+    assert same and same[1] == same[2], "the KV cache must give every chunk recomputing gives"
     design = [l for l in out.split("### Design choices")[1].split("###")[0].splitlines()
               if l.startswith("| m=")]
     # m in {1, 4, 16} x n_d in {1, 2, B} x two rules, 2 mode-local
