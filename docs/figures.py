@@ -225,7 +225,8 @@ def draw_continuity(traces, path, title, W=640, panel=170):
                 d.line([(px(b), y0), (px(b), y1)], fill=(200, 200, 200))
         for i, rgb in enumerate(((70, 110, 170), (200, 110, 50))[:actions.shape[1]]):
             d.line([(px(t), py(v)) for t, v in enumerate(actions[:, i])], fill=rgb, width=2)
-        d.text((x0, y0 - 18), f"{'RTC (hard in-painting)' if rule == 'rtc' else rule}: action x (blue), "
+        name = {"rtc": "RTC (hard in-painting)", "none": "no RTC (the stale chunk)"}.get(rule, rule)
+        d.text((x0, y0 - 18), f"{name}: action x (blue), "
                "y (orange); grey: a new chunk takes over", fill="black")
         d.text((x0 - 50, py(top) - 7), f"{top:.3f}", fill="black")
         d.text((x0 - 50, py(-top) - 7), f"{-top:.3f}", fill="black")
@@ -282,6 +283,7 @@ CONFIG = dict(
     latency_table="",        # bench.py --part=latency's runs/latency.json: draw docs/latency.png instead
     continuity="",           # a checkpoint: draw docs/continuity.png (one episode's actions, naive and RTC)
     seed=0,                  # --continuity: the held-out episode seed
+    rules="naive,rtc",       # --continuity: the rules, one panel each (none, naive, rtc)
     gif_seeds="0,1",         # --latency_gif: comma-separated held-out episode seeds
 )
 # ------------------------------------------------------------------------------------------------------------
@@ -300,7 +302,7 @@ def main(argv=None):
         return
     if a.continuity:
         out = a.out or os.path.join(here, "continuity.png")
-        traces = continuity_traces(a.continuity, a.seed, a.latency, a.world)
+        traces = continuity_traces(a.continuity, a.seed, a.latency, a.world, rules=a.rules.split(","))
         title = f"{a.world}, held-out episode {a.seed}, latency {a.latency}, H_a = 8: the executed actions"
         draw_continuity(traces, out, title)
         print(f"wrote {out}")
