@@ -121,19 +121,32 @@ def chunk_side(env, actions):
     return int(np.sign(lateral)) if abs(lateral) > detour.BAND else 0
 
 
+def take_over(envs, done, sides, plan):
+    """Detour world: a chunk takes over; the side each running episode's executed part passes on, from
+    where the agent is now (sides updated in place) -> how many episodes switched sides."""
+    switched = 0
+    for i, env in enumerate(envs):
+        side = 0 if done[i] else chunk_side(env, plan[i])
+        switched += side != 0 and sides[i] != 0 and side != sides[i]
+        sides[i] = side or sides[i]
+    return switched
+
+
 def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="reach2d", start_offset=0.0,
              max_steps=None):
     """Run one episode per seed, all in one batch, and return (successes, per-episode success list).
     `outcomes` (a dict) receives how each failure ended: 'touched' (a distractor), 'obstacle' (detour
     world) or 'timeout', with the final distance to the named target; the chunks planned and their
     denoising and grounding passes; on the detour world, under 'side_switches', how often a new chunk
-    passed the obstacle on the other side than the chunk before; and each episode's executed actions
-    ('actions', [T_i, D_a] each) with the steps at which a new chunk's first action runs ('boundaries':
-    a chunk planned at step t takes over at t + latency, once the queued actions have run)."""
+    passed the obstacle on the other side than the chunk before (read from where it takes over); and
+    each episode's executed actions ('actions', [T_i, D_a] each) with the steps at which a new chunk's
+    first action runs ('boundaries': a chunk planned at step t takes over at t + latency, once the
+    queued actions have run)."""
     envs = [reach2d.Reach2D(max_steps, perturb, world, start_offset) for _ in seeds]
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
     done, success = [False] * len(envs), [False] * len(envs)
     sides, switches = [0] * len(envs), 0
+    pending = None                              # detour: (the step it takes over, its executed part)
     counts = {"chunks": 0, "passes": 0, "grounding_passes": 0}
     executed = [[] for _ in envs]
     boundaries = []
@@ -143,18 +156,22 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
         before = policy.last_chunk()
         actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
         chunk = policy.last_chunk()
-        if chunk is not before and before is not None:                   # a re-plan: when does it take over?
-            boundaries.append(t + getattr(policy, "latency", 0))     # a LeRobot policy: no delay
+        if pending is not None and pending[0] == t:                      # an earlier chunk takes over now
+            switches += take_over(envs, done, sides, pending[1])
+            pending = None
         if chunk is not before:                                          # a new chunk: count its passes
+            start = t                                                    # the first chunk: at once
+            if before is not None:          # a re-plan takes over once the queued actions have run
+                start = t + getattr(policy, "latency", 0)                # a LeRobot policy: no delay
+                boundaries.append(start)
             counts["chunks"] += 1
             counts["passes"] += chunk["passes"]
             counts["grounding_passes"] += chunk["grounding_passes"]
-        if world == "detour" and chunk is not before:                    # a new chunk: which way does it go?
-            plan = chunk["actions"][:, chunk["start"]:].float().cpu().numpy()
-            for i, env in enumerate(envs):
-                side = 0 if done[i] else chunk_side(env, plan[i])
-                switches += side != 0 and sides[i] != 0 and side != sides[i]
-                sides[i] = side or sides[i]
+            if world == "detour":                                        # which way, from where it starts
+                pending = (start, chunk["actions"][:, chunk["start"]:].float().cpu().numpy())
+        if pending is not None and pending[0] == t:                      # it takes over now
+            switches += take_over(envs, done, sides, pending[1])
+            pending = None
         for i, env in enumerate(envs):
             if done[i]:
                 continue

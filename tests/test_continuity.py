@@ -67,3 +67,20 @@ def test_the_continuity_figure_draws_one_episode_per_rule_with_its_chunk_starts(
         assert boundaries[-1] - 2 < len(actions) <= boundaries[-1] + 8 - 2    # the last plan came in time
     figures.draw_continuity(traces, tmp_path / "c.png", "title")
     assert (tmp_path / "c.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("latency", [0, 1, 3])
+def test_a_chunks_side_of_the_obstacle_is_read_where_it_takes_over_not_where_it_was_planned(latency,
+                                                                                          monkeypatch):
+    """Detour world: the side a chunk passes on is its executed part laid from the agent's position at the
+    step it takes over (t + latency), as the queued actions run first; read at the planning step, the
+    path would start `latency` steps behind the agent."""
+    import sample
+    read_at = []
+    side = sample.chunk_side
+    record = lambda env, actions: read_at.append(env.t) or side(env, actions)      # the step it is read at
+    monkeypatch.setattr(sample, "chunk_side", record)
+    outcomes = {}
+    evaluate(TBDPolicy(make_model(), H_a=4, latency=latency, rtc="naive"), [0], outcomes=outcomes,
+             world="detour", max_steps=14)
+    assert read_at == [0] + [b for b in outcomes["boundaries"] if b < 14]
