@@ -146,7 +146,7 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
     done, success = [False] * len(envs), [False] * len(envs)
     sides, switches = [0] * len(envs), 0
-    pending = None                              # detour: (the step it takes over, its executed part)
+    pending = {}                                # detour: {the step a chunk takes over: its executed part}
     counts = {"chunks": 0, "passes": 0, "grounding_passes": 0}
     executed = [[] for _ in envs]
     boundaries = []
@@ -156,9 +156,6 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
         before = policy.last_chunk()
         actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
         chunk = policy.last_chunk()
-        if pending is not None and pending[0] == t:                      # an earlier chunk takes over now
-            switches += take_over(envs, done, sides, pending[1])
-            pending = None
         if chunk is not before:                                          # a new chunk: count its passes
             start = t                                                    # the first chunk: at once
             if before is not None:          # a re-plan takes over once the queued actions have run
@@ -168,10 +165,9 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
             counts["passes"] += chunk["passes"]
             counts["grounding_passes"] += chunk["grounding_passes"]
             if world == "detour":                                        # which way, from where it starts
-                pending = (start, chunk["actions"][:, chunk["start"]:].float().cpu().numpy())
-        if pending is not None and pending[0] == t:                      # it takes over now
-            switches += take_over(envs, done, sides, pending[1])
-            pending = None
+                pending[start] = chunk["actions"][:, chunk["start"]:].float().cpu().numpy()
+        if t in pending:                                                 # a chunk takes over now
+            switches += take_over(envs, done, sides, pending.pop(t))
         for i, env in enumerate(envs):
             if done[i]:
                 continue
