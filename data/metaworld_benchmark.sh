@@ -6,7 +6,7 @@
 # task each.
 #     bash lerobot_plugin/venv.sh && bash data/metaworld_setup.sh .venv-lerobot
 #     bash data/metaworld_benchmark.sh                       # into runs/metaworld; SEEDS, SYSTEMS, RUNS, VENV
-#     SEEDS="0" SYSTEMS="act" ACT_ARGS="..." bash data/metaworld_benchmark.sh   # sizes: ACT_ARGS, DIFFUSION_ARGS
+#     SEEDS="0" SYSTEMS="act" ACT_ARGS="..." bash data/metaworld_benchmark.sh   # TBD_ARGS, ACT_ARGS, DIFFUSION_ARGS
 # A run whose checkpoint exists is not trained again, an evaluation whose eval_<block>.json exists is not run
 # again (lerobot-train refuses an output folder that exists). Run from the repository root.
 set -euo pipefail
@@ -23,6 +23,10 @@ py="$venv/bin/python"
 # download here); Diffusion Policy's default backbone is untrained already. Diffusion Policy samples with
 # DDIM in 10 steps, as its paper's real-robot runs do, instead of LeRobot's default 100 DDPM steps: the
 # training is the same, and 10 steps are a tenth of the denoising passes a chunk.
+# This project's one departure from its file defaults here: noise on the training states (5% of each dimension's
+# range), measured on seeds 0-2 in docs/results.md: a test goal is a state no demonstration had, and the noise
+# teaches the neighbouring state bins to mean the same. TBD_ARGS="" trains without it.
+TBD_ARGS="${TBD_ARGS-"--state_noise=0.05"}"
 act_small="--policy.pretrained_backbone_weights=null --policy.dim_model=256 --policy.dim_feedforward=1024"
 ACT_ARGS="${ACT_ARGS-"$act_small --policy.chunk_size=16 --policy.n_action_steps=8"}"
 ddim="--policy.noise_scheduler_type=DDIM --policy.num_inference_steps=10"
@@ -42,7 +46,9 @@ for s in $seeds; do
     if [ ! -e "${policy[0]#*=}" ]; then                    # train unless its checkpoint is there
       start=$(date +%s)
       if [ "$sys" = tbd ]; then
-        "$py" train.py --dataset="$runs/demos.npz" --seed="$s" --out_dir="$out" --eval_episodes=0 > "$out.log" 2>&1
+        read -r -a extra <<< "$TBD_ARGS"
+        "$py" train.py --dataset="$runs/demos.npz" --seed="$s" "${extra[@]}" --out_dir="$out" --eval_episodes=0 \
+          > "$out.log" 2>&1
       else
         if [ ! -d "$runs/demos_lerobot" ]; then
           "$py" -c "from data.episodes import to_lerobot
