@@ -193,15 +193,16 @@ def build_model(dev, a):
     return model, None, 0
 
 
-def save(model, opt, it, rng, dev, world_size):
-    """The checkpoint: the model's arguments and weights, and all training state (optimizer, every rank's
-    RNGs), so that --init_from=resume continues the run as if it had never stopped. Written atomically."""
+def save(model, opt, it, rng, dev, world_size, meta):
+    """The checkpoint: the model's arguments and weights, all training state (optimizer, every rank's
+    RNGs), so that --init_from=resume continues the run as if it had never stopped, and `meta`, what the
+    evaluation must know of the file (its camera). Written atomically."""
     rngs = gather(rng.bit_generator.state, world_size), gather(torch.get_rng_state(), world_size)
     cuda_rng = gather(torch.cuda.get_rng_state(dev).cpu(), world_size) if dev.startswith("cuda") else []
     if is_master():
         save_checkpoint(ckpt_path(), model, optimizer=opt.state_dict(), iter_num=it, numpy_rng=rngs[0],
                         torch_rng=rngs[1], cuda_rng=cuda_rng, world_size=world_size,
-                        train_config=config_snapshot())
+                        train_config=config_snapshot(), **meta)
 
 
 def evaluate(model, it, train_seconds, dev):
@@ -244,7 +245,8 @@ def metaworld_evaluation(model, a, dev):
     r = {}
     for split in metaworld.EVAL_SEEDS:                    # 'test', then the second block 'test2'
         r[split] = metaworld.evaluate(TBDPolicy(model.eval()), tasks, device=dev, split=split,
-                                      image_size=model.cfg.image_size)
+                                      image_size=model.cfg.image_size,
+                                      camera=str(a.get("camera", metaworld.CAMERA)))
         lo, hi = r[split]["pooled_ci95"]
         print(f"eval ({split}): mean success over {len(tasks)} Meta-World tasks "
               f"{r[split]['mean_success']:.1%} (pooled 95% CI {lo:.1%}-{hi:.1%}), "
@@ -302,6 +304,10 @@ def main():
                                    state_noise) if dataset else None
     if data is not None and any(v != getattr(cfg, k) for k, v in data.dims.items()):
         raise SystemExit(f"{dataset} has {data.dims}, which does not match the checkpoint's model")
+    meta = {"camera": str(a["camera"])} if dataset and "camera" in a else {}    # a Meta-World file's view
+    if ckpt is not None and ckpt.get("camera", meta.get("camera")) != meta.get("camera"):
+        raise SystemExit(f"{dataset} was recorded through camera {meta.get('camera')!r}, the checkpoint's "
+                         f"file through {ckpt['camera']!r}: resume with that file")
     policy = TBDPolicy(model)                                 # LeRobot's forward(batch) -> (loss, logs)
     opt = make_optimizer(policy, ckpt)
     log(f"TBD-VLA: {sum(p.numel() for p in model.parameters()) / 1e3:.0f}k parameters, prefix P={model.P}, "
@@ -348,7 +354,7 @@ def main():
                 flush=True)
             t_last = time.time()
         if iter_num % ckpt_interval == 0 or iter_num == max_iters:
-            save(model, opt, iter_num, rng, dev, world_size)
+            save(model, opt, iter_num, rng, dev, world_size, meta)
         if closed_loop and eval_interval and iter_num % eval_interval == 0 and iter_num < max_iters:
             t1 = time.time()
             evaluate(model, iter_num, t1 - t0 - eval_time, dev)

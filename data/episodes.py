@@ -17,6 +17,8 @@ One `.npz` file holds every frame of every episode, in episode order, with LeRob
     ground.present     bool    [F, C]         whether that colour's target is in the scene
     ground.colours     str     [C]            the C colour words ("where is the <colour>?" queries)
     world              str     []             optional: "reach2d" lets train.py evaluate in closed loop
+    camera             str     []             optional: the simulator's camera (Meta-World), which the
+                                              checkpoint carries so evaluation renders the same view
     stats.<feature>.min / .max  float32 [D]   optional, for observation.state and action: the tokenizer's
                                               MinMax ranges (LeRobot's dataset stats), not the file's
 

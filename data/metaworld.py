@@ -47,6 +47,7 @@ TASKS = {                                          # task -> the instruction, as
     "button-press-topdown-v3": "press the button down from above",
 }
 CAMERA = "corner"
+CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
 IMAGE_SIZE = 64
 MAX_STEPS = 500                                    # Meta-World's own cap
 EVAL_SEEDS = {"test": 1_000_000, "test2": 2_000_000}   # evaluation resets, block by block (demos: 0..)
@@ -105,6 +106,8 @@ class MetaWorld:
     def __init__(self, task, split="test", image_size=IMAGE_SIZE, camera=CAMERA, max_steps=MAX_STEPS):
         import mujoco
         from metaworld.policies import ENV_POLICY_MAP
+        if camera not in CAMERAS:
+            raise ValueError(f"camera={camera!r} is not one of Meta-World's cameras {CAMERAS}")
         self.task = task
         self.split = split
         self.camera = camera
@@ -190,6 +193,7 @@ def build_metaworld(path, episodes_per_task=100, tasks=tuple(TASKS), image_size=
     frames["episode_index"] = frames["episode_index"].astype(np.int64)
     frames["frame_index"] = frames["frame_index"].astype(np.int64)
     frames["world"] = np.asarray("metaworld")
+    frames["camera"] = np.asarray(camera)          # train.py's checkpoint carries it to the evaluation
     write_episodes(path, frames)
     return path
 
@@ -269,27 +273,28 @@ def evaluate(policy, tasks=tuple(TASKS), episodes=EVAL_EPISODES, device="cpu", i
 
 
 def load_policy(ckpt="", lerobot="", device="cpu", **decode):
-    """(policy, image_size): a train.py checkpoint as a TBDPolicy (with the decoding options `decode`:
-    H_a, n_d, ...), or a LeRobot pretrained_model folder (any policy type) between its saved processors."""
+    """(policy, image_size, camera): a train.py checkpoint as a TBDPolicy (with the decoding options
+    `decode`: H_a, n_d, ...) and the camera of its file, or a LeRobot pretrained_model folder (any policy
+    type) between its saved processors, with CAMERA (data/metaworld_benchmark.sh's datasets)."""
     if bool(ckpt) == bool(lerobot):
         raise SystemExit("give one of --ckpt=<train.py checkpoint> or --lerobot=<pretrained_model folder>")
     if ckpt:
         from policy import TBDPolicy
         from sample import load_checkpoint
-        model, _ = load_checkpoint(ckpt, device)
-        return TBDPolicy(model.eval(), **decode), model.cfg.image_size
+        model, saved = load_checkpoint(ckpt, device)
+        return TBDPolicy(model.eval(), **decode), model.cfg.image_size, saved.get("camera", CAMERA)
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                     "lerobot_plugin"))
     from evaluate import load
     runner = load(lerobot, device)
-    return runner, runner.policy.config.input_features["observation.image"].shape[-1]
+    return runner, runner.policy.config.input_features["observation.image"].shape[-1], CAMERA
 
 
 def main(argv=None):
     """python -m data.metaworld --build=FILE | --ckpt=CKPT | --lerobot=DIR [--episodes=50 --json=OUT]"""
     from sample import parse_config
     args = {"build": "", "ckpt": "", "lerobot": "", "episodes": EVAL_EPISODES, "tasks": ",".join(TASKS),
-            "json": "", "device": "cpu", "episodes_per_task": 100, "image_size": IMAGE_SIZE, "camera": CAMERA,
+            "json": "", "device": "cpu", "episodes_per_task": 100, "image_size": IMAGE_SIZE, "camera": None,
             "H_a": None, "n_d": None, "decoding": None,                 # None: the checkpoint's
             "max_steps": MAX_STEPS, "split": "test"}                    # test2: the second block
     argv = sys.argv[1:] if argv is None else argv
@@ -300,16 +305,20 @@ def main(argv=None):
     tasks = tuple(args["tasks"].split(","))
     if args["build"]:
         t0 = time.time()
-        build_metaworld(args["build"], args["episodes_per_task"], tasks, args["image_size"], args["camera"])
+        build_metaworld(args["build"], args["episodes_per_task"], tasks, args["image_size"],
+                        args["camera"] or CAMERA)
         print(f"wrote {args['build']} in {time.time() - t0:.0f}s")
         return None
     decode = {k: args[k] for k in ("H_a", "n_d", "decoding") if args[k] is not None}
     if decode and not args["ckpt"]:
         raise SystemExit(f"{sorted(decode)}: decoding options of a --ckpt (train.py's), not of --lerobot")
-    policy, size = load_policy(args["ckpt"], args["lerobot"], args["device"], **decode)
+    policy, size, trained_on = load_policy(args["ckpt"], args["lerobot"], args["device"], **decode)
+    camera = args["camera"] or trained_on             # None: the camera of the training file
+    if camera != trained_on:
+        print(f"note: evaluating through camera {camera!r}, trained through {trained_on!r}")
     if args["split"] not in EVAL_SEEDS:
         raise SystemExit(f"--split={args['split']!r}: evaluate on one of {list(EVAL_SEEDS)}")
-    r = evaluate(policy, tasks, args["episodes"], args["device"], size, args["camera"],
+    r = evaluate(policy, tasks, args["episodes"], args["device"], size, camera,
                  max_steps=args["max_steps"], split=args["split"])
     lo, hi = r["pooled_ci95"]
     print(f"{args['split']}: mean success over {len(tasks)} tasks: {r['mean_success']:.1%} (pooled 95% CI "
@@ -327,6 +336,8 @@ USAGE = """Record the experts' demonstrations, or evaluate a policy on the unsee
     python -m data.metaworld --ckpt=out/ckpt.pt --json=eval.json   # a train.py checkpoint
     python -m data.metaworld --ckpt=out/ckpt.pt --split=test2      # the second block of unseen ones
     python -m data.metaworld --lerobot=OUT/checkpoints/last/pretrained_model   # act, diffusion, tbd_vla
+    python -m data.metaworld --build=FILE --camera=topview --image_size=32    # another view or size
+A checkpoint is evaluated through the camera its file was recorded with (--camera overrides it).
 """
 
 if __name__ == "__main__":

@@ -34,6 +34,11 @@ def test_observations_have_the_lerobot_keys_shapes_and_the_tasks_instruction(wor
         world.step(np.array([0.0, np.nan, 0.0, 0.0]))
 
 
+def test_an_unknown_camera_is_refused_by_name():
+    with pytest.raises(ValueError, match="camera='cornr' is not one of"):
+        MW.MetaWorld("push-v3", "test", camera="cornr")
+
+
 def test_a_reset_seed_gives_the_same_scene_and_another_seed_another_configuration(world):
     a = world.reset(MW.EVAL_SEED)["observation.state"]
     b = world.reset(MW.EVAL_SEED)["observation.state"]
@@ -73,11 +78,11 @@ def test_the_scripted_expert_solves_unseen_configurations(task):
 def test_demonstrations_round_trip_through_the_episode_format_and_train(tmp_path):
     from data.episodes import EpisodeDataset, load_episodes
     path = MW.build_metaworld(str(tmp_path / "mw.npz"), episodes_per_task=1, tasks=("reach-v3", "push-v3"),
-                              log=lambda *a: None)
+                              camera="corner2", log=lambda *a: None)
     a = load_episodes(path)
     assert sorted(np.unique(a["task"])) == sorted([MW.TASKS["reach-v3"], MW.TASKS["push-v3"]])
     assert a["observation.state"].shape[1] == 39 and a["action"].shape[1] == 4
-    assert str(a["world"]) == "metaworld"
+    assert str(a["world"]) == "metaworld" and str(a["camera"]) == "corner2"
     assert np.abs(a["action"]).max() <= 1.0 and list(np.unique(a["episode_index"])) == [0, 1]
     batch = EpisodeDataset(a, horizon=16).batch(np.random.default_rng(0), 4)
     assert batch["action"].shape == (4, 16, 4)
@@ -87,8 +92,10 @@ def test_demonstrations_round_trip_through_the_episode_format_and_train(tmp_path
                          cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     assert "D_a=4, D_s=39" in run.stdout and (tmp_path / "out" / "ckpt.pt").exists()
-    policy, size = MW.load_policy(ckpt=str(tmp_path / "out" / "ckpt.pt"))
-    r = MW.evaluate(policy, ("reach-v3",), episodes=2, image_size=size, log=lambda *a: None, max_steps=4)
+    policy, size, camera = MW.load_policy(ckpt=str(tmp_path / "out" / "ckpt.pt"))
+    assert camera == "corner2"                       # evaluated through the view it was trained on
+    r = MW.evaluate(policy, ("reach-v3",), episodes=2, image_size=size, camera=camera, log=lambda *a: None,
+                    max_steps=4)
     assert r["tasks"]["reach-v3"]["episodes"] == 2 and r["chunk_ms_median"] > 0 and size == 64
     assert r["mean_success"] == r["tasks"]["reach-v3"]["success_rate"]
 

@@ -84,3 +84,16 @@ def test_resume_without_a_checkpoint_says_so(tmp_path):
     r = subprocess.run([sys.executable, "train.py", f"--out_dir={tmp_path}", "--init_from=resume"], cwd=ROOT,
                        env=ROOT_ENV, capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "ckpt.pt" in r.stderr
+
+
+def test_resuming_on_a_file_recorded_through_another_camera_is_refused(tmp_path):
+    from data.episodes import build_reach2d, load_episodes, write_episodes
+    a = load_episodes(build_reach2d(str(tmp_path / "toy.npz"), episodes=2))
+    for view in ("corner", "topview"):                  # the same frames, said to come from two cameras
+        write_episodes(str(tmp_path / f"{view}.npz"), {**a, "camera": view})
+    train(tmp_path / "out", f"--dataset={tmp_path / 'corner.npz'}", "--max_iters=2")
+    assert torch.load(tmp_path / "out" / "ckpt.pt", weights_only=True)["camera"] == "corner"
+    r = subprocess.run([sys.executable, "train.py", f"--out_dir={tmp_path / 'out'}", *ARGS, "--max_iters=4",
+                        "--init_from=resume", f"--dataset={tmp_path / 'topview.npz'}"], cwd=ROOT,
+                       env=ROOT_ENV, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "camera 'topview'" in r.stderr and "'corner'" in r.stderr
