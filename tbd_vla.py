@@ -109,8 +109,11 @@ class TBDConfig:
 # Tokens and the prompt (paper Sec. 4.1): MinMax, then N_b bins.
 
 def normalize(x, lo, hi):
-    """Per-dimension MinMax to [-1, 1], clipped (never wrapped) outside the training range."""
-    return (2 * (x - lo) / (hi - lo).clamp_min(1e-8) - 1).clamp(-1, 1)
+    """Per-dimension MinMax to [-1, 1], clipped (never wrapped) outside the training range. A
+    dimension of zero width (min = max: a constant) reads as -1 whatever its float noise."""
+    width = hi - lo
+    u = 2 * (x - lo) / width.clamp_min(1e-8) - 1
+    return torch.where(width > 1e-8, u, -1.0).clamp(-1, 1)
 
 
 def denormalize(u, lo, hi):

@@ -4,6 +4,8 @@ import sys
 
 import pytest
 import torch
+from hypothesis import settings
+
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -15,6 +17,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ROOT_ENV = {**os.environ, "PYTHONPATH": ROOT, "OMP_NUM_THREADS": "1"}
 
 torch.set_num_threads(1)      # tests are many small passes; one thread avoids oversubscription
+
+# Hypothesis: `--hypothesis-profile=ci` (the README's test command) draws the same examples every run; the
+# deadline is per example, wide enough for a loaded 2-core machine, and still catches a hang.
+settings.register_profile("ci", derandomize=True, deadline=20_000, print_blob=True)
+settings.register_profile("dev", deadline=20_000)
+settings.load_profile("dev")
 
 
 def decode(model, obs, **kw):

@@ -80,7 +80,7 @@ def test_sensor_augmentation_keeps_the_image_format_and_changes_the_pixels():
     assert np.abs(out.astype(float) - images).mean() < 20                    # noisy, not a different scene
 
 
-@settings(deadline=None, max_examples=40)
+@settings(max_examples=40)
 @given(st.integers(0, 2**31 - 1))
 def test_rephrased_instructions_name_the_goal_colour_and_fit_the_prompt(seed):
     tok = Tokenizer(TBDConfig(words=R.VOCAB))

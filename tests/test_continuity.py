@@ -9,7 +9,7 @@ from policy import TBDPolicy
 from sample import boundary_continuity, evaluate
 
 
-@settings(deadline=None, max_examples=30)
+@settings(max_examples=30)
 @given(st.data())
 def test_a_plan_that_changes_only_at_chunk_starts_has_no_change_inside_and_its_jumps_at_them(data):
     period = data.draw(st.integers(2, 5), label="steps a chunk")      # 1: no step inside

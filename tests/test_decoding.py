@@ -9,16 +9,24 @@ from conftest import decode, make_model, make_obs
 from tbd_vla import commit_count, confidence_commit
 
 
-@settings(deadline=None, max_examples=15)
-@given(st.integers(1, 16), st.integers(1, 8))
-def test_forward_passes_are_ceil_Ha_over_m_times_n_d(H_a, n_d):
+@settings(max_examples=15)
+@given(st.integers(1, 16), st.integers(1, 8), st.booleans())
+def test_a_chunk_costs_ceil_Ha_over_m_times_n_d_transformer_passes_and_one_to_ground(H_a, n_d, use_cache):
+    """The passes are counted by a spy on the transformer's forward, not read from the decoder's report:
+    ceil(H_a / m) blocks of n_d passes, and the grounding part's one causal pass. Kills: a decoder that runs
+    a pass twice (or an extra pass per block) while reporting len(trace)."""
     model = make_model()
-    out = decode(model, make_obs(model.cfg, n=1), horizon=H_a, n_d=n_d)
-    assert out["passes"] == math.ceil(H_a / model.cfg.m) * n_d
-    assert out["actions"].shape == (1, math.ceil(H_a / model.cfg.m) * model.cfg.m, model.cfg.D_a)
+    calls = []
+    forward = model.forward
+    model.forward = lambda *a, **kw: calls.append(1) or forward(*a, **kw)
+    out = decode(model, make_obs(model.cfg, n=1), horizon=H_a, n_d=n_d, use_cache=use_cache)
+    blocks = math.ceil(H_a / model.cfg.m)
+    assert len(calls) == blocks * n_d + 1
+    assert out["passes"] == blocks * n_d and out["grounding_passes"] == 1
+    assert out["actions"].shape == (1, blocks * model.cfg.m, model.cfg.D_a)
 
 
-@settings(deadline=None, max_examples=10)
+@settings(max_examples=10)
 @given(st.integers(1, 8), st.integers(0, 50))
 def test_every_token_committed_once_and_never_changed(n_d, seed):
     model = make_model(seed % 2)

@@ -11,7 +11,7 @@ def argmax_decode(p, c):
     return mode_expectation(p, c, 0)
 
 
-@settings(deadline=None, max_examples=30)
+@settings(max_examples=30)
 @given(st.integers(2, 128), st.data())
 def test_one_hot_gives_the_bin_centre(N_b, data):
     i = data.draw(st.integers(0, N_b - 1))
@@ -21,7 +21,7 @@ def test_one_hot_gives_the_bin_centre(N_b, data):
     assert argmax_decode(p, c).item() == c[i].item()
 
 
-@settings(deadline=None, max_examples=30)
+@settings(max_examples=30)
 @given(st.integers(2, 64), st.integers(0, 10_000))
 def test_result_always_lies_within_the_range(N_b, seed):
     logits = torch.randn(5, N_b, generator=torch.Generator().manual_seed(seed)) * 10
@@ -41,7 +41,7 @@ def test_expectation_interpolates_between_bins_where_argmax_cannot():
     assert argmax_decode(p, c).item() in (-0.25, 0.25)
 
 
-@settings(deadline=None, max_examples=30)
+@settings(max_examples=30)
 @given(st.integers(8, 128), st.integers(0, 10_000))
 def test_window_zero_is_exactly_the_centre_of_the_most_likely_bin(N_b, seed):
     p = (torch.randn(6, N_b, generator=torch.Generator().manual_seed(seed)) * 3).softmax(-1)

@@ -7,7 +7,7 @@ from hypothesis import example, given, settings, strategies as st
 from conftest import decode, make_model, make_obs
 
 
-@settings(deadline=None, max_examples=12)
+@settings(max_examples=12)
 @given(st.integers(1, 16), st.integers(1, 4), st.integers(0, 9), st.integers(0, 100))
 @example(horizon=1, n_d=2, frozen_steps=1, seed=100)                    # two tokens' confidences tie
 def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, frozen_steps, seed):
@@ -27,7 +27,7 @@ def test_cache_gives_the_same_tokens_and_logits_as_recomputing(horizon, n_d, fro
     torch.testing.assert_close(a["actions"], b["actions"])
 
 
-@settings(deadline=None, max_examples=10)
+@settings(max_examples=10)
 @given(st.sampled_from([1, 2, 4]), st.integers(1, 3), st.integers(1, 3), st.sampled_from([0.0, 1.0]),
        st.integers(0, 100))
 def test_cache_is_exact_for_any_block_size_block_count_and_action_dim_and_when_sampling(m, K, D_a,

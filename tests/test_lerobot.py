@@ -79,7 +79,7 @@ def test_uint8_channels_last_uint8_channels_first_and_float_images_give_the_same
         assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
 
 
-@settings(deadline=None, max_examples=10)
+@settings(max_examples=10)
 @given(st.integers(1, 3), st.integers(0, 100))
 def test_an_image_of_another_size_is_resized_at_the_input(factor, seed):
     """A 32 x 32 image blown up factor times (each pixel a factor x factor square) is resized back to
@@ -177,7 +177,7 @@ def test_dataset_stats_set_the_min_and_max_of_each_feature():
                          normalized_by="MEAN_STD")
 
 
-@settings(deadline=None, max_examples=20)
+@settings(max_examples=20)
 @given(st.integers(0, 1000), st.sampled_from(["MEAN_STD", "MIN_MAX"]))
 def test_behind_lerobots_normalizer_the_tokens_are_those_of_the_raw_values(seed, mode):
     """Oracle: LeRobot's normalizer maps x to (x - mean) / (std + eps) or to 2 (x - min) / (max - min) - 1.

@@ -77,6 +77,38 @@ def test_a_normalization_the_tokenizer_cannot_bin_exactly_is_refused_when_the_co
         TBDVLAConfig(device="cpu", normalization_mapping=mapping)
 
 
+def _features(**extra):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    kinds = {"observation.state": (FeatureType.STATE, (4,)), "action": (FeatureType.ACTION, (2,)),
+             "observation.image": (FeatureType.VISUAL, (3, 32, 32))}
+    kinds.update(extra)
+    feats = {k: PolicyFeature(type=t, shape=s) for k, v in kinds.items() if v is not None for t, s in [v]}
+    outputs = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
+    return {k: f for k, f in feats.items() if k not in outputs}, outputs
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"observation.state": None}, "needs 'observation.state' and 'action' features"),
+    ({"action": None}, "needs 'observation.state' and 'action' features"),
+    ({"observation.image": None}, "reads RGB cameras"),
+    ({"observation.image": ("VISUAL", (1, 32, 32))}, "reads RGB cameras"),
+    ({"observation.images.top": ("VISUAL", (3, 32, 32))}, "reads RGB cameras"),
+    ({"observation.velocity": ("STATE", (2,))}, "reads 'observation.state' alone, not"),
+])
+def test_every_feature_set_the_policy_cannot_read_is_refused_by_name(change, message):
+    """Each refusal of validate_features, with its message; a set it reads (observation.ground.* labels
+    beside) passes. Kills: dropping any one of its three checks (no state or action; a camera that is not
+    RGB, or named neither observation.image nor observation.images.*; a second state feature)."""
+    from lerobot.configs.types import FeatureType
+    change = {k: None if v is None else (FeatureType[v[0]], v[1]) for k, v in change.items()}
+    cfg = TBDVLAConfig(device="cpu")
+    cfg.input_features, cfg.output_features = _features(**change)
+    with pytest.raises(ValueError, match=message):
+        cfg.validate_features()
+    cfg.input_features, cfg.output_features = _features(**{"observation.ground.goal": (FeatureType.STATE, (2,))})
+    cfg.validate_features()
+
+
 def test_delta_indices_give_the_h_p_chunk_and_the_presets_are_train_pys_recipe():
     import train
     cfg = TBDVLAConfig(device="cpu", H_p=12, m=4)
@@ -206,6 +238,25 @@ def test_inside_lerobot_the_processors_normalize_and_the_model_bins_what_arrives
         policy(batch)
 
 
+def test_the_postprocessor_returns_actions_in_the_datasets_units(toy):
+    """The policy acts in [-1, 1]; the postprocessor maps that back through the dataset's MIN_MAX stats,
+    per dimension, [N, D_a] on the CPU. Kills: a postprocessor without the unnormalizer (actions stay in
+    [-1, 1], far outside the toy's small steps), or one that unnormalizes with the state's statistics."""
+    _, root, _ = toy
+    ds = chunk_dataset(root)
+    cfg = TBDVLAConfig(device="cpu")
+    policy = make_policy(cfg, ds_meta=ds.meta).eval()
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    batch = pre(training_batch(root, n=4))
+    with torch.no_grad():
+        normalized = policy.select_action(batch)
+    action = post(normalized)
+    lo, hi = (torch.as_tensor(ds.meta.stats["action"][k], dtype=torch.float32) for k in ("min", "max"))
+    assert action.shape == (4, 2) and action.device.type == "cpu" and normalized.abs().max() <= 1
+    torch.testing.assert_close(action, (normalized + 1) / 2 * (hi - lo) + lo)
+    assert ((action >= lo - 1e-6) & (action <= hi + 1e-6)).all()
+
+
 def test_in_training_instructions_are_re_pointed_as_train_py_does_and_at_inference_never(toy):
     """repoint_frac=1: every sample whose scene holds another target gets that target's colour word,
     its goal label moved there and every action padded (grounding loss only); in eval mode, none."""
@@ -282,5 +333,29 @@ def test_lerobot_train_trains_it_and_the_checkpoint_loads_and_acts_in_reach2d(to
     runner.reset()
     assert a.shape == (1, 2) and torch.isfinite(a).all() and torch.equal(a, runner.select_action(batch))
     again = TBDVLAPolicy.from_pretrained(str(saved))
-    for (k, v), (k2, v2) in zip(runner.policy.state_dict().items(), again.state_dict().items()):
-        assert k == k2 and torch.equal(v, v2)
+    assert_same_policy(runner.policy, again)
+
+
+def assert_same_policy(a, b):
+    """Every config field and every tensor of the state dict, by key (a zip would stop at the shorter)."""
+    from dataclasses import fields
+    assert {f.name: getattr(a.config, f.name) for f in fields(a.config)} == \
+        {f.name: getattr(b.config, f.name) for f in fields(b.config)}
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+
+
+def test_save_pretrained_and_from_pretrained_give_back_every_field_and_tensor(toy, tmp_path):
+    """A policy made from the dataset (vocabulary, grounding part, colours written into its config), with
+    weights moved off their initial values, saved and loaded with default arguments: the same config,
+    field by field, and the same state dict, key by key. Kills: a config field the dataset fills (the
+    vocabulary, the grounding flags) that is not written back, so the reload builds another model."""
+    _, root, _ = toy
+    policy = make_policy(TBDVLAConfig(device="cpu"), ds_meta=chunk_dataset(root).meta)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(torch.randn_like(p))
+    policy.save_pretrained(str(tmp_path / "saved"))
+    assert_same_policy(policy, TBDVLAPolicy.from_pretrained(str(tmp_path / "saved")))

@@ -17,11 +17,21 @@ def test_unmasked_targets_get_no_gradient():
     assert (logits.grad[masked].abs().sum(-1) > 0).all()
 
 
-def test_loss_is_the_mean_over_masked_tokens():
-    logits, target = torch.randn(1, 4, 3), torch.tensor([[0, 1, 2, 0]])
-    masked = torch.tensor([[True, True, False, False]])
-    ce = torch.nn.functional.cross_entropy(logits[0], target[0], reduction="none")
-    torch.testing.assert_close(masked_cross_entropy(logits, target, masked), ce[:2].mean())
+def test_loss_is_cross_entropy_averaged_over_every_masked_token_of_the_batch():
+    """Against F.cross_entropy over the masked tokens alone (uneven counts per sample, one-hot and soft
+    targets), and per sample for reduction='none'. Kills: dividing by all tokens, or averaging the samples'
+    means (they differ when the samples mask different numbers of tokens)."""
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(3, 7, 5, generator=g)
+    target = torch.randint(0, 5, (3, 7), generator=g)
+    soft = torch.rand(3, 7, 5, generator=g).softmax(-1)
+    masked = torch.tensor([[1, 1, 0, 0, 0, 0, 0], [1, 1, 1, 1, 1, 0, 1], [0, 0, 0, 1, 0, 0, 0]]).bool()
+    for t in (target, soft):
+        want = torch.nn.functional.cross_entropy(logits[masked], t[masked])
+        torch.testing.assert_close(masked_cross_entropy(logits, t, masked), want)
+        per_sample = torch.stack([torch.nn.functional.cross_entropy(logits[i][masked[i]], t[i][masked[i]])
+                                  for i in range(3)])
+        torch.testing.assert_close(masked_cross_entropy(logits, t, masked, reduction="none"), per_sample)
 
 
 def test_loss_is_guarded_when_nothing_is_masked():
@@ -32,7 +42,7 @@ def test_loss_is_guarded_when_nothing_is_masked():
     assert loss.item() == 0.0 and torch.isfinite(logits.grad).all()
 
 
-@settings(deadline=None, max_examples=20)
+@settings(max_examples=20)
 @given(st.sampled_from(["token", "block"]), st.integers(1, 4), st.integers(1, 6), st.integers(0, 1000))
 def test_masking_only_replaces_tokens_by_mask(rule, K, B, seed):
     x0 = torch.randint(0, 50, (3, K * B))
@@ -41,20 +51,27 @@ def test_masking_only_replaces_tokens_by_mask(rule, K, B, seed):
     assert torch.equal(xt[~masked], x0[~masked])
 
 
-def test_token_rule_masks_half_of_the_tokens_and_rarely_a_whole_block():
-    x0 = torch.zeros(4000, 16, dtype=torch.long)
+def test_token_rule_masks_each_token_at_rate_one_half_independently():
+    """t ~ U(0, 1) per token: each token is masked with probability 1/2, and a whole block of B = 8 with
+    2^-8. Kills: the mask drawn as `uniform < 0.9 * t` (rate 0.45), or one t per block (full share 1/9)."""
+    x0 = torch.zeros(20000, 16, dtype=torch.long)
     _, masked = mask_tokens(x0, 8, MASK, "token", generator=torch.Generator().manual_seed(0))
-    assert abs(masked.float().mean().item() - 0.5) < 0.02
-    assert masked.view(-1, 2, 8).all(-1).float().mean().item() < 0.02
+    assert abs(masked.float().mean().item() - 0.5) < 0.01
+    assert abs(masked.view(-1, 2, 8).all(-1).float().mean().item() - 2 ** -8) < 0.003
 
 
-def test_block_rule_masks_whole_blocks_often_block_zero_most():
-    x0 = torch.zeros(4000, 32, dtype=torch.long)
+def test_block_rule_masks_at_the_rates_its_parameters_give():
+    """One t_k ~ U(0, 1) per block, the block fully masked with probability p_full (block 0: also
+    p_full_first). Token rate: f + (1 - f) / 2; whole block: f + (1 - f) / (B + 1), with f = 0.25 for
+    blocks 1.. and 1 - 0.75 * 0.5 = 0.625 for block 0. Kills: `uniform < 0.9 * t`, p_full_first ignored,
+    block 0 not fully masked more often than the others."""
+    x0 = torch.zeros(20000, 32, dtype=torch.long)
     _, masked = mask_tokens(x0, 8, MASK, "block", p_full=0.25, p_full_first=0.5,
                             generator=torch.Generator().manual_seed(0))
-    full = masked.view(-1, 4, 8).all(-1).float().mean(0)
-    assert 0.25 <= full[1].item() <= 0.4                 # p_full plus the t ~ 1 tail
-    assert full[0].item() > 0.6                          # 1 - (1 - 0.25)(1 - 0.5) = 0.625
+    blocks = masked.view(-1, 4, 8).float()                                   # [N, K*B] -> [N, K, B]
+    full = torch.tensor([0.625] + [0.25] * 3)
+    torch.testing.assert_close(blocks.mean((0, 2)), full + (1 - full) / 2, atol=0.012, rtol=0)
+    torch.testing.assert_close(blocks.all(-1).float().mean(0), full + (1 - full) / 9, atol=0.012, rtol=0)
 
 
 def test_bf16_autocast_on_a_cpu_keeps_attention_and_the_loss_in_fp32(model, obs, monkeypatch):

@@ -31,7 +31,7 @@ def oracle(P, K, B):
 dims = st.tuples(st.integers(0, 6), st.integers(1, 4), st.integers(1, 4))
 
 
-@settings(deadline=None, max_examples=40)
+@settings(max_examples=40)
 @given(dims)
 def test_mask_equals_brute_force_rule(d):
     M = block_diffusion_mask(*d)
@@ -39,14 +39,14 @@ def test_mask_equals_brute_force_rule(d):
     assert torch.equal(M, oracle(*d))
 
 
-@settings(deadline=None, max_examples=40)
+@settings(max_examples=40)
 @given(dims)
 def test_prefix_never_sees_an_action_slot(d):
     P, K, B = d
     assert not block_diffusion_mask(P, K, B)[:P, P:].any()
 
 
-@settings(deadline=None, max_examples=40)
+@settings(max_examples=40)
 @given(dims)
 def test_no_slot_sees_another_noisy_slot(d):
     P, K, B = d

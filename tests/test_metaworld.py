@@ -100,6 +100,27 @@ def test_demonstrations_round_trip_through_the_episode_format_and_train(tmp_path
     assert r["mean_success"] == r["tasks"]["reach-v3"]["success_rate"]
 
 
+@pytest.mark.parametrize("task", ["push-v3", "reach-v3"])
+def test_a_recorded_demonstration_replayed_action_by_action_in_a_fresh_world_succeeds(tmp_path, task):
+    """Episode e of a file is configuration e % 50 of the training split, reset with seed e: a fresh world
+    reset so and driven by the recorded actions alone, open loop, passes through the recorded states and
+    succeeds at the last frame. Kills: recording another configuration or seed than the documented one,
+    an action recorded a frame late, a frame dropped."""
+    from data.episodes import load_episodes
+    a = load_episodes(MW.build_metaworld(str(tmp_path / "mw.npz"), episodes_per_task=2, tasks=(task,),
+                                         log=lambda *a: None))
+    for e in (0, 1):
+        rows = np.flatnonzero(a["episode_index"] == e)
+        world = MW.MetaWorld(task, "train")
+        obs = world.reset(e)
+        for i, row in enumerate(rows):
+            np.testing.assert_allclose(obs["observation.state"], a["observation.state"][row], atol=1e-6)
+            obs, _, done, truncated, info = world.step(a["action"][row])
+            assert done == (i == len(rows) - 1) and not truncated
+        assert info["is_success"]
+        world.close()
+
+
 class Scripted:
     """A policy with the interface the rollout calls (reset, select_action on LeRobot's batch): the
     task's scripted expert reading the batch's states, or a still arm (zero actions); it keeps the states

@@ -15,7 +15,7 @@ def obs(seed, kind=None, level=0, steps=0):
     return o, env
 
 
-@settings(deadline=None, max_examples=20)
+@settings(max_examples=20)
 @given(st.sampled_from(TYPES), st.integers(0, 300))
 def test_level_zero_is_the_identity(kind, seed):
     a, ea = obs(seed, steps=2)
@@ -24,7 +24,7 @@ def test_level_zero_is_the_identity(kind, seed):
     assert np.array_equal(a["observation.state"], b["observation.state"]) and np.array_equal(ea.goal, eb.goal)
 
 
-@settings(deadline=None, max_examples=20)
+@settings(max_examples=20)
 @given(st.sampled_from(TYPES), st.integers(1, 5), st.integers(0, 300))
 def test_every_level_keeps_the_observation_format(kind, level, seed):
     o, _ = obs(seed, kind, level, steps=1)

@@ -51,3 +51,18 @@ def test_every_pooled_rate_and_interval_in_the_readme_is_what_its_per_seed_count
                                         _shown(100 * high)), (pooled, lo, hi, seeds)
             checked += 1
     assert checked >= 8, checked
+
+
+def test_the_test_command_selects_the_derandomized_hypothesis_profile_that_ci_runs():
+    """The README's test command, the one .ci/run runs, picks the 'ci' profile: the same examples every run,
+    a deadline per example that a loaded 2-core machine meets. Kills: a profile without derandomize, a
+    deadline of Hypothesis' default 200 ms, a test command or CI line without --hypothesis-profile=ci."""
+    from datetime import timedelta
+
+    from hypothesis import settings
+    readme = open(f"{ROOT}/README.md", encoding="utf-8").read()
+    command = re.search(r"^pip install -r requirements.txt && (python -m pytest[^#\n]*?)\s*(#|$)", readme, re.M)
+    assert command and "--hypothesis-profile=ci" in command.group(1).split()
+    assert command.group(1) in open(f"{ROOT}/.ci/run", encoding="utf-8").read()
+    ci = settings.get_profile("ci")
+    assert ci.derandomize and ci.deadline is not None and ci.deadline >= timedelta(seconds=5)

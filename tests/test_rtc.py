@@ -162,7 +162,7 @@ def test_impossible_latency_settings_are_refused(model, kw):
         TBDPolicy(model, **kw)
 
 
-@settings(deadline=None, max_examples=40)
+@settings(max_examples=40)
 @given(st.integers(1, 4), st.integers(1, 8), st.data())
 def test_training_time_rtc_gives_the_prefix_and_fully_masks_the_rest_of_its_block(K, B, data):
     N = 6

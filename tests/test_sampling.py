@@ -37,7 +37,7 @@ def test_sampled_tokens_follow_the_distribution():
     assert 0.5 < (hot == 2).float().mean().item() < 0.62
 
 
-@settings(deadline=None, max_examples=40)
+@settings(max_examples=40)
 @given(st.integers(0, 10_000), st.integers(0, 5))
 def test_the_local_expectation_stays_inside_the_committed_bins_window(seed, window):
     N_b = 16

@@ -15,7 +15,7 @@ from policy import TBDPolicy
 from tbd_variants import TBDVLA, in_painting_prior, soft_in_painting
 
 
-@settings(deadline=None, max_examples=25)
+@settings(max_examples=25)
 @given(N_b=st.integers(2, 64), width=st.floats(0.1, 50.0), seed=st.integers(0, 1000))
 def test_the_prior_peaks_at_the_frozen_bin_and_falls_with_distance(N_b, width, seed):
     bins = torch.randint(0, N_b, (2, 3), generator=torch.Generator().manual_seed(seed))

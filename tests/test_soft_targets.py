@@ -11,7 +11,7 @@ from tbd_vla import soft_bin_targets, to_bins
 values = st.lists(st.floats(-1, 1, allow_nan=False), min_size=1, max_size=16)
 
 
-@settings(deadline=None, max_examples=50)
+@settings(max_examples=50)
 @given(values, st.sampled_from([8, 16, 64]), st.floats(0.05, 4.0))
 def test_it_is_a_distribution_over_the_bins(u, N_b, sigma):
     p = soft_bin_targets(torch.tensor(u), N_b, sigma)
@@ -19,7 +19,7 @@ def test_it_is_a_distribution_over_the_bins(u, N_b, sigma):
     torch.testing.assert_close(p.sum(-1), torch.ones(len(u)))
 
 
-@settings(deadline=None, max_examples=50)
+@settings(max_examples=50)
 @given(values, st.sampled_from([8, 16, 64]), st.floats(0.05, 4.0))
 def test_it_peaks_at_the_target_bin_and_falls_away_from_it(u, N_b, sigma):
     u = torch.tensor(u)
@@ -30,7 +30,7 @@ def test_it_peaks_at_the_target_bin_and_falls_away_from_it(u, N_b, sigma):
         assert (left[1:] >= left[:-1] - 1e-7).all() and (right[1:] <= right[:-1] + 1e-7).all()   # unimodal
 
 
-@settings(deadline=None, max_examples=30)
+@settings(max_examples=30)
 @given(values, st.sampled_from([8, 16, 64]))
 def test_sigma_to_zero_gives_the_one_hot_target(u, N_b):
     u = torch.tensor(u)
@@ -76,7 +76,7 @@ def test_a_negative_or_non_finite_sigma_is_refused(sigma):
         make_model(target_sigma=sigma)
 
 
-@settings(deadline=None, max_examples=30)
+@settings(max_examples=30)
 @given(st.lists(st.floats(-0.7, 0.7, allow_nan=False), min_size=1, max_size=16),
        st.sampled_from([0.5, 1.0, 2.0]))
 def test_its_expectation_is_the_exact_value_not_the_bin_centre(u, sigma):

@@ -13,7 +13,7 @@ from tbd_vla import TBDConfig, Tokenizer, bin_centres, denormalize, normalize, o
 lo, hi = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 10.0])
 
 
-@settings(deadline=None, max_examples=50)
+@settings(max_examples=50)
 @given(st.lists(st.floats(-1, 1, allow_nan=False), min_size=1, max_size=20),
        st.sampled_from([4, 16, 64, 512]))
 def test_round_trip_is_within_half_a_bin(us, N_b):
@@ -22,7 +22,7 @@ def test_round_trip_is_within_half_a_bin(us, N_b):
     assert (back - u).abs().max().item() <= 1.0 / N_b + 1e-6     # half of a bin of width 2 / N_b
 
 
-@settings(deadline=None, max_examples=50)
+@settings(max_examples=50)
 @given(st.lists(st.floats(-100, 100, allow_nan=False), min_size=2, max_size=20))
 def test_bins_are_monotone_and_values_outside_are_clipped(xs):
     x = torch.tensor(xs, dtype=torch.float32)[:, None].expand(-1, 2)
@@ -38,6 +38,19 @@ def test_bins_are_monotone_and_values_outside_are_clipped(xs):
 def test_denormalize_inverts_normalize_inside_the_range():
     x = torch.tensor([[-1.5, 3.0], [2.0, 0.0]])
     torch.testing.assert_close(denormalize(normalize(x, lo, hi), lo, hi), x)
+
+
+def test_a_zero_width_range_maps_to_one_fixed_bin_whatever_the_float_noise():
+    """A dimension whose min equals its max (a constant in the data) reads as -1, the first bin, for its
+    value and any float noise around it, and decodes back to that value; the other dimension is untouched.
+    Kills: dividing by the clamped width (noise of 1e-9 jumps to the last bin or the middle one)."""
+    lo, hi = torch.tensor([0.3, -1.0]), torch.tensor([0.3, 1.0])
+    noise = torch.tensor([0.0, 1e-9, -1e-9, 1e-7, -1e-7, 3e-8])
+    x = torch.stack([0.3 + noise, torch.linspace(-1, 1, 6)], 1)          # [6, 2]
+    u = normalize(x, lo, hi)
+    assert (u[:, 0] == -1).all() and (to_bins(u[:, 0], 64) == 0).all()
+    torch.testing.assert_close(u[:, 1], x[:, 1])
+    torch.testing.assert_close(denormalize(u, lo, hi)[:, 0], torch.full((6,), 0.3))
 
 
 def test_exactly_N_b_centres_symmetric_about_zero():
@@ -62,13 +75,13 @@ def brute_one_edit(a, b):
     return b in near - {a}
 
 
-@settings(deadline=None, max_examples=200)
+@settings(max_examples=200)
 @given(st.text("abc", max_size=5), st.text("abc", max_size=5))
 def test_one_edit_agrees_with_the_brute_force_rule(a, b):
     assert one_edit(a, b) == brute_one_edit(a, b)
 
 
-@settings(deadline=None, max_examples=60)
+@settings(max_examples=60)
 @given(st.lists(st.text(min_size=1, max_size=8), max_size=12))
 def test_any_text_is_one_token_per_word_and_never_a_bin_or_special(words):
     tok = Tokenizer(tiny_config())
