@@ -26,11 +26,12 @@ import torch
 import bench_rtc
 import bench_speed
 import sample
-from bench_speed import decode
+from bench_speed import GROUNDING, decode, grounding_of
 from data import reach2d
+from policy import DECODE_OPTIONS
 from sample import load_checkpoint, pick_device, to_batch, wilson_interval
-from tbd_vla import denormalize, expectation_decode
-from tbd_variants import TBDConfig, TBDVLA, mode_expectation
+from tbd_variants import mode_expectation
+from tbd_vla import TBDConfig, denormalize, expectation_decode
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 
@@ -66,7 +67,8 @@ def train_run(args, overrides, budget, seed=0, curve=False):
         log = subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True).stdout
         with open(log_path, "w") as f:
             f.write(log)
-    model, _ = load_checkpoint(ckpt, args.device)
+    model, grounding, _ = load_checkpoint(ckpt, args.device)
+    GROUNDING[model] = grounding
     lines = open(log_path).read().splitlines() if os.path.exists(log_path) else []
     return model.eval(), [json.loads(l.split("EVAL ", 1)[1]) for l in lines if l.startswith("EVAL ")]
 
@@ -76,7 +78,7 @@ def evaluate(args, model, **kw):
     # --quick: a smoke figure for the latency, not a timing, and episodes of two chunks
     kw = {"latency_repeats": args.repeats // 2, "max_steps": 9 if args.quick else None, **kw}
     return sample.run_eval(model, args.episodes, device=args.device, world=args.world,
-                           **{**args.decode, **kw})
+                           grounding=grounding_of(model), **{**args.decode, **kw})
 
 
 def pooled(results):
@@ -266,7 +268,7 @@ def part_modes(args):
         cells = "-"
         if args.world == "detour":                             # expectation, mode-local, argmax (window 0)
             across = []
-            for window in (None, model.cfg.mode_window, 0):
+            for window in (None, 3, 0):                  # 3: tbd_variants' default mode_window
                 c = model.centres.cpu()
                 u0 = expectation_decode(p0, c) if window is None else mode_expectation(p0, c, window)
                 a0 = denormalize(u0, model.action_lo.cpu(), model.action_hi.cpu())  # |lateral| per episode:
@@ -568,12 +570,12 @@ PARTS = {"design": part_design, "decoders": part_decoders, "modes": part_modes, 
 
 
 def parse_decode(text):
-    """'key=value,...' -> {key: value} over TBDVLA.decode_keys (values are Python literals or bare words)."""
+    """'key=value,...' -> {key: value} over policy.DECODE_OPTIONS (values: Python literals or bare words)."""
     out = {}
     for item in filter(None, text.split(",")):
         key, _, val = item.partition("=")
-        if key not in TBDVLA.decode_keys or not val:
-            keys = ", ".join(TBDVLA.decode_keys)
+        if key not in DECODE_OPTIONS or not val:
+            keys = ", ".join(DECODE_OPTIONS)
             raise SystemExit(f"--decode: {item!r} is not key=value with a key from {keys}")
         try:
             out[key] = ast.literal_eval(val)

@@ -5,6 +5,7 @@ chunk. The latency table itself, with continuity at chunk boundaries, is bench.p
 import numpy as np
 
 from data import reach2d
+from bench_speed import grounding_of
 from policy import TBDPolicy
 from sample import to_batch
 
@@ -17,7 +18,8 @@ def rtc_trace(args, model, seeds, latency, rtc):
     ('parked': a timeout at rest within two target radii of the goal's centre)."""
     envs = [reach2d.Reach2D(world=args.world) for _ in seeds]
     obs = [env.reset(int(s)) for env, s in zip(envs, seeds)]
-    policy = TBDPolicy(model, H_a=args.latency_H_a, latency=latency, rtc=rtc, **args.decode)
+    policy = TBDPolicy(model, grounding_of(model), H_a=args.latency_H_a, latency=latency, rtc=rtc,
+                       **args.decode)
     done = [False] * len(envs)
     err = {}                                                # position in the chunk -> [distances]
     ends = [None] * len(envs)

@@ -9,6 +9,7 @@ import os
 import statistics
 import sys
 import time
+import weakref
 
 import numpy as np
 import torch
@@ -16,12 +17,20 @@ import torch
 from data import reach2d
 from policy import TBDPolicy, model_inputs, model_loss
 from sample import to_batch, to_torch
-from tbd_variants import TBDConfig, TBDVLA
+from tbd_grounding import build_model
+
+GROUNDING = weakref.WeakKeyDictionary()    # a bench model's grounding part (bench.train_run records it)
 
 
-def decode(model, obs, **kw):
-    """model.decode_chunk on a batched observation dict (policy.model_inputs turns it into tensors)."""
-    return model.decode_chunk(*model_inputs(model, obs), **kw)
+def grounding_of(model):
+    return GROUNDING.get(model)
+
+
+def decode(model, obs, horizon=None, frozen=None, **options):
+    """A chunk of a batched observation dict, decoded by a TBDPolicy of the model (and its grounding part)
+    with the decoding options: the policy's one decode path."""
+    policy = TBDPolicy(model, grounding_of(model), **options)
+    return policy.decode(obs, horizon or model.cfg.H_a, frozen)
 
 
 def median_ms(fn, repeats, warmup=5):
@@ -83,8 +92,10 @@ def default_training_setup(device, seed=0):
     """train.py's default model, optimizer and batch source (fresh Reach2D scenes with its data settings)."""
     import train
     torch.manual_seed(seed)
-    model = TBDVLA(TBDConfig.from_dict(reach2d.WORLD_OPTIONS["reach2d"])).to(device).train()
-    opt = train.make_optimizer(TBDPolicy(model), None)
+    model, grounding = build_model(reach2d.WORLD_OPTIONS["reach2d"])
+    model = model.to(device).train()
+    GROUNDING[model] = grounding
+    opt = train.make_optimizer(TBDPolicy(model, grounding), None)
     rng = np.random.default_rng(seed)
     kw = dict(noise_frac=train.noise_frac, noise_std=train.noise_std, random_vel_frac=train.random_vel_frac,
               augment_frac=train.augment_frac, rephrase_frac=train.rephrase_frac,
@@ -100,7 +111,7 @@ def timed_step(model, opt, next_batch, loss_fn=None, autocast=None):
     batch = next_batch()
     t.append(time.perf_counter())
     with autocast or torch.autocast("cpu", enabled=False):
-        out = (loss_fn or (lambda b: model_loss(model, b)))(batch)
+        out = (loss_fn or (lambda b: model_loss(model, b, grounding=grounding_of(model))))(batch)
     t.append(time.perf_counter())
     opt.zero_grad(set_to_none=True)
     out["loss"].backward()
@@ -114,21 +125,38 @@ def timed_step(model, opt, next_batch, loss_fn=None, autocast=None):
 
 def load_model_module(path):
     """The model module of an older checkout, to time beside this one: path is its directory or its
-    tbd_vla.py; the module is its tbd_variants.py (the model with the grounding part), or tbd_vla.py where
-    it has none (before the split into three files). This checkout's modules are left as they were."""
+    tbd_vla.py; the module is its tbd_grounding.py where that builds the model (build_model), else its
+    tbd_variants.py (the model with the grounding part, before one class per name), else tbd_vla.py (before
+    the split into three files). This checkout's modules are left as they were."""
     import importlib
     directory = os.path.abspath(path if os.path.isdir(path) else os.path.dirname(path))
-    names = ("tbd_vla", "tbd_grounding", "tbd_variants")
+    names = ("tbd_vla", "tbd_grounding", "tbd_variants", "tbd_checkpoint")
     saved = {n: sys.modules.pop(n) for n in names if n in sys.modules}
     sys.path.insert(0, directory)
     try:
-        top = "tbd_variants" if os.path.exists(os.path.join(directory, "tbd_variants.py")) else "tbd_vla"
+        has = lambda name: os.path.exists(os.path.join(directory, f"{name}.py"))
+        grounding_py = os.path.join(directory, "tbd_grounding.py")
+        grounding = has("tbd_grounding") and "def build_model" in open(grounding_py).read()
+        top = "tbd_grounding" if grounding else "tbd_variants" if has("tbd_variants") else "tbd_vla"
         return importlib.import_module(top)
     finally:
         sys.path.remove(directory)
         for n in names:
             sys.modules.pop(n, None)
         sys.modules.update(saved)
+
+
+def older_model(module, options):
+    """(model, its loss of a batch) of an older checkout's module (load_model_module)."""
+    if hasattr(module, "build_model"):                      # one class per name: this layout
+        model, grounding = module.build_model(options)
+        return model, lambda b: model_loss(model, b, grounding=grounding)
+    model = module.TBDVLA(module.TBDConfig.from_dict(options))
+    if "batch" in inspect.signature(model.loss).parameters:   # before the split: loss(batch)
+        return model, model.loss
+    labels = lambda b: {k: v for k, v in b.items() if k.startswith(("ground.", "action.prefix_steps"))}
+    return model, lambda b: model.loss(*model_inputs(model, b), b["action"], b.get("action_is_pad"),
+                                       labels(b))
 
 
 def part_step_speed(args):
@@ -146,10 +174,9 @@ def part_step_speed(args):
     if args.before:
         old = load_model_module(args.before)
         torch.manual_seed(0)
-        m0 = old.TBDVLA(old.TBDConfig.from_dict(reach2d.WORLD_OPTIONS["reach2d"])).to(args.device).train()
+        m0, loss_fn = older_model(old, reach2d.WORLD_OPTIONS["reach2d"])
+        m0.to(args.device).train()
         m0.load_state_dict(model.state_dict(), strict=False)              # an older file may lack stats_set
-        legacy = "batch" in inspect.signature(m0.loss).parameters             # before the split: loss(batch)
-        loss_fn = m0.loss if legacy else (lambda b: model_loss(m0, b))
         rows.append((f"before ({os.path.relpath(args.before)}), eager", m0,
                      torch.optim.AdamW(m0.parameters()),
                      {"loss_fn": loss_fn}, contextlib.nullcontext))
@@ -165,7 +192,7 @@ def part_step_speed(args):
     rows.append(("this tbd_vla.py, bf16 autocast", model, opt,
                  {"autocast": torch.autocast("cpu", dtype=torch.bfloat16)}, contextlib.nullcontext))
     if not args.quick:                      # train.py --torch_compile=True: the policy's forward, compiled
-        compiled = torch.compile(TBDPolicy(model))
+        compiled = torch.compile(TBDPolicy(model, grounding_of(model)))
         loss_fn = lambda b: {"loss": compiled(b)[0]}
         t0 = time.perf_counter()
         for i in range(3):
@@ -198,8 +225,8 @@ def part_growth(args):
     print("|---|---|---|---|---|")
     for size in args.image_sizes:
         torch.manual_seed(0)
-        cfg = TBDConfig(image_size=size, **reach2d.MODEL_OPTIONS)
-        model = TBDVLA(cfg).eval()
+        model, grounding = build_model({**reach2d.MODEL_OPTIONS, "image_size": size})
+        GROUNDING[model.eval()] = grounding
         obs = {"observation.image": torch.randint(0, 256, (1, size, size, 3), dtype=torch.uint8),
                "observation.state": torch.zeros(1, 4), "task": ["reach the red target"]}
         with torch.no_grad():

@@ -4,22 +4,24 @@
     policy.set_stats(dataset.meta.stats)         # normalized_by=... behind LeRobot's normalizer
     loss, logs = policy(batch)                   # training; policy.select_action(obs) at run time
 
+TBDPolicy(model, grounding) runs a model with tbd_grounding.py's part; decoding options of
+tbd_variants.py (decoding='mode', temperature, soft) are passed as keywords.
+
 Batch keys: 'observation.image' or 'observation.images.<camera>', 'observation.state', 'task',
 'action' [N, H_p, D_a] (delta_timestamps={'action': [i / fps for i in range(H_p)]} in LeRobot)
-and 'action_is_pad'. Imports: torch, the standard library and tbd_vla.
+and 'action_is_pad'. Imports: torch, the standard library, tbd_vla and tbd_variants.
 """
-import json
 import math
-import os
 import warnings
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from tbd_vla import TBDVLA, Tokenizer, normalize, to_bins
+from tbd_variants import decoder_options, given_prefix_mask
+from tbd_vla import Tokenizer, check, normalize, to_bins
 
-FORMAT_VERSION = 3      # 3: policy.py apart from tbd_vla.py, and stats_set among the weights
+DECODE_OPTIONS = ("n_d", "decoding", "mode_window", "temperature", "soft", "goal", "use_cache")
 NORMALIZED_BY = (None, "MIN_MAX", "MEAN_STD")
 IMAGE_FITS = ("pad", "squash")
 
@@ -80,13 +82,18 @@ def model_inputs(model, batch, fit="pad"):
     return images, state, tasks
 
 
-def model_loss(model, batch, reduction="mean", generator=None, fit="pad"):
-    """TBDVLA.loss of a batch ('ground.*' or, from LeRobot's processors, which pass only
-    observation keys on, 'observation.ground.*': the toy's labels; 'action.prefix_steps': RTC's)."""
+def model_loss(model, batch, reduction="mean", generator=None, fit="pad", grounding=None):
+    """The loss of a batch: TBDVLA.loss, or the grounding part's around it (labels 'ground.*'
+    or, from LeRobot's processors, which pass only observation keys on, 'observation.ground.*');
+    'action.prefix_steps' [N]: training-time RTC's given timesteps (tbd_variants.py)."""
     labels = {k.removeprefix("observation."): v for k, v in batch.items()
-              if k.removeprefix("observation.").startswith(("ground.", "action.prefix_steps"))}
-    return model.loss(*model_inputs(model, batch, fit), batch["action"], batch.get("action_is_pad"),
-                      labels, generator, reduction)
+              if k.removeprefix("observation.").startswith("ground.")}
+    steps = batch.get("action.prefix_steps", batch.get("observation.action.prefix_steps"))
+    mask = None if steps is None else given_prefix_mask(model, steps, generator)
+    args = (*model_inputs(model, batch, fit), batch["action"], batch.get("action_is_pad"))
+    if grounding is None:
+        return model.loss(*args, generator=generator, reduction=reduction, mask=mask)
+    return grounding.loss(model, *args, labels, generator, reduction, mask=mask)
 
 
 def fit_of(x, lo, hi):
@@ -97,33 +104,9 @@ def fit_of(x, lo, hi):
     return outside, ((x.amax(0) - x.amin(0)) / width).max().item()
 
 
-def repoint(batch, colours, rng, frac):
-    """Re-point a share `frac` of a batch's instructions, in place, at another target in the scene
-    (its colour word, its ground.goal from ground.xy [N, C, 2]), every action padded: a recorded
-    scene has one instruction, so a run can learn its goal from the image. rng: numpy's."""
-    for i in [i for i, r in enumerate(rng.random(len(batch["task"]))) if r < frac]:
-        words = batch["task"][i].split()
-        named = [j for j, w in enumerate(words) if w in colours]
-        others = [c for c, on in zip(colours, batch["ground.present"][i]) if on and c not in words]
-        if len(named) != 1 or not others:
-            continue                                  # no single colour word, or no other target
-        new = others[int(rng.integers(len(others)))]
-        words[named[0]] = new
-        batch["task"][i] = " ".join(words)
-        batch["ground.goal"][i] = batch["ground.xy"][i, colours.index(new)]
-        batch["action_is_pad"][i] = True
-
-
 def task_words(tasks):
     """The word vocabulary (TBDConfig.words) of a dataset's task strings."""
     return tuple(sorted({w for t in tasks for w in Tokenizer.words_of(str(t))}))
-
-
-def grounding_options(has_goal, has_agent, D_s):
-    """The grounding part's TBDConfig flags for recorded data with or without these labels."""
-    agent = has_goal and has_agent
-    return {"goal_query": has_goal, "agent_query": agent,
-            "goal_offset": has_goal and (agent or D_s >= 2)}
 
 
 def lerobot_ranges(stats, normalized_by=None):
@@ -157,28 +140,6 @@ def warmup_stable_decay(it, total, warmup, decay, peak, floor):
     return floor + 0.5 * (1 + math.cos(math.pi * frac)) * (peak - floor)
 
 
-def atomic_save(obj, path):
-    """torch.save (or, for a str, the text) to a temp file, fsync, then rename over path: a crash
-    never leaves half a file."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        if isinstance(obj, str):
-            f.write(obj.encode())
-        else:
-            torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def load_weights(model, state, path):
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as e:
-        raise ValueError(f"{path} does not match its model config: {str(e)[:300]}") from None
-
-
 class TBDPolicy(nn.Module):
     """A TBDVLA behind LeRobot's PreTrainedPolicy methods: forward(batch, reduction) -> (loss,
     logs), select_action(obs) from a queue of H_a, predict_action_chunk(obs) -> [N, H_p, D_a],
@@ -187,17 +148,18 @@ class TBDPolicy(nn.Module):
     the next one starts when `latency` queued actions are left, which run meanwhile. rtc: 'none'
     executes the new chunk from index 0; 'naive' from index `latency`; 'rtc' also freezes those
     actions as its first timesteps (hard in-painting): the executed values' bins (freeze=
-    'executed') or the previous chunk's tokens ('tokens'). decode: the model's decode_keys
-    (tbd_variants.py's soft=(steps, width) among them), sampling from a generator of `seed`."""
+    'executed') or the previous chunk's tokens ('tokens'). grounding: tbd_grounding.py's part
+    (None: the paper's prompt). decode: DECODE_OPTIONS (tbd_variants.py's decoding='mode',
+    temperature and soft=(steps, width) among them), sampling from a generator of `seed`."""
     name = "tbd_vla"
 
-    def __init__(self, model, H_a=None, latency=0, rtc="rtc", freeze="executed", seed=0,
-                 image_fit="pad", **decode):
+    def __init__(self, model, grounding=None, H_a=None, latency=0, rtc="rtc", freeze="executed",
+                 seed=0, image_fit="pad", **decode):
         super().__init__()
-        unknown = sorted(set(decode) - set(model.decode_keys))
-        if unknown:
-            raise ValueError(f"unknown policy options {unknown}; decoding: {model.decode_keys}")
+        unknown = sorted(set(decode) - set(DECODE_OPTIONS))
+        check(not unknown, f"unknown policy options {unknown}; decoding: {DECODE_OPTIONS}")
         self.model = model
+        self.grounding = grounding
         self.H_a = H_a or model.cfg.H_a
         self.options = {"H_a": self.H_a, "latency": latency, "rtc": rtc, "freeze": freeze,
                         "seed": seed, "image_fit": image_fit, **decode}
@@ -207,7 +169,7 @@ class TBDPolicy(nn.Module):
         self.image_fit = image_fit
         self.spaces = {}              # set_stats: the ranges of each space the values may arrive in
         self.declared = None          # set_stats: the space they are said to arrive in
-        self.decode = {k: v for k, v in decode.items() if v is not None}
+        self.decode_options = {k: v for k, v in decode.items() if v is not None}
         for name, v, ok in (("rtc", rtc, ("none", "naive", "rtc")), ("image_fit", image_fit,
                             IMAGE_FITS), ("freeze", freeze, ("executed", "tokens"))):
             if v not in ok:
@@ -289,7 +251,7 @@ class TBDPolicy(nn.Module):
         real = action if is_pad is None or is_pad.shape != action.shape[:2] else action[~is_pad]
         if real.shape[-1] == m.cfg.D_a:
             self.check_space("action", real, 1)
-        out = model_loss(m, batch, reduction, fit=self.image_fit)
+        out = model_loss(m, batch, reduction, fit=self.image_fit, grounding=self.grounding)
         return out["loss"], {k: v.detach().tolist() for k, v in out.items()}
 
     def get_optim_params(self, weight_decay=0.01):
@@ -300,6 +262,19 @@ class TBDPolicy(nn.Module):
         return [{"params": decay, "weight_decay": weight_decay},
                 {"params": rest, "weight_decay": 0.0}]
 
+    def decode(self, batch, horizon, frozen=None):
+        """The decoder's output for a chunk of `horizon` timesteps (the grounding part's pass first,
+        if any), with this policy's decoding options: the one place that decodes."""
+        inputs = model_inputs(self.model, batch, self.image_fit)
+        d = dict(self.decode_options)
+        plain = {k: d.pop(k) for k in ("n_d", "use_cache", "goal") if k in d}
+        options = {**plain, **decoder_options(self.model, frozen, self.generator, **d)}
+        check(self.grounding is not None or "goal" not in options,
+              "goal= (an oracle's answer) needs the grounding part")
+        if self.grounding is None:
+            return self.model.decode_chunk(*inputs, horizon=horizon, **options)
+        return self.grounding.decode_chunk(self.model, *inputs, horizon=horizon, **options)
+
     @torch.no_grad()
     def predict_action_chunk(self, batch, horizon=None, **kwargs):
         """The next `horizon` (default H_p) actions [N, horizon, D_a]; the queue is left alone.
@@ -308,10 +283,7 @@ class TBDPolicy(nn.Module):
         self.check_stats()
         frozen = self.lerobot_frozen(**kwargs)
         horizon = horizon or self.model.cfg.H_p
-        out = self.model.decode_chunk(*model_inputs(self.model, batch, self.image_fit),
-                                      horizon=horizon, frozen=frozen, generator=self.generator,
-                                      **self.decode)
-        return out["actions"][:, :horizon]
+        return self.decode(batch, horizon, frozen)["actions"][:, :horizon]
 
     def lerobot_frozen(self, noise=None, inference_delay=None, prev_chunk_left_over=None,
                        execution_horizon=None, **unknown):
@@ -356,9 +328,7 @@ class TBDPolicy(nn.Module):
         """Decode the next chunk, only the blocks it executes, and queue its H_a actions."""
         start = 0 if self._last is None or self.rtc == "none" else self.latency
         frozen = self.frozen_prefix() if start and self.rtc == "rtc" else None
-        out = self.model.decode_chunk(*model_inputs(self.model, batch, self.image_fit),
-                                      horizon=start + self.H_a, frozen=frozen,
-                                      generator=self.generator, **self.decode)
+        out = self.decode(batch, start + self.H_a, frozen)
         self._last = {**out, "start": start}
         self.queue += list(out["actions"][:, start:start + self.H_a].unbind(1))
 
@@ -376,24 +346,12 @@ class TBDPolicy(nn.Module):
         return to_bins(u, self.model.cfg.N_b).flatten(1)
 
     def save_pretrained(self, directory):
-        """directory/config.json (the model's config and these options) and model.pt (weights
-        and statistics, weights_only loadable), each written atomically."""
-        config = {"format_version": FORMAT_VERSION, "type": self.name,
-                  "model": self.model.cfg.to_dict(), "policy": self.options}
-        atomic_save(self.model.state_dict(), os.path.join(directory, "model.pt"))
-        atomic_save(json.dumps(config, indent=2), os.path.join(directory, "config.json"))
+        """directory/config.json and model.pt (tbd_checkpoint.save_pretrained)."""
+        import tbd_checkpoint
+        tbd_checkpoint.save_pretrained(self, directory)
 
     @classmethod
-    def from_pretrained(cls, directory, device="cpu", model_class=TBDVLA):   # tbd_variants.TBDVLA
-        path = os.path.join(directory, "config.json")
-        try:
-            with open(path) as f:
-                config = json.load(f)
-        except (OSError, ValueError) as e:
-            raise ValueError(f"cannot read {path}: {e}") from None
-        if not isinstance(config, dict) or config.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"{path} is not a TBD-VLA policy of format {FORMAT_VERSION}")
-        model = model_class(model_class.config_class.from_dict(config["model"]))
-        weights = os.path.join(directory, "model.pt")
-        load_weights(model, torch.load(weights, map_location="cpu", weights_only=True), weights)
-        return cls(model.to(device).eval(), **config["policy"])
+    def from_pretrained(cls, directory, device="cpu"):
+        """The policy save_pretrained wrote, any of its formats (tbd_checkpoint.load_pretrained)."""
+        import tbd_checkpoint
+        return tbd_checkpoint.load_pretrained(directory, device)

@@ -28,46 +28,12 @@ import torch
 
 from data import reach2d
 from data.perturb import Perturbation
-from policy import FORMAT_VERSION, TBDPolicy, atomic_save, load_weights, model_inputs
-from tbd_grounding import ground
+from policy import TBDPolicy, model_inputs
+from tbd_checkpoint import load_checkpoint, save_checkpoint  # noqa: F401  (the scripts' checkpoints)
 from tbd_vla import denormalize
-from tbd_variants import TBDConfig, TBDVLA
 
-DECODE_KEYS = [k for k in TBDVLA.decode_keys if k in TBDConfig.__dataclass_fields__]  # config-backed
-
-
-# Checkpoints (train.py writes them, sample.py and bench.py read them): the model's config, weights
-# and statistics, and train.py's training state.
-
-def save_checkpoint(path, model, **extra):
-    """{format_version, model_args, model, **extra}: plain types and tensors, atomically."""
-    atomic_save({"format_version": FORMAT_VERSION, "model_args": model.cfg.to_dict(),
-                 "model": model.state_dict(), **extra}, path)
-
-
-def load_checkpoint(path, device="cpu"):
-    """(model, checkpoint dict) with weights_only=True. Refuses pickled objects, corrupt files
-    and weights that do not match; reads format 2 too (before stats_set)."""
-    if not os.path.exists(path):
-        raise FileNotFoundError(path)
-    try:
-        ckpt = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:
-        raise ValueError(f"cannot load checkpoint {path}: it is corrupt or holds objects other "
-                         f"than plain types and tensors ({type(e).__name__}: "
-                         f"{str(e).splitlines()[0][:200]})") from None
-    version = ckpt.get("format_version") if isinstance(ckpt, dict) else type(ckpt).__name__
-    if version == 2:                          # its decoder had two options since removed, at 0
-        args = ckpt["model_args"]
-        ckpt["model_args"] = {k: v for k, v in args.items()
-                              if k not in ("commit_noise", "first_commit") or v != 0}
-        ckpt["model"]["stats_set"] = torch.tensor(True)       # train.py always set them
-    elif version != FORMAT_VERSION:
-        raise ValueError(f"checkpoint {path} has format_version {version!r}; this code reads "
-                         f"versions 2 and {FORMAT_VERSION}")
-    model = TBDVLA(TBDConfig.from_dict(ckpt["model_args"])).to(device)
-    load_weights(model, ckpt["model"], path)
-    return model, ckpt
+DECODE_KEYS = ("n_d", "decoding", "temperature", "mode_window")   # sample.py's decoding options
+DECODE_DEFAULTS = {"temperature": 0.0, "mode_window": 3}            # the variants' (others: the config's)
 
 
 def pick_device(device):
@@ -163,7 +129,7 @@ def evaluate(policy, seeds, device="cpu", perturb=None, outcomes=None, world="re
                 boundaries.append(start)
             counts["chunks"] += 1
             counts["passes"] += chunk["passes"]
-            counts["grounding_passes"] += chunk["grounding_passes"]
+            counts["grounding_passes"] += chunk.get("grounding_passes", 0)
             if world == "detour":                                        # which way, from where it starts
                 pending[start] = chunk["actions"][:, chunk["start"]:].float().cpu().numpy()
         if t in pending:                                                 # a chunk takes over now
@@ -205,20 +171,20 @@ def boundary_continuity(actions, boundaries):
             "largest_boundary_change": mean(largest)}
 
 
-def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0,
-                     world="reach2d", soft=None, **decode):
-    """Median wall time of one decode_chunk call at batch 1, after warm-up (with RTC, the first
+def chunk_latency_ms(policy, seeds, horizon=None, warmup=5, repeats=50, device="cpu", frozen_steps=0,
+                     world="reach2d"):
+    """Median wall time of one chunk decoded by the policy at batch 1, after warm-up (with RTC, the first
     frozen_steps timesteps are in-painted, as the policy does, so a fully frozen block costs no pass)."""
     frozen = None
     if frozen_steps:
-        frozen = torch.zeros(1, frozen_steps * model.cfg.D_a, dtype=torch.long, device=device)
+        frozen = torch.zeros(1, frozen_steps * policy.model.cfg.D_a, dtype=torch.long, device=device)
     env = reach2d.Reach2D(world=world)
     obs = [to_batch([env.reset(int(s))], device) for s in seeds[: max(1, min(len(seeds), repeats))]]
     times = []
     for i in range(warmup + repeats):
         t0 = time.perf_counter()
-        model.decode_chunk(*model_inputs(model, obs[i % len(obs)]), horizon=horizon, frozen=frozen, soft=soft,
-                           **decode)
+        with torch.no_grad():
+            policy.decode(obs[i % len(obs)], horizon, frozen)
         if device == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
@@ -227,16 +193,18 @@ def chunk_latency_ms(model, seeds, horizon=None, warmup=5, repeats=50, device="c
 
 def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", seed_offset=0, perturb=None,
              freeze="executed", world="reach2d", start_offset=0.0, latency_repeats=50, max_steps=None,
-             soft=None, **decode):
+             soft=None, grounding=None, **decode):
     """Closed-loop success on the held-out seeds seed_offset..+episodes, with the decoding options `decode`
     (n_d, decoding, temperature, ...; default: the checkpoint's), and how the failures ended; the latency
     per chunk is the median of latency_repeats calls. max_steps: episodes end sooner (a smoke run).
-    soft=(steps, width): RTC's last `steps` frozen timesteps as a prior (TBDPolicy's soft)."""
+    soft=(steps, width): RTC's last `steps` frozen timesteps as a prior (TBDPolicy's soft); grounding: the
+    model's grounding part (tbd_checkpoint.load_checkpoint gives it)."""
     seeds = list(range(seed_offset, seed_offset + episodes))           # held-out: below TRAIN_SEED_MIN
     if max(seeds) >= reach2d.TRAIN_SEED_MIN:
         raise ValueError(f"evaluation seeds must stay below {reach2d.TRAIN_SEED_MIN} (training seeds)")
     decode = {k: v for k, v in decode.items() if v is not None}
-    policy = TBDPolicy(model, H_a=H_a, latency=latency, rtc=rtc, freeze=freeze, soft=soft, **decode)
+    policy = TBDPolicy(model, grounding, H_a=H_a, latency=latency, rtc=rtc, freeze=freeze, soft=soft,
+                       **decode)
     outcomes = {}
     wins, _ = evaluate(policy, seeds, device, perturb, outcomes, world, start_offset, max_steps)
     lo, hi = wilson_interval(wins, len(seeds))
@@ -244,13 +212,14 @@ def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", 
     horizon = policy.H_a + (latency if rtc != "none" else 0)
     chunks = max(outcomes["chunks"], 1)
     return {"success_rate": wins / len(seeds), "episodes": len(seeds), "ci95": [lo, hi],
-            "latency_ms_median": chunk_latency_ms(model, seeds, horizon, device=device,
+            "latency_ms_median": chunk_latency_ms(policy, seeds, horizon, device=device,
                                                   repeats=latency_repeats,
-                                                  frozen_steps=latency if rtc == "rtc" else 0,
-                                                  world=world, soft=soft, **decode),
+                                                  frozen_steps=latency if rtc == "rtc" else 0, world=world),
             "forward_passes_per_chunk": outcomes["passes"] / chunks,                 # denoising passes
             "grounding_passes_per_chunk": outcomes["grounding_passes"] / chunks,
-            **{k: decode.get(k, getattr(model.cfg, k)) for k in DECODE_KEYS}, "H_a": policy.H_a,
+            **{k: decode.get(k, DECODE_DEFAULTS[k] if k in DECODE_DEFAULTS else getattr(model.cfg, k))
+               for k in DECODE_KEYS},
+            "H_a": policy.H_a,
             "latency": latency, "rtc": rtc, "freeze": freeze, "soft": soft,
             "threads": torch.get_num_threads(),
             "device": device,
@@ -263,12 +232,12 @@ def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", 
 
 
 @torch.no_grad()
-def grounding_misses(model, seeds, device="cpu", world="reach2d", far=0.1):
+def grounding_misses(model, grounding, seeds, device="cpu", world="reach2d", far=0.1):
     """How often the goal query's answer misses, at the first frame of held-out scenes: ('goal', the
     share more than `far` off the target the scene names; 'word', the same share over instructions
     re-pointed at each target in the scene, "reach the <colour> target": a model that reads the image
     and not the word misses two in three of those). None when the model has no goal query."""
-    if not model.cfg.goal_query:
+    if grounding is None or not grounding.cfg.goal_query:
         return None
     obs, named, targets = [], [], []
     for seed in seeds:
@@ -281,7 +250,8 @@ def grounding_misses(model, seeds, device="cpu", world="reach2d", far=0.1):
     was_training = model.training
     model.eval()
     images, state, tasks = model_inputs(model, to_batch(obs, device))
-    _, answer, _ = ground(model, model.embed_prefix(images, state, tasks), state.float())
+    with torch.no_grad():
+        _, answer, _ = grounding.answer(model, model.embed_prefix(images, state, tasks), state.float())
     model.train(was_training)
     off = (answer[:, :2].cpu() - torch.tensor(np.stack(targets), dtype=torch.float32)).norm(dim=-1) > far
     return {"goal": off[torch.tensor(named)].float().mean().item(), "word": off.float().mean().item()}
@@ -296,14 +266,14 @@ def format_result(r):
             f"(+{r['grounding_passes_per_chunk']:.0f} grounding)")
 
 
-def write_gif(model, path, seeds, scale=6, world="reach2d", **decode):
+def write_gif(model, path, seeds, scale=6, world="reach2d", grounding=None, **decode):
     """Animate rollouts: at each re-plan, one frame per denoising step shows the committed waypoints."""
     from PIL import Image, ImageDraw
     block_rgb = [(255, 120, 0), (0, 220, 220), (220, 0, 220), (160, 255, 0)]
     frames, size = [], reach2d.IMG * scale
     to_px = lambda xy: ((xy[0] + 1) / 2 * size, (1 - xy[1]) / 2 * size)
     for seed in seeds:
-        env, policy = reach2d.Reach2D(world=world), TBDPolicy(model, **decode)
+        env, policy = reach2d.Reach2D(world=world), TBDPolicy(model, grounding, **decode)
         obs, done, info = env.reset(int(seed)), False, {}
         while not done:
             before = policy.last_chunk()
@@ -415,21 +385,22 @@ def main(argv=None):
     args = dict(CONFIG)
     parse_config(args, sys.argv[1:] if argv is None else argv, script=(__doc__, __file__))
     device = pick_device(args["device"])
-    model, ckpt = load_checkpoint(args["ckpt"], device)
+    model, grounding, ckpt = load_checkpoint(args["ckpt"], device)
     model.eval()
     world = args["world"] or ckpt.get("train_config", {}).get("world", "reach2d")
     perturb = Perturbation(args["perturb"], args["level"]) if args["perturb"] else None
     decode = {k: args[k] for k in DECODE_KEYS}
     r = run_eval(model, args["episodes"], args["H_a"], args["latency"], args["rtc"], device,
                  seed_offset=args["seed_offset"], perturb=perturb, freeze=args["freeze"], world=world,
-                 **decode)
+                 grounding=grounding, **decode)
     print(format_result(r))
     if args["json"]:
         with open(args["json"], "w") as f:
             json.dump(r, f, indent=2)
     if args["gif"]:
         # None: the checkpoint's
-        write_gif(model.cpu(), args["gif"], list(range(args["gif_episodes"])), world=world, **decode)
+        write_gif(model.cpu(), args["gif"], list(range(args["gif_episodes"])), world=world,
+                  grounding=grounding, **decode)
         print(f"wrote {args['gif']}")
     return r
 

@@ -1,38 +1,21 @@
 """Research variants: options of decoding and training that no default uses, measured in
-docs/results.md. Each overrides one step of tbd_vla.TBDVLA:
+docs/results.md. Each plugs into one argument of tbd_vla.TBDVLA:
 
-    mode-local decoding   decoding='mode'      read_out: the expectation near the committed bin only
-    sampling              temperature > 0      commit: the candidate bin is drawn, not the argmax
-    soft in-painting      soft=(steps, width)  empty_chunk, token_probs: a prior, not a freeze
-    training-time RTC     'action.prefix_steps' forward_process: a given prefix, as at inference
+    mode-local decoding   decoding='mode'       decode_chunk(read_out=): the expectation near the
+                                                committed bin only
+    sampling              temperature > 0       decode_chunk(commit=): the candidate bin is drawn
+    soft in-painting      soft=(steps, width)   decode_chunk(frozen=, prior=): a prior, not a freeze
+    training-time RTC     'action.prefix_steps'  loss(mask=): a given prefix, as at inference
 
-This file's TBDConfig and TBDVLA are tbd_grounding.py's (the project's model: the method, the
-grounding part, these variants); with every option at its default they are the same numbers.
+decoder_options turns the options as policy.py and sample.py take them into those arguments;
+with every option at its default they are the paper's decoder.
 """
-import math
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
-import tbd_grounding
-from tbd_vla import denormalize, uniform
+from tbd_vla import check, mask_tokens, uniform
 
-
-@dataclass
-class TBDConfig(tbd_grounding.TBDConfig):
-    """tbd_grounding.TBDConfig and the variants' fields [variant]; decoding may also be 'mode'."""
-    mode_window: int = 3       # 'mode': the bins within this many of the committed one
-    temperature: float = 0.0   # > 0: sample; 0: each token's most likely bin (the paper's)
-
-    choices = {**tbd_grounding.TBDConfig.choices, "decoding": ("expectation", "argmax", "mode")}
-
-    def rules(self):
-        return super().rules() + [
-            (self.mode_window >= 0, f"mode_window={self.mode_window} must be >= 0"),
-            (0 <= self.temperature < math.inf,
-             f"temperature={self.temperature} must be finite, >= 0"),
-        ]
+DECODINGS = ("expectation", "argmax", "mode")
 
 
 def sampled_commit(probs, masked, n, temperature, generator=None):
@@ -69,6 +52,19 @@ def in_paint_prefix(masked, n_given, block_len):
     return (masked | rest_of_block) & ~(j < n)
 
 
+def given_prefix_mask(model, prefix_steps, generator=None):
+    """TBDVLA.loss's mask= for training-time RTC: mask_tokens by the model's config, then
+    sample i's first prefix_steps[i] timesteps given (in_paint_prefix)."""
+    c = model.cfg
+
+    def mask(x0):
+        _, masked = mask_tokens(x0, model.B, model.tok.MASK, c.mask_rule, c.p_full,
+                                c.p_full_first, generator)
+        masked = in_paint_prefix(masked, prefix_steps * c.D_a, model.B)
+        return torch.where(masked, model.tok.MASK, x0), masked
+    return mask
+
+
 def in_painting_prior(bins, N_b, width):
     """Soft in-painting (not in the paper, whose Sec. 4.3 freezes; after the guidance weights of
     Black et al. 2026): instead of freezing an earlier plan's bins, decode those tokens with the
@@ -92,45 +88,27 @@ def soft_in_painting(frozen, soft, N_b, D_a):
     return frozen[:, :max(frozen.shape[1] - soft[0] * D_a, 0)], prior
 
 
-class TBDVLA(tbd_grounding.TBDVLA):
-    """tbd_grounding.TBDVLA with the four variants. decode_chunk also takes mode_window,
-    temperature (sampling from `generator`) and soft=(steps, width): the last `steps` frozen
-    timesteps a prior of `width` bins instead (soft in-painting). loss reads
-    labels['action.prefix_steps'] [N]: sample i's first timesteps given (training-time RTC)."""
-    config_class = TBDConfig
-    decode_keys = tbd_grounding.TBDVLA.decode_keys + ("mode_window", "temperature", "soft")
-
-    def forward_process(self, x0, labels, generator):
-        noisy, masked = super().forward_process(x0, labels, generator)
-        given = labels.get("action.prefix_steps")
-        if given is None:
-            return noisy, masked
-        masked = in_paint_prefix(masked, given * self.cfg.D_a, self.B)
-        return torch.where(masked, self.tok.MASK, x0), masked
-
-    def empty_chunk(self, N, K_exec, frozen, options, device):
-        chunk = super().empty_chunk(N, K_exec, frozen, options, device)
-        if frozen is None or frozen.shape[1] == 0 or options.get("soft") is None:
-            return chunk
-        hard, prior = soft_in_painting(frozen, options["soft"], self.cfg.N_b, self.cfg.D_a)
-        chunk["bins"][:, hard.shape[1]:frozen.shape[1]] = -1  # decoded again, under the prior
-        chunk["probs"][:, hard.shape[1]:frozen.shape[1]] = 0
-        # [N, F, N_b] -> [N, K_exec*B, N_b]
-        chunk["prior"] = F.pad(prior, (0, 0, 0, chunk["bins"].shape[1] - frozen.shape[1]))
-        return chunk
-
-    def token_probs(self, logits, chunk, blk):
-        prior = chunk.get("prior")
-        return (logits if prior is None else logits + prior[:, blk]).softmax(-1)
-
-    def commit(self, probs, masked, n, c, generator):
-        if c.temperature > 0:
-            return sampled_commit(probs, masked, n, c.temperature, generator)
-        return super().commit(probs, masked, n, c, generator)
-
-    def read_out(self, probs, bins, c):
-        if c.decoding != "mode":
-            return super().read_out(probs, bins, c)
-        u = mode_expectation(probs, self.centres.float(), c.mode_window, bins)  # [N, K_exec*B]
-        u = u.view(u.shape[0], -1, c.D_a)  # -> [N, K_exec*m, D_a]
-        return denormalize(u, self.action_lo, self.action_hi)
+def decoder_options(model, frozen=None, generator=None, decoding=None, mode_window=3,
+                    temperature=0.0, soft=None):
+    """TBDVLA.decode_chunk's arguments for the variants' options: decoding='mode' (within
+    mode_window bins of the committed one), temperature > 0 (sampling from `generator`),
+    soft=(steps, width) (the last `steps` frozen timesteps a prior of `width` bins)."""
+    check(decoding in (None,) + DECODINGS, f"decoding={decoding!r} is not one of {DECODINGS}")
+    check(type(mode_window) is int and mode_window >= 0,
+          f"mode_window={mode_window!r} must be an int >= 0")
+    check(isinstance(temperature, (int, float)) and 0 <= temperature < float("inf"),
+          f"temperature={temperature!r} must be finite, >= 0")
+    out = {"frozen": frozen}
+    if decoding == "mode":
+        centres = model.centres.float()
+        out["read_out"] = lambda probs, bins: mode_expectation(probs, centres, mode_window, bins)
+    elif decoding is not None:
+        out["decoding"] = decoding
+    if temperature > 0:
+        out["commit"] = lambda p, masked, n: sampled_commit(p, masked, n, temperature, generator)
+    if frozen is not None and frozen.shape[1] and soft is not None:
+        N_b = model.cfg.N_b
+        check(frozen.min() >= 0 and frozen.max() < N_b, f"frozen must be bins in [0, N_b={N_b})")
+        hard, prior = soft_in_painting(frozen, soft, model.cfg.N_b, model.cfg.D_a)
+        out.update(frozen=hard, prior=prior)
+    return out

@@ -2,10 +2,10 @@
 
 A chunk of H_p future actions is written as discrete tokens in K temporal blocks of m
 timesteps: the blocks left to right, the tokens of a block in parallel by masked diffusion in
-n_d confidence-ordered steps. Read top to bottom, it is the paper's Sec. 4: tokens and the
-prompt (4.1), the doubled layout and training (4.2), decoding (4.3), the network, TBDVLA.
-It alone trains and decodes the paper's model (torch and the standard library only);
-tbd_grounding.py and tbd_variants.py extend it, policy.py runs it under LeRobot.
+n_d confidence-ordered steps. Top to bottom this is the paper's Sec. 4: tokens and the prompt
+(4.1), the doubled layout and training (4.2), decoding (4.3), the network, TBDVLA. It trains
+and decodes the paper's model alone: copy it as it is. Other pieces plug in through TBDVLA's
+arguments (a tokenizer, prompt ids, rows to read, a commit rule, a read-out, a prior).
 
 Dimensions (the shape comments use them):
     N    batch                 H_p  timesteps per chunk     H_a  timesteps executed per chunk
@@ -20,7 +20,7 @@ import itertools
 import math
 import re
 import zlib
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 
 import torch
 import torch.nn as nn
@@ -32,8 +32,40 @@ def check(ok, message):  # bad input: an error naming it, never a wrong answer
         raise ValueError(message)
 
 
+class Config:
+    """Typed dataclass fields (JSON's lists and ints coerced), rules() checked on creation,
+    to and from plain dicts (JSON, weights_only checkpoints)."""
+    choices = {}
+
+    def __post_init__(self):
+        name = type(self).__name__
+        for f in fields(self):
+            v = getattr(self, f.name)
+            want = type(f.default)
+            v = tuple(v) if want is tuple and isinstance(v, list) else v
+            v = float(v) if want is float and type(v) is int else v
+            check(type(v) is want, f"{name}.{f.name} must be {want.__name__}, got {v!r}")
+            setattr(self, f.name, v)
+        problems = [msg for ok, msg in self.rules() if not ok]
+        check(not problems, f"invalid {name}: " + "; ".join(problems))
+
+    def rules(self):  # (holds, message) per constraint
+        return [(getattr(self, k) in v, f"{k}={getattr(self, k)!r} is not one of {v}")
+                for k, v in self.choices.items()]
+
+    @classmethod
+    def from_dict(cls, d):
+        valid = [f.name for f in fields(cls)]
+        unknown = sorted(set(d) - set(valid))
+        check(not unknown, f"unknown {cls.__name__} keys {unknown}; valid keys: {valid}")
+        return cls(**d)
+
+    def to_dict(self):
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
 @dataclass
-class TBDConfig:
+class TBDConfig(Config):
     """The model's arguments: [paper] the paper's choice (its value if this one differs), [toy]
     what a small model needs: the measured Reach2D recipe, with the paper's prompt."""
     H_p: int = 16              # [paper] timesteps per chunk
@@ -63,54 +95,32 @@ class TBDConfig:
     target_sigma: float = 2.0  # [toy; paper: 0, one-hot] soft target width in bins
     choices = {"decoding": ("expectation", "argmax"), "mask_rule": ("token", "block")}
 
-    def __post_init__(self):
-        for f in fields(self):  # types, for a config from JSON or a command line
-            v = getattr(self, f.name)
-            want = type(f.default)
-            v = tuple(v) if want is tuple and isinstance(v, list) else v
-            v = float(v) if want is float and type(v) is int else v
-            check(type(v) is want, f"TBDConfig.{f.name} must be {want.__name__}, got {v!r}")
-            setattr(self, f.name, v)
-        problems = [msg for ok, msg in self.rules() if not ok]
-        check(not problems, "invalid TBDConfig: " + "; ".join(problems))
-
-    def rules(self):
-        """(holds, message) per constraint; a count < 1 fails its own rule only."""
+    def rules(self):  # a count < 1 fails its own rule only
         counts = [f.name for f in fields(TBDConfig) if type(f.default) is int]
         reals = {k: getattr(self, k) for k in ("target_sigma", "p_full", "p_full_first")}
         ok = all(getattr(self, n) >= 1 for n in counts)
-        return [(getattr(self, n) >= 1, f"{n}={getattr(self, n)} must be >= 1") for n in counts] + [
-            (getattr(self, k) in v, f"{k}={getattr(self, k)!r} is not one of {v}")
-            for k, v in self.choices.items()] + [
+        d, h = self.d_model, self.n_head
+        names = self.cameras
+        return [(getattr(self, n) >= 1, f"{n}={getattr(self, n)} must be >= 1")
+                for n in counts] + super().rules() + [
             (not ok or self.H_p % self.m == 0, f"H_p={self.H_p} is not divisible by m={self.m}"),
             (self.H_a <= self.H_p, f"H_a={self.H_a} must lie in [1, H_p={self.H_p}]"),
             (self.n_d <= self.m * self.D_a, f"n_d={self.n_d} must lie in [1, B=m*D_a]"),
             (all(0 <= v < math.inf for v in reals.values()), f"{reals} must be finite, >= 0"),
-            (not ok or self.d_model % 8 == 0 and self.d_model % (2 * self.n_head) == 0,
-             f"d_model={self.d_model} must be divisible by 8 (GroupNorm) and by 2*n_head"),
+            (not ok or d % 8 == 0 and d % (2 * h) == 0,
+             f"d_model={d} must be divisible by 8 (GroupNorm) and by 2*n_head"),
             (not ok or self.image_size % 2 ** self.vision_layers == 0,
              "image_size must be divisible by 2**vision_layers"),
-            (len(set(self.cameras)) == len(self.cameras)
-             and all(type(n) is str and n for n in self.cameras),
-             f"cameras={self.cameras} must be distinct non-empty names"),
+            (len(set(names)) == len(names) and all(type(n) is str and n for n in names),
+             f"cameras={names} must be distinct non-empty names"),
         ]
-
-    @classmethod
-    def from_dict(cls, d):
-        valid = [f.name for f in fields(cls)]
-        unknown = sorted(set(d) - set(valid))
-        check(not unknown, f"unknown TBDConfig keys {unknown}; valid keys: {valid}")
-        return cls(**d)
-
-    def to_dict(self):  # plain types, for JSON and weights_only checkpoints
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
 
 # Tokens and the prompt (paper Sec. 4.1): MinMax, then N_b bins.
 
 def normalize(x, lo, hi):
-    """Per-dimension MinMax to [-1, 1], clipped (never wrapped) outside the training range. A
-    dimension of zero width (min = max: a constant) reads as -1 whatever its float noise."""
+    """Per-dimension MinMax to [-1, 1], clipped (never wrapped); a dimension of zero width (a
+    constant) reads as -1 whatever its float noise."""
     width = hi - lo
     u = 2 * (x - lo) / width.clamp_min(1e-8) - 1
     return torch.where(width > 1e-8, u, -1.0).clamp(-1, 1)
@@ -146,23 +156,31 @@ def one_edit(a, b):
 
 class Tokenizer:
     """Vocabulary: [unknown-word buckets | prompt words + cfg.words | N_b bins | ABSENT MASK
-    PAD PH]; bin b is token bin0 + b; ABSENT is tbd_grounding.py's. spans: {name: slice}."""
+    PAD PH | query tokens]; bin b is token bin0 + b; ABSENT is the value "not there". In a
+    prompt builder's layout, each span beyond the paper's is learned query tokens (one per
+    position), or MASK where `blank` names it (an answer filled in later): fill = {span: ids}."""
     PROMPT_WORDS = ("State:", ",", "Task:", "Actions:")
-    layout = staticmethod(prompt_layout)
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, layout=None, blank=()):
         self.cfg = cfg
-        sizes = self.layout(cfg)
+        sizes = prompt_layout(cfg) if layout is None else layout
         ends = itertools.accumulate(n for _, n in sizes)
         self.spans = {name: slice(end - n, end) for (name, n), end in zip(sizes, ends)}
-        self.words = list(self.PROMPT_WORDS) + [w for w in cfg.words if w not in self.PROMPT_WORDS]
+        words = [w for w in cfg.words if w not in self.PROMPT_WORDS]
+        self.words = list(self.PROMPT_WORDS) + words
         self.word_id = {w: cfg.unknown_buckets + i for i, w in enumerate(self.words)}
         self.bin0 = cfg.unknown_buckets + len(self.words)
         self.ABSENT = self.bin0 + cfg.N_b
         self.MASK = self.ABSENT + 1
         self.PAD = self.ABSENT + 2
         self.PH = self.ABSENT + 3  # the action placeholder
+        added = [(s, n) for s, n in sizes if s not in dict(prompt_layout(cfg))]
+        self.fill = {s: [self.MASK] * n for s, n in added if s in blank}
         self.vocab_size = self.PH + 1
+        for s, n in added:
+            if s not in blank:
+                self.fill[s] = list(range(self.vocab_size, self.vocab_size + n))
+                self.vocab_size += n
 
     def bin_token(self, bins):
         return bins + self.bin0
@@ -183,24 +201,21 @@ class Tokenizer:
             ids.append(self.word_id[near[0]] if len(near) == 1 else bucket)
         return ids
 
-    def parts(self, state_bins, text):
-        """{span: token ids} of one sample's prompt (state_bins, text: lists of ids)."""
-        c = self.cfg
-        w = self.word_id
-        return {"State:": [w["State:"]], "state": [self.bin_token(b) for b in state_bins],
-                ", Task:": [w[","], w["Task:"]],
-                "task": text + [self.PAD] * (c.max_text - len(text)),
-                ", Actions:": [w[","], w["Actions:"]], "placeholders": [self.PH] * (c.H_p // c.m)}
-
     def prompt_ids(self, state_bins, tasks):
         """Token ids [N, P - V] of the prompt, span by span: state_bins [N, D_s], N tasks."""
+        c = self.cfg
+        w = self.word_id
         rows = []
         for sb, task in zip(state_bins.tolist(), tasks):
             check(isinstance(task, str), f"task must be a string, got {task!r}")  # "" may be
             text = self.encode_text(task)
-            check(len(text) <= self.cfg.max_text, f"instruction {task!r} is {len(text)} words, "
-                  f"more than TBDConfig.max_text={self.cfg.max_text}")
-            parts = self.parts(sb, text)
+            check(len(text) <= c.max_text, f"instruction {task!r} is {len(text)} words, "
+                  f"more than TBDConfig.max_text={c.max_text}")
+            parts = {"State:": [w["State:"]], "state": [self.bin_token(b) for b in sb],
+                     ", Task:": [w[","], w["Task:"]],
+                     "task": text + [self.PAD] * (c.max_text - len(text)),
+                     ", Actions:": [w[","], w["Actions:"]],
+                     "placeholders": [self.PH] * (c.H_p // c.m), **self.fill}
             rows.append([i for k in self.spans if k != "visual" for i in parts[k]])
         return torch.tensor(rows, dtype=torch.long, device=state_bins.device)
 
@@ -235,10 +250,10 @@ def layout_positions(prefix_len, num_blocks, block_len):
 
 
 def temporal_shift(x0, block_len, anchor_id):
-    """The temporal-level token shift (paper Sec. 4.2): tokens [N, K*B] -> [N, K*B].
-    Noisy block k predicts x0[k] from x0[0..k-1], as the backbone's next-token view expects:
-    the clean stream is [anchor | x0 without its last block], the anchor a block of MASK (the
-    chunk's BOS), and clean and noisy slot k share positions."""
+    """The temporal-level token shift (Sec. 4.2): tokens [N, K*B] -> [N, K*B]. Noisy block k
+    predicts x0[k] from x0[0..k-1], as the backbone's next-token view expects: the clean
+    stream is [anchor | x0 without its last block], the anchor a block of MASK (the chunk's
+    BOS), and clean and noisy slot k share positions."""
     anchor = torch.full_like(x0[:, :block_len], anchor_id)
     return torch.cat([anchor, x0[:, :-block_len]], dim=1)
 
@@ -253,8 +268,8 @@ def uniform(shape, generator, device):
 
 def mask_tokens(x0, block_len, mask_id, rule="block", p_full=0.25, p_full_first=0.5,
                 generator=None):
-    """Forward process (paper Eq. 1): mask token i of block k with probability t; x0 [N, K*B]
-    -> (xt, masked) [N, K*B]. 'token': t_{k,i} ~ U(0, 1), the paper's. 'block': one t_k per
+    """Forward process (Eq. 1): mask token i of block k with probability t; x0 [N, K*B] ->
+    (xt, masked) [N, K*B]. 'token': t_{k,i} ~ U(0, 1), the paper's. 'block': one t_k per
     block, fully masked with probability p_full (block 0: also p_full_first), as at inference."""
     N, KB = x0.shape
     K = KB // block_len
@@ -309,33 +324,41 @@ def confidence_commit(probs, masked, n):
 
 
 def expectation_decode(probs, centres):
-    """a = sum_x p(x) c(x) over the N_b bins (paper Sec. 4.3): probs [..., N_b] -> [...]."""
+    """a = sum_x p(x) c(x) over the N_b bins (Sec. 4.3): probs [..., N_b] -> [...]."""
     return probs @ centres
 
 
 class KVCache:
-    """The prefix KV cache (Sec. 4.3): per layer the keys and values [N, h, C, hd] of the tokens
-    run so far (None while empty), `idx` their C layout indices. Write-ahead: a token it lacks
-    is staged; the next pass runs it ahead of its query and writes it (no pass only writes)."""
+    """The prefix KV cache (Sec. 4.3): per layer the keys and values [N, h, C, hd] of the C
+    tokens at layout indices `idx`. Written ahead: a token it lacks (the prefix, a committed
+    block) is staged and runs with the next pass's query, so no pass only writes."""
 
     def __init__(self, n_layer):
         self.k = [None] * n_layer
         self.v = [None] * n_layer
         self.idx = []
-        self.staged_idx = []
-        self.staged_x = []
+        self.staged = ([], [])  # (layout indices, embeddings [N, n, d] each)
 
     def stage(self, idx, x):
-        """Tokens at layout indices idx, embeddings x [N, len(idx), d], for the next pass."""
-        self.staged_idx = self.staged_idx + idx
-        self.staged_x = self.staged_x + [x]
+        self.staged = (self.staged[0] + list(idx), self.staged[1] + [x])
 
     def take_staged(self):
-        """The staged (layout indices, list of embeddings [N, n, d]), now unstaged."""
-        staged = (self.staged_idx, self.staged_x)
-        self.staged_idx = []
-        self.staged_x = []
+        staged, self.staged = self.staged, ([], [])
         return staged
+
+    def append(self, layer, k, v):
+        """The cached keys and values, then k, v [N, h, T, hd]: [N, h, C + T, hd] each."""
+        if self.k[layer] is not None:
+            k = torch.cat([self.k[layer], k], 2)
+            v = torch.cat([self.v[layer], v], 2)
+        self.k[layer], self.v[layer] = k, v
+        return k, v
+
+    def roll_back(self, layer, n):
+        """Drop the last n keys and values of a layer (a query's: they stay out)."""
+        keep = self.k[layer].shape[2] - n
+        self.k[layer] = self.k[layer][:, :, :keep]
+        self.v[layer] = self.v[layer][:, :, :keep]
 
 
 # The network: a conv stem, a pre-norm transformer with RoPE and the boolean mask.
@@ -350,7 +373,8 @@ def bin_embedding_init(N_b, d, std=0.02):
 
 def rope_angles(pos, hd):
     """(cos, sin) [T, 1, hd] of RoPE at pos [T]; sin carries the sign (rotate-half)."""
-    freq = 1.0 / (10000 ** (torch.arange(0, hd, 2, device=pos.device, dtype=torch.float32) / hd))
+    i = torch.arange(0, hd, 2, device=pos.device, dtype=torch.float32)
+    freq = 1.0 / (10000 ** (i / hd))
     ang = pos.to(torch.float32)[:, None] * freq[None]  # [T, hd/2]
     cos = ang.cos()
     sin = ang.sin()
@@ -372,39 +396,40 @@ class Attention(nn.Module):
         self.proj = nn.Linear(cfg.d_model, cfg.d_model, bias=False)
 
     def forward(self, x, rot, mask, cache=None, layer=0, n_write=0, out=None):
-        """x [N, T, d], mask [T, C + T] (cached keys first); the first n_write go to the cache."""
+        """x [N, T, d], mask [T, C + T] (cached keys first); the first n_write join the cache;
+        out: the rows that query (default all)."""
         N, T, d = x.shape
-        q, k, v = self.qkv(x).view(N, T, 3, self.h, d // self.h).unbind(2)  # [N, T, h, hd]
+        qkv = self.qkv(x).view(N, T, 3, self.h, d // self.h)  # [N, T, 3 * d] -> per head
+        q, k, v = qkv.unbind(2)  # [N, T, h, hd]
         q = rope(q, rot)
-        if out is not None:  # only these rows query
+        if out is not None:
             q = q[:, out]
             mask = mask[out]
         q = q.transpose(1, 2)  # -> [N, h, T, hd]
         k = rope(k, rot).transpose(1, 2)
         v = v.transpose(1, 2)
-        if cache is not None and cache.k[layer] is not None:  # cached keys come first
-            k = torch.cat([cache.k[layer], k], 2)
-            v = torch.cat([cache.v[layer], v], 2)
-        if cache is not None and n_write:
-            C = k.shape[2] - T
-            cache.k[layer] = k[:, :, :C + n_write]
-            cache.v[layer] = v[:, :, :C + n_write]
+        if cache is not None:
+            k, v = cache.append(layer, k, v)
+            cache.roll_back(layer, T - n_write)
         if q.device.type == "cpu" and torch.is_autocast_enabled("cpu"):  # its bf16 backward is
             with torch.autocast("cpu", enabled=False):  # slow on a CPU: fp32
-                y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask)
+                y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(),
+                                                   attn_mask=mask)
         else:
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.proj(y.transpose(1, 2).reshape(N, q.shape[2], d))  # -> [N, T, d]
+        y = y.transpose(1, 2).reshape(N, q.shape[2], d)  # [N, h, T, hd] -> [N, T, d]
+        return self.proj(y)
 
 
 class Block(nn.Module):
     def __init__(self, cfg):
         super().__init__()
-        self.n1 = nn.RMSNorm(cfg.d_model)
-        self.n2 = nn.RMSNorm(cfg.d_model)
+        d = cfg.d_model
+        self.n1 = nn.RMSNorm(d)
+        self.n2 = nn.RMSNorm(d)
         self.attn = Attention(cfg)
-        self.mlp = nn.Sequential(nn.Linear(cfg.d_model, cfg.mlp_ratio * cfg.d_model), nn.GELU(),
-                                 nn.Linear(cfg.mlp_ratio * cfg.d_model, cfg.d_model))
+        self.mlp = nn.Sequential(nn.Linear(d, cfg.mlp_ratio * d), nn.GELU(),
+                                 nn.Linear(cfg.mlp_ratio * d, d))
 
     def forward(self, x, rot, mask, cache=None, layer=0, n_write=0, out=None):
         """x [N, T, d] -> [N, T, d], or [N, len(out), d]: only the rows `out` go on."""
@@ -414,8 +439,8 @@ class Block(nn.Module):
 
 
 class VisionEncoder(nn.Module):
-    """Stride-2 convs over RGB and x, y, a token per cell of the last map. Centring and GroupNorm
-    keep small objects from drowning in the background."""
+    """Stride-2 convs over RGB and x, y, a token per cell of the last map. Centring and
+    GroupNorm keep small objects from drowning in the background."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -426,7 +451,8 @@ class VisionEncoder(nn.Module):
             layers += [nn.Conv2d(a, b, 3, stride=2, padding=1), nn.GroupNorm(8, b), nn.GELU()]
         self.net = nn.Sequential(*layers[:-2])
         g = torch.linspace(-1, 1, cfg.image_size)
-        self.register_buffer("coords", torch.stack(torch.meshgrid(g, g, indexing="ij")), False)
+        grid = torch.stack(torch.meshgrid(g, g, indexing="ij"))
+        self.register_buffer("coords", grid, False)
 
     def forward(self, x):
         """x [N, 3, S, S] in [0, 1] -> visual tokens [N, (S / 2**vision_layers)**2, d]."""
@@ -439,44 +465,39 @@ class VisionEncoder(nn.Module):
 # The model: the layout's buffers, the network, training and decoding.
 
 class TBDVLA(nn.Module):
-    """The paper's model: a method per step of Sec. 4.2-4.3, which a subclass may override."""
-    config_class = TBDConfig
-    tokenizer = Tokenizer
-    decode_keys = ("n_d", "decoding")  # the options decode_chunk takes
-    prompt_spans = ()  # the prompt's spans a loss reads (tbd_grounding.py's queries)
+    """The paper's model. tokenizer: a prompt builder's (default: the paper's prompt)."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, tokenizer=None):
         super().__init__()
         self.cfg = cfg
-        self.tok = self.tokenizer(cfg)
+        self.tok = Tokenizer(cfg) if tokenizer is None else tokenizer
         self.B = cfg.m * cfg.D_a
         self.K = cfg.H_p // cfg.m
         self.spans = self.tok.spans
         self.P = self.spans["placeholders"].stop
         self.L = self.P + 2 * self.K * self.B
+        V, d = self.tok.vocab_size, cfg.d_model
         self.vision = VisionEncoder(cfg)  # shared by the cameras
-        self.embed = nn.Embedding(self.tok.vocab_size, cfg.d_model)
+        self.embed = nn.Embedding(V, d)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
-        self.norm = nn.RMSNorm(cfg.d_model)
-        self.head = nn.Linear(cfg.d_model, self.tok.vocab_size, bias=False)
+        self.norm = nn.RMSNorm(d)
+        self.head = nn.Linear(d, V, bias=False)
         self.apply(self._init)
         if cfg.cameras:  # which camera a visual token comes from
-            self.camera = nn.Parameter(torch.randn(len(cfg.cameras), cfg.d_model) * 0.02)
+            self.camera = nn.Parameter(torch.randn(len(cfg.cameras), d) * 0.02)
         self.head.weight = self.embed.weight  # tied: reading a bin and writing it agree
         bins = self.tok.bin_token(torch.arange(cfg.N_b))
         with torch.no_grad():
-            self.embed.weight[bins] = bin_embedding_init(cfg.N_b, cfg.d_model)
+            self.embed.weight[bins] = bin_embedding_init(cfg.N_b, d)
         for name, n in (("state", cfg.D_s), ("action", cfg.D_a)):  # set_stats
             self.register_buffer(f"{name}_lo", torch.full((n,), -1.0))
             self.register_buffer(f"{name}_hi", torch.full((n,), 1.0))
         self.register_buffer("stats_set", torch.tensor(False))
-        self.register_buffer("attn_mask", block_diffusion_mask(self.P, self.K, self.B), False)
+        mask = block_diffusion_mask(self.P, self.K, self.B)
+        self.register_buffer("attn_mask", mask, False)
         self.register_buffer("pos", layout_positions(self.P, self.K, self.B), False)
         self.register_buffer("centres", bin_centres(cfg.N_b), False)
         self.register_buffer("bin_tokens", bins, False)
-        rows = [i for n in self.prompt_spans for i in range(self.L)[self.spans[n]]]
-        rows += list(range(self.L - self.K * self.B, self.L))  # and the noisy stream
-        self.register_buffer("loss_rows", torch.tensor(rows), False)
 
     @staticmethod
     def _init(mod):
@@ -494,13 +515,14 @@ class TBDVLA(nn.Module):
             ok = v.shape == buf.shape and torch.isfinite(v).all()
             check(ok, f"stats {name} must be finite, shape {list(buf.shape)}: {v.tolist()}")
             buf.copy_(v)
-        lo_hi = (self.state_lo <= self.state_hi).all() and (self.action_lo <= self.action_hi).all()
-        check(lo_hi, "stats: a min exceeds its max")
+        ok = (self.state_lo <= self.state_hi).all() and (self.action_lo <= self.action_hi).all()
+        check(ok, "stats: a min exceeds its max")
         self.stats_set.fill_(True)
 
     def bin_logits(self, h, tokens=None):
         """fp32 logits over `tokens` (default: the N_b bins) of hidden states [..., d]."""
-        return F.linear(h, self.head.weight[self.bin_tokens if tokens is None else tokens]).float()
+        tokens = self.bin_tokens if tokens is None else tokens
+        return F.linear(h, self.head.weight[tokens]).float()
 
     def slot(self, k, noisy=False):
         """Layout indices of clean block slot k (noisy=True: of the noisy stream)."""
@@ -510,37 +532,33 @@ class TBDVLA(nn.Module):
     def blk(self, k):  # block k's tokens in a chunk's K*B
         return slice(k * self.B, (k + 1) * self.B)
 
-    # ---- the grounding part (tbd_grounding.py: the toy's stand-in for a VLM's prior) ----
-    def ground_prompt(self, ids, state, labels):  # prompt ids [N, P - V]
-        return ids
+    def prompt_ids(self, state, tasks):
+        """The prompt's ids [N, P - V] (Sec. 4.1): state [N, D_s] binned, N tasks."""
+        c = self.cfg
+        ok = state.shape == (len(tasks), c.D_s) and torch.isfinite(state).all()
+        check(ok, f"observation.state must be finite [N={len(tasks)}, D_s={c.D_s}], "
+              f"got {list(state.shape)} (NaN or inf?)")
+        u = normalize(state.float(), self.state_lo, self.state_hi)
+        return self.tok.prompt_ids(to_bins(u, c.N_b), tasks)
 
-    def ground_loss(self, out, h, labels, reduction):  # h [N, rows of prompt_spans, d]
-        return out
-
-    def ground_decode(self, prefix, state, options, cache):  # -> (prefix, answer, passes)
-        return prefix, None, 0
-
-    def embed_prefix(self, images, state, tasks, labels=None):
-        """Prefix embeddings [N, P, d]: each camera's visual tokens (and its embedding), then the
-        prompt. images: a float [N, 3, S, S] in [0, 1] per camera; state [N, D_s]; N tasks."""
+    def embed_prefix(self, images, state, tasks, ids=None):
+        """Prefix embeddings [N, P, d]: each camera's visual tokens (and its embedding), then
+        the prompt's ids (default prompt_ids). images: one float [N, 3, S, S] in [0, 1] per
+        camera; state [N, D_s]; N tasks."""
         c = self.cfg
         want = (len(tasks), 3, c.image_size, c.image_size)
         ok = [x.shape == want and x.is_floating_point() for x in images]
         got = [(x.dtype, list(x.shape)) for x in images]
         check(len(images) == max(1, len(c.cameras)) and all(ok),
               f"images must be one float {list(want)} per camera {c.cameras}, got {got}")
-        finite = state.shape == (len(tasks), c.D_s) and torch.isfinite(state).all()
-        check(finite, f"observation.state must be finite [N={len(tasks)}, D_s={c.D_s}], got "
-              f"{list(state.shape)} (NaN or inf?)")
+        ids = self.prompt_ids(state, tasks) if ids is None else ids
         visual = [self.vision(x) + (self.camera[i] if c.cameras else 0)
                   for i, x in enumerate(images)]
-        state_bins = to_bins(normalize(state.float(), self.state_lo, self.state_hi), c.N_b)
-        ids = self.ground_prompt(self.tok.prompt_ids(state_bins, tasks), state, labels or {})
         return torch.cat(visual + [self.embed(ids)], 1)
 
     def forward(self, x, idx=None, cache=None, n_write=0, out=None):
-        """States [N, T, d] of layout tokens idx (default: all L), embeddings x [N, T, d],
-        under block_diffusion_mask; the first n_write go into the cache; out: rows returned."""
+        """States [N, T, d] of layout tokens idx (default: all L), embeddings x [N, T, d], under
+        block_diffusion_mask; the first n_write join the cache; out: the rows returned."""
         idx = list(range(x.shape[1])) if idx is None else idx
         keys = (cache.idx if cache is not None else []) + idx
         rot = rope_angles(self.pos[idx], self.cfg.d_model // self.cfg.n_head)
@@ -560,8 +578,9 @@ class TBDVLA(nn.Module):
         check(action.ndim == 3 and action.shape[1:] == (c.H_p, c.D_a),
               f"action must be [N, H_p={c.H_p}, D_a={c.D_a}], got {list(action.shape)}")
         if is_pad is not None:
-            check(is_pad.dtype == torch.bool and is_pad.shape == action.shape[:2], f"action_is_pad"
-                  f" must be bool [N, H_p={c.H_p}], got {is_pad.dtype} {list(is_pad.shape)}")
+            ok = is_pad.dtype == torch.bool and is_pad.shape == action.shape[:2]
+            check(ok, f"action_is_pad must be bool [N, H_p={c.H_p}], got {is_pad.dtype} "
+                  f"{list(is_pad.shape)}")
             action = action.masked_fill(is_pad[..., None], 0.0)  # never an input or a label
         check(torch.isfinite(action).all(), "action contains NaN or inf")
         u = normalize(action, self.action_lo, self.action_hi)
@@ -572,31 +591,33 @@ class TBDVLA(nn.Module):
         pad = is_pad.to(x0.device).repeat_interleave(c.D_a, 1)  # [N, H_p] -> [N, K*B]
         return u, x0.masked_fill(pad, self.tok.MASK), pad
 
-    def forward_process(self, x0, labels, generator):
-        """(x_t, masked), each [N, K*B], by mask_tokens."""
-        c = self.cfg
-        return mask_tokens(x0, self.B, self.tok.MASK, c.mask_rule, c.p_full, c.p_full_first,
-                           generator)
-
-    def loss(self, images, state, tasks, action, is_pad=None, labels=None, generator=None,
-             reduction="mean"):
+    def loss(self, images, state, tasks, action, is_pad=None, generator=None,
+             reduction="mean", ids=None, read=(), mask=None):
         """Masked block-diffusion training over the doubled layout, all K blocks in one pass
-        (Sec. 4.2). labels: tbd_grounding.py's ('ground.*'). reduction='none': per sample."""
-        labels = labels or {}
+        (Sec. 4.2). ids: the prompt's (embed_prefix); read: prompt spans whose states come
+        back as 'hidden' [N, rows, d]; mask: x0 -> (x_t, masked), the forward process
+        (default mask_tokens). reduction='none': per sample."""
+        c = self.cfg
         u, x0, pad = self.action_tokens(action, is_pad)
-        noisy, masked = self.forward_process(x0, labels, generator)
+        if mask is None:
+            noisy, masked = mask_tokens(x0, self.B, self.tok.MASK, c.mask_rule, c.p_full,
+                                        c.p_full_first, generator)
+        else:
+            noisy, masked = mask(x0)
         if pad is not None:
             masked = masked & ~pad
         clean = temporal_shift(x0, self.B, self.tok.MASK)
-        prefix = self.embed_prefix(images, state, tasks, labels)
+        prefix = self.embed_prefix(images, state, tasks, ids)
         x = torch.cat([prefix, self.embed(clean), self.embed(noisy)], 1)  # [N, L, d]
-        h = self.forward(x, out=self.loss_rows)  # [N, rows, d]
-        n_prompt = len(self.loss_rows) - self.K * self.B
-        out = self.action_loss(h[:, n_prompt:], u, masked, reduction)
-        return self.ground_loss(out, h[:, :n_prompt], labels, reduction)
+        rows = [i for n in read for i in range(self.L)[self.spans[n]]]
+        rows += range(self.L - self.K * self.B, self.L)  # and the noisy stream
+        h = self.forward(x, out=torch.tensor(rows, device=x.device))  # [N, rows, d]
+        n_read = len(rows) - self.K * self.B
+        out = self.action_loss(h[:, n_read:], u, masked, reduction)
+        return {**out, "hidden": h[:, :n_read]} if read else out
 
     def action_loss(self, h, u, masked, reduction="mean"):
-        """The loss displayed after Eq. 1, on the noisy stream's h [N, K*B, d] (and per block)."""
+        """The loss after Eq. 1 on the noisy stream's h [N, K*B, d] (and per block)."""
         target = soft_bin_targets(u, self.cfg.N_b, self.cfg.target_sigma)  # [N, K*B, N_b]
         logits = self.bin_logits(h)  # [N, K*B, N_b]
         loss = masked_cross_entropy(logits, target, masked, reduction)
@@ -607,97 +628,98 @@ class TBDVLA(nn.Module):
 
     # ---- inference (paper Sec. 4.3) ----
     @torch.no_grad()
-    def decode_chunk(self, images, state, tasks, horizon=None, frozen=None, generator=None,
-                     use_cache=True, **options):
-        """The first `horizon` timesteps of a chunk (Sec. 4.3): K_exec = ceil(horizon / m) blocks,
-        each from all-MASK in n_d passes. frozen [N, F]: the first F tokens' bins, kept (hard
-        in-painting). use_cache=False: recompute all (the reference).
-        -> dict(actions [N, K_exec*m, D_a], tokens, probs at commit, passes, trace, ...)"""
-        unknown = sorted(set(options) - set(self.decode_keys))
-        check(not unknown, f"unknown decoding options {unknown}; valid: {self.decode_keys}")
-        names = [f.name for f in fields(self.cfg)]
-        c = replace(self.cfg, **{k: v for k, v in options.items() if k in names and v is not None})
+    def decode_chunk(self, images, state, tasks, horizon=None, frozen=None, n_d=None,
+                     decoding=None, use_cache=True, prefix=None, cache=None, prior=None,
+                     commit=confidence_commit, read_out=None):
+        """The first `horizon` timesteps of a chunk (Sec. 4.3). For each of ceil(horizon / m)
+        blocks: fill it with MASK, commit its tokens by confidence in n_d passes, then add
+        its keys and values to the cache. frozen [N, F]: the first F tokens' bins, kept (hard
+        in-painting). use_cache=False: recompute all (the reference). Others may give the
+        prefix [N, P, d] with a cache holding its start, a prior [N, F', N_b] added to the
+        logits, commit(probs, masked, n) and read_out(probs, bins) -> u.
+        -> dict(actions [N, K_exec*m, D_a], tokens, probs at commit, passes, trace)"""
+        c = self.cfg
+        n_d = c.n_d if n_d is None else n_d
         horizon = c.H_a if horizon is None else horizon
         check(1 <= horizon <= c.H_p, f"horizon={horizon} must lie in [1, H_p={c.H_p}]")
-        prefix = self.embed_prefix(images, state, tasks)
-        chunk = self.empty_chunk(len(tasks), -(-horizon // c.m), frozen, options, prefix.device)
-        cache = KVCache(len(self.blocks)) if use_cache else None
-        prefix, goal, grounding_passes = self.ground_decode(prefix, state, options, cache)
-        bins = chunk["bins"]
-        if cache is not None:  # the prefix past the grounding pass's, and the anchor
-            C = len(cache.idx)
-            cache.stage(list(range(C, self.P)), prefix[:, C:])
-            cache.stage(self.slot(0), self.embed(torch.full_like(bins[:, :self.B], self.tok.MASK)))
-        K_exec = bins.shape[1] // self.B
-        for k in range(K_exec):
-            self.decode_block(k, chunk, prefix, cache, c, generator)
-            if cache is not None and k + 1 < K_exec:  # block k becomes clean slot k+1
-                cache.stage(self.slot(k + 1), self.embed(self.tok.bin_token(bins[:, self.blk(k)])))
-        return {"actions": self.read_out(chunk["probs"], bins, c), "tokens": bins,
-                "probs": chunk["probs"], "passes": len(chunk["trace"]),
-                "grounding_passes": grounding_passes, "goal": goal, "trace": chunk["trace"]}
+        check(type(n_d) is int and 1 <= n_d <= self.B, f"n_d={n_d} must lie in [1, B]")
+        if prefix is None:
+            prefix = self.embed_prefix(images, state, tasks)
+        bins, probs, prior = self.empty_chunk(prefix, -(-horizon // c.m), frozen, prior)
+        if use_cache:  # the prefix past what the cache holds, and the anchor
+            cache = KVCache(len(self.blocks)) if cache is None else cache
+            cache.stage(range(len(cache.idx), self.P), prefix[:, len(cache.idx):])
+            anchor = torch.full_like(bins[:, :self.B], self.tok.MASK)
+            cache.stage(self.slot(0), self.embed(anchor))
+        trace = []
+        for k in range(bins.shape[1] // self.B):
+            blk = self.blk(k)
+            for s in range(n_d):
+                masked = bins[:, blk] < 0  # [N, B]
+                remaining = int(masked[0].sum())
+                if remaining == 0:  # a fully frozen block costs no pass
+                    break
+                ids = torch.where(masked, self.tok.MASK, self.tok.bin_token(bins[:, blk]))
+                logits = self.denoise(self.embed(ids), k, prefix, bins, cache if use_cache
+                                      else None)  # [N, B, N_b]
+                p = (logits if prior is None else logits + prior[:, blk]).softmax(-1)
+                take, best = commit(p, masked, commit_count(remaining, n_d - s))
+                bins[:, blk] = torch.where(take, best, bins[:, blk])
+                probs[:, blk] = torch.where(take[..., None], p, probs[:, blk])
+                trace.append({"block": k, "step": s, "tokens": bins.clone(),
+                              "logits": logits})
+            if use_cache and blk.stop < bins.shape[1]:  # block k becomes clean slot k+1
+                cache.stage(self.slot(k + 1), self.embed(self.tok.bin_token(bins[:, blk])))
+        actions = self.read_actions(probs, bins, decoding, read_out)
+        return {"actions": actions, "tokens": bins, "probs": probs, "passes": len(trace),
+                "trace": trace}
 
-    def empty_chunk(self, N, K_exec, frozen, options, device):
-        """The chunk decode_block fills in place: bins [N, K_exec*B] (-1: masked), probs
-        [N, K_exec*B, N_b] at commit and the trace; frozen [N, F] the first F, one-hot."""
-        bins = torch.full((N, K_exec * self.B), -1, dtype=torch.long, device=device)
-        probs = torch.zeros(N, K_exec * self.B, self.cfg.N_b, device=device)
-        chunk = {"bins": bins, "probs": probs, "trace": []}
-        if frozen is None or frozen.shape[1] == 0:
-            return chunk
-        F_ = frozen.shape[1]
-        in_range = frozen.min() >= 0 and frozen.max() < self.cfg.N_b
-        check(frozen.shape[0] == N and F_ % self.cfg.D_a == 0 and F_ <= K_exec * self.B
-              and in_range, f"frozen must be [N={N}, F] bins in [0, N_b), F a multiple of D_a "
-              f"and <= {K_exec * self.B}")
-        bins[:, :F_] = frozen
-        probs[:, :F_] = F.one_hot(frozen, self.cfg.N_b).float()
-        return chunk
+    def empty_chunk(self, prefix, K_exec, frozen, prior):
+        """bins [N, K_exec*B] (-1: masked) and probs [N, K_exec*B, N_b], frozen [N, F] the
+        first F one-hot (hard in-painting, Sec. 4.3); the prior padded to [N, K_exec*B, N_b]."""
+        N, KB, N_b = prefix.shape[0], K_exec * self.B, self.cfg.N_b
+        bins = torch.full((N, KB), -1, dtype=torch.long, device=prefix.device)
+        probs = torch.zeros(N, KB, N_b, device=prefix.device)
+        if frozen is not None and frozen.shape[1]:
+            F_ = frozen.shape[1]
+            ok = frozen.shape[0] == N and F_ % self.cfg.D_a == 0 and F_ <= KB
+            check(ok and frozen.min() >= 0 and frozen.max() < N_b, f"frozen must be [N={N}, F] "
+                  f"bins in [0, N_b), F a multiple of D_a and <= {KB}")
+            bins[:, :F_] = frozen
+            probs[:, :F_] = F.one_hot(frozen, N_b).float()
+        if prior is not None:  # [N, F', N_b] -> [N, K_exec*B, N_b]
+            check(prior.shape[1] <= KB, f"frozen must be <= {KB} tokens, a prior's too")
+            prior = F.pad(prior, (0, 0, 0, KB - prior.shape[1]))
+        return bins, probs, prior
 
-    def decode_block(self, k, chunk, prefix, cache, c, generator):
-        """Block k in c.n_d passes, each committing the most confident ceil(remaining / steps
-        left) masked tokens into chunk, in place. A fully frozen block costs no pass."""
-        bins = chunk["bins"]
-        probs = chunk["probs"]
-        blk = self.blk(k)
-        for s in range(c.n_d):
-            masked = bins[:, blk] < 0  # [N, B]
-            remaining = int(masked[0].sum())
-            if remaining == 0:
-                return
-            ids = torch.where(masked, self.tok.MASK, self.tok.bin_token(bins[:, blk]))
-            logits = self.denoise_pass(self.embed(ids), k, prefix, bins, cache)  # [N, B, N_b]
-            p = self.token_probs(logits, chunk, blk)
-            n = commit_count(remaining, c.n_d - s)
-            commit, best = self.commit(p, masked, n, c, generator)
-            bins[:, blk] = torch.where(commit, best, bins[:, blk])
-            probs[:, blk] = torch.where(commit[..., None], p, probs[:, blk])
-            chunk["trace"].append({"block": k, "step": s, "tokens": bins.clone(),
-                                   "logits": logits})
-
-    def token_probs(self, logits, chunk, blk):  # [N, B, N_b]: each token's distribution
-        return logits.softmax(-1)
-
-    def commit(self, probs, masked, n, c, generator):
-        return confidence_commit(probs, masked, n)
-
-    def denoise_pass(self, query, k, prefix, bins, cache):
-        """Logits [N, B, N_b] of noisy block k's query [N, B, d], by the cache or recomputed."""
+    def denoise(self, query, k, prefix, bins, cache):
+        """Logits [N, B, N_b] of noisy block k's query [N, B, d]: by the cache, what it has
+        staged running first, or recomputed from the prefix and the committed blocks."""
         idx = self.slot(k, noisy=True)
         rows = slice(-self.B, None)  # only the query's rows
         if cache is not None:
             staged_idx, staged_x = cache.take_staged()
             x = torch.cat(staged_x + [query], 1)
-            return self.bin_logits(self.forward(x, staged_idx + idx, cache, len(staged_idx),
-                                                out=rows))
+            h = self.forward(x, staged_idx + idx, cache, len(staged_idx), out=rows)
+            return self.bin_logits(h)
         ids = self.tok.bin_token(bins[:, :(k + 1) * self.B])
         clean = self.embed(temporal_shift(ids, self.B, self.tok.MASK))
         idx = list(range(self.P + (k + 1) * self.B)) + idx
-        return self.bin_logits(self.forward(torch.cat([prefix, clean, query], 1), idx, out=rows))
+        x = torch.cat([prefix, clean, query], 1)
+        return self.bin_logits(self.forward(x, idx, out=rows))
 
-    def read_out(self, probs, bins, c):
-        """Tokens -> actions [N, K_exec*m, D_a]: the expectation, or ('argmax') the bin's centre."""
+    def read_actions(self, probs, bins, decoding=None, read_out=None):
+        """Actions [N, K_exec*m, D_a] of a chunk: the expectation over each token's bins
+        (Sec. 4.3), 'argmax' the committed bin's centre, or read_out(probs, bins)."""
+        decoding = self.cfg.decoding if decoding is None else decoding
+        options = TBDConfig.choices["decoding"]
+        check(decoding in options, f"decoding={decoding!r} is not one of {options}")
         centres = self.centres.float()
-        u = expectation_decode(probs, centres) if c.decoding == "expectation" else centres[bins]
-        u = u.view(u.shape[0], -1, c.D_a)  # -> [N, K_exec*m, D_a]
+        if read_out is not None:
+            u = read_out(probs, bins)
+        elif decoding == "expectation":
+            u = expectation_decode(probs, centres)
+        else:
+            u = centres[bins]
+        u = u.view(u.shape[0], -1, self.cfg.D_a)  # [N, K_exec*B] -> [N, K_exec*m, D_a]
         return denormalize(u, self.action_lo, self.action_hi)

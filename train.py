@@ -25,10 +25,11 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
-from policy import TBDPolicy, grounding_options, lerobot_ranges, task_words, warmup_stable_decay
-from sample import (format_result, grounding_misses, load_checkpoint, parse_config, pick_device,
-                    run_eval, save_checkpoint, to_torch)
-from tbd_variants import TBDConfig, TBDVLA
+from policy import TBDPolicy, lerobot_ranges, task_words, warmup_stable_decay
+from sample import format_result, grounding_misses, parse_config, pick_device, run_eval, to_torch
+from tbd_checkpoint import load_checkpoint, save_checkpoint
+from tbd_grounding import GroundingConfig, build_model as build_toy_model, grounding_options
+from tbd_vla import TBDConfig, TBDVLA
 
 _names_before_config = set(globals())
 # ---- config ------------------------------------------------------------------------------------------
@@ -75,9 +76,9 @@ eval_interval = 0            # also evaluate every this many steps (0: only at t
 model_overrides = {}
 # ------------------------------------------------------------------------------------------------------
 CONFIG_KEYS = [k for k in globals() if k not in _names_before_config | {"_names_before_config"}]   # its names
-MODEL_KEYS = [f for f in TBDConfig.__dataclass_fields__ if f not in ("words", "ground_colours")]
-MODEL_DEFAULTS = {**{f.name: f.default for f in TBDConfig.__dataclass_fields__.values()},
-                  **reach2d.MODEL_OPTIONS}
+MODEL_FIELDS = {**TBDConfig.__dataclass_fields__, **GroundingConfig.__dataclass_fields__}   # the model's
+MODEL_KEYS = [f for f in MODEL_FIELDS if f not in ("words", "ground_colours")]
+MODEL_DEFAULTS = {**{f.name: f.default for f in MODEL_FIELDS.values()}, **reach2d.MODEL_OPTIONS}
 # what --world=X changes in the config above, unless the command line sets it too (its model options, such as
 # the obstacle query and the decoder, are reach2d.WORLD_OPTIONS[X])
 WORLD_DEFAULTS = {"reach2d": {}, "detour": {"max_iters": 7200}}   # the detour world learns slowly
@@ -146,18 +147,24 @@ def ckpt_path():
     return os.path.join(out_dir, "ckpt.pt")
 
 
+def build_model_on(options, dev):
+    """tbd_grounding.build_model on the device: (TBDVLA, Grounding or None)."""
+    model, grounding = build_toy_model(options)
+    return model.to(dev), grounding
+
+
 def build_model(dev, a):
-    """(model, checkpoint or None, iter_num): resumed from out_dir, or new, its dims, vocabulary and MinMax
-    statistics from the dataset file `a`, or from a sample of the world's training scenes."""
+    """(model, grounding, checkpoint or None, iter_num): resumed from out_dir, or new, its dims, vocabulary
+    and MinMax statistics from the dataset file `a`, or from a sample of the world's training scenes."""
     if init_from == "resume":
         if not os.path.exists(ckpt_path()):
             raise SystemExit(f"--init_from=resume: no checkpoint at {ckpt_path()} (set --out_dir to the "
                              "run's folder)")
-        model, ckpt = load_checkpoint(ckpt_path(), dev)
+        model, grounding, ckpt = load_checkpoint(ckpt_path(), dev)
         if not isinstance(ckpt.get("numpy_rng"), list) or "optimizer" not in ckpt:
             raise SystemExit(f"{ckpt_path()} holds no training state to resume from (was it written by "
                              "train.py?)")
-        return model, ckpt, ckpt["iter_num"]
+        return model, grounding, ckpt, ckpt["iter_num"]
     if init_from != "scratch":
         raise SystemExit(f"init_from must be 'scratch' or 'resume', got {init_from!r}")
     if dataset:
@@ -165,10 +172,10 @@ def build_model(dev, a):
         has_goal, colours = "ground.goal" in a, tuple(str(c) for c in a.get("ground.colours", ()))
         flags = grounding_options(has_goal, "ground.agent" in a, a["observation.state"].shape[1])
         dims = {k: v for k, v in episodes.file_dims(a).items() if k not in ("D_a", "D_s")}
-        cfg = TBDConfig.from_dict({"words": words, "ground_colours": colours, **flags,
-                                   "D_a": int(a["action"].shape[1]),
-                                   "D_s": int(a["observation.state"].shape[1]), **dims, **model_overrides})
-        model = TBDVLA(cfg).to(dev)
+        options = {"words": words, "ground_colours": colours, **flags, "D_a": int(a["action"].shape[1]),
+                   "D_s": int(a["observation.state"].shape[1]), **dims, **model_overrides}
+        model, grounding = build_model_on(options, dev)
+        cfg = model.cfg
         st, act = a["observation.state"], a["action"]
         stats = episodes.file_stats(a)                    # LeRobot's dataset stats if the file carries them
         if stats:
@@ -179,36 +186,37 @@ def build_model(dev, a):
             print(f"dataset {dataset}: {len(act)} frames, {len(np.unique(a['episode_index']))} episodes, "
                   f"D_a={cfg.D_a}, D_s={cfg.D_s}, image {cfg.image_size}px, grounding labels: "
                   f"{'yes' if has_goal else 'no'}{f', colour labels: {len(colours)}' if colours else ''}")
-        return model, None, 0
-    cfg = TBDConfig.from_dict({**reach2d.WORLD_OPTIONS[world],
-                               **({} if colour_queries else {"ground_colours": ()}),
-                               **model_overrides})
-    model = TBDVLA(cfg).to(dev)
+        return model, grounding, None, 0
+    options = {**reach2d.WORLD_OPTIONS[world], **({} if colour_queries else {"ground_colours": ()}),
+               **model_overrides}
+    model, grounding = build_model_on(options, dev)
+    cfg = model.cfg
     # MinMax statistics from the training data (a sample of training scenes, not the eval seeds)
     s = reach2d.training_batch(np.random.default_rng(seed + 1), stats_samples, cfg.H_p, noise_frac, noise_std,
                                world=world)
     act = s["action"].reshape(-1, cfg.D_a)
     state = s["observation.state"]
     model.set_stats(state.min(0), state.max(0), act.min(0), act.max(0))
-    return model, None, 0
+    return model, grounding, None, 0
 
 
-def save(model, opt, it, rng, dev, world_size, meta):
+def save(model, grounding, opt, it, rng, dev, world_size, meta):
     """The checkpoint: the model's arguments and weights, all training state (optimizer, every rank's
     RNGs), so that --init_from=resume continues the run as if it had never stopped, and `meta`, what the
     evaluation must know of the file (its camera). Written atomically."""
     rngs = gather(rng.bit_generator.state, world_size), gather(torch.get_rng_state(), world_size)
     cuda_rng = gather(torch.cuda.get_rng_state(dev).cpu(), world_size) if dev.startswith("cuda") else []
     if is_master():
-        save_checkpoint(ckpt_path(), model, optimizer=opt.state_dict(), iter_num=it, numpy_rng=rngs[0],
+        save_checkpoint(ckpt_path(), model, grounding, optimizer=opt.state_dict(), iter_num=it,
+                        numpy_rng=rngs[0],
                         torch_rng=rngs[1], cuda_rng=cuda_rng, world_size=world_size,
                         train_config=config_snapshot(), **meta)
 
 
-def evaluate(model, it, train_seconds, dev):
+def evaluate(model, grounding, it, train_seconds, dev):
     """Closed-loop success on the held-out episodes; prints an EVAL line (bench.py's training curve)."""
     model.eval()
-    r = run_eval(model, eval_episodes, device=dev, world=world)
+    r = run_eval(model, eval_episodes, device=dev, world=world, grounding=grounding)
     model.train()
     keys = ["success_rate", "episodes", "touched", "timeout",
             "timeout_near"] + ["obstacle"] * (world == "detour")
@@ -217,14 +225,15 @@ def evaluate(model, it, train_seconds, dev):
     return r
 
 
-def final_evaluation(model, it, train_seconds, dev):
+def final_evaluation(model, grounding, it, train_seconds, dev):
     """Success on the held-out seeds 0.., then on the second held-out block eval_block2.. (the defaults
     were tuned on the first block: the second checks them)."""
     t1 = time.time()
-    result = evaluate(model, it, train_seconds, dev)
+    result = evaluate(model, grounding, it, train_seconds, dev)
     print(f"eval ({time.time() - t1:.0f}s): {format_result(result)}")
     if eval_block2 >= 0:
-        r2 = run_eval(model.eval(), eval_episodes, device=dev, seed_offset=eval_block2, world=world)
+        r2 = run_eval(model.eval(), eval_episodes, device=dev, seed_offset=eval_block2, world=world,
+                      grounding=grounding)
         lo, hi = r2["ci95"]
         print(f"eval, held-out block 2 (seeds {eval_block2}-{eval_block2 + eval_episodes - 1}): success "
               f"{r2['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%})")
@@ -232,7 +241,7 @@ def final_evaluation(model, it, train_seconds, dev):
     return result
 
 
-def metaworld_evaluation(model, a, dev):
+def metaworld_evaluation(model, grounding, a, dev):
     """A Meta-World file: success per task over both blocks of unseen configurations (metaworld.evaluate,
     EVAL_EPISODES a task), written to out_dir/eval_metaworld.json ({"test": ..., "test2": ...})."""
     from data import metaworld
@@ -244,7 +253,7 @@ def metaworld_evaluation(model, a, dev):
     tasks = tuple(t for t, text in metaworld.TASKS.items() if text in texts)
     r = {}
     for split in metaworld.EVAL_SEEDS:                    # 'test', then the second block 'test2'
-        r[split] = metaworld.evaluate(TBDPolicy(model.eval()), tasks, device=dev, split=split,
+        r[split] = metaworld.evaluate(TBDPolicy(model.eval(), grounding), tasks, device=dev, split=split,
                                       image_size=model.cfg.image_size,
                                       camera=str(a.get("camera", metaworld.CAMERA)))
         lo, hi = r[split]["pooled_ci95"]
@@ -283,7 +292,7 @@ def main():
     torch.manual_seed(seed)                                   # the same initial weights on every rank
     rng = rank_rng(seed, rank, world_size)
     a = episodes.load_episodes(dataset) if dataset else None        # a dataset file, read once
-    model, ckpt, iter_num = build_model(dev, a)
+    model, grounding, ckpt, iter_num = build_model(dev, a)
     torch.manual_seed(seed + rank)                            # different masks per rank from here on
     if ckpt is not None:
         if len(ckpt["numpy_rng"]) != world_size:
@@ -308,7 +317,7 @@ def main():
     if ckpt is not None and ckpt.get("camera", meta.get("camera")) != meta.get("camera"):
         raise SystemExit(f"{dataset} was recorded through camera {meta.get('camera')!r}, the checkpoint's "
                          f"file through {ckpt['camera']!r}: resume with that file")
-    policy = TBDPolicy(model)                                 # LeRobot's forward(batch) -> (loss, logs)
+    policy = TBDPolicy(model, grounding)                      # LeRobot's forward(batch) -> (loss, logs)
     opt = make_optimizer(policy, ckpt)
     log(f"TBD-VLA: {sum(p.numel() for p in model.parameters()) / 1e3:.0f}k parameters, prefix P={model.P}, "
         f"sequence L={model.L}, K={model.K} blocks of m={cfg.m} timesteps (B={model.B} tokens), "
@@ -344,7 +353,7 @@ def main():
             g = f" ground {logs['ground_loss']:.3f}" if "ground_loss" in logs else ""
             ms = 1000 * (time.time() - t_last) / log_interval
             t1 = time.time()
-            miss = grounding_misses(model, range(probe_scenes), dev, world) if probing else None
+            miss = grounding_misses(model, grounding, range(probe_scenes), dev, world) if probing else None
             eval_time += time.time() - t1
             probe = f" | goal miss {miss['goal']:.0%}, any word {miss['word']:.0%}" if miss else ""
             blocks = " ".join(f"{v:.2f}" for v in logs["block_loss"])
@@ -354,15 +363,16 @@ def main():
                 flush=True)
             t_last = time.time()
         if iter_num % ckpt_interval == 0 or iter_num == max_iters:
-            save(model, opt, iter_num, rng, dev, world_size, meta)
+            save(model, grounding, opt, iter_num, rng, dev, world_size, meta)
         if closed_loop and eval_interval and iter_num % eval_interval == 0 and iter_num < max_iters:
             t1 = time.time()
-            evaluate(model, iter_num, t1 - t0 - eval_time, dev)
+            evaluate(model, grounding, iter_num, t1 - t0 - eval_time, dev)
             eval_time += time.time() - t1
     log(f"trained {iter_num} steps in {time.time() - t0:.0f}s; checkpoint {ckpt_path()}")
-    result = final_evaluation(model, iter_num, time.time() - t0 - eval_time, dev) if closed_loop else None
+    seconds = time.time() - t0 - eval_time
+    result = final_evaluation(model, grounding, iter_num, seconds, dev) if closed_loop else None
     if master and eval_episodes > 0 and dataset and str(a.get("world", "")) == "metaworld":
-        result = metaworld_evaluation(model, a, dev)
+        result = metaworld_evaluation(model, grounding, a, dev)
     if world_size > 1:
         dist.barrier()
         dist.destroy_process_group()

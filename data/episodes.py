@@ -40,7 +40,7 @@ import numpy as np
 
 from data import augment as A
 from data import reach2d as R
-from policy import repoint  # noqa: F401  (EpisodeDataset's; the plugin's too)
+from tbd_grounding import repoint
 
 REQUIRED = {"observation.state": np.float32, "action": np.float32, "episode_index": np.int64,
             "frame_index": np.int64}

@@ -281,8 +281,8 @@ def load_policy(ckpt="", lerobot="", device="cpu", **decode):
     if ckpt:
         from policy import TBDPolicy
         from sample import load_checkpoint
-        model, saved = load_checkpoint(ckpt, device)
-        return TBDPolicy(model.eval(), **decode), model.cfg.image_size, saved.get("camera", CAMERA)
+        model, grounding, saved = load_checkpoint(ckpt, device)
+        return TBDPolicy(model.eval(), grounding, **decode), model.cfg.image_size, saved.get("camera", CAMERA)
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                     "lerobot_plugin"))
     from evaluate import load

@@ -128,7 +128,7 @@ def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
     from data import reach2d
     from policy import TBDPolicy
     from sample import load_checkpoint, to_batch
-    model, _ = load_checkpoint(ckpt)
+    model, grounding, _ = load_checkpoint(ckpt)
     model.eval()
     size = reach2d.IMG * scale
     to_px = lambda xy: ((xy[0] + 1) / 2 * size, (1 - xy[1]) / 2 * size)
@@ -139,7 +139,7 @@ def draw_latency_gif(ckpt, path, seeds, latency, world="detour", scale=6):
             env = reach2d.Reach2D(world=world)
             runs.append(dict(mode=mode, env=env, obs=env.reset(int(seed)), done=False, status="",
                              trail=[env.pos.copy()],
-                             policy=TBDPolicy(model, latency=latency, rtc=mode), plan=None))
+                             policy=TBDPolicy(model, grounding, latency=latency, rtc=mode), plan=None))
         while not all(r["done"] for r in runs):
             panels = []
             for r in runs:
@@ -196,11 +196,12 @@ def continuity_traces(ckpt, seed, latency, world="reach2d", H_a=8, rules=("naive
     sample.evaluate (the steps at which a new chunk's first action runs are its boundaries)."""
     from policy import TBDPolicy
     from sample import evaluate, load_checkpoint
-    model, _ = load_checkpoint(ckpt)
+    model, grounding, _ = load_checkpoint(ckpt)
     out = {}
     for rule in rules:
         outcomes = {}
-        evaluate(TBDPolicy(model.eval(), H_a=H_a, latency=latency, rtc=rule), [seed], outcomes=outcomes,
+        evaluate(TBDPolicy(model.eval(), grounding, H_a=H_a, latency=latency, rtc=rule), [seed],
+                 outcomes=outcomes,
                  world=world)
         out[rule] = (outcomes["actions"][0], outcomes["boundaries"])
     return out

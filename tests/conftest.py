@@ -9,8 +9,11 @@ from hypothesis import settings
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import weakref  # noqa: E402
+
 from policy import model_inputs, model_loss  # noqa: E402
-from tbd_variants import TBDConfig, TBDVLA  # noqa: E402
+from tbd_grounding import build_model, split_options  # noqa: E402
+from tbd_variants import decoder_options  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # subprocesses (train.py, sample.py, torchrun) import the repo and use one thread, so runs are reproducible
@@ -25,38 +28,71 @@ settings.register_profile("dev", deadline=20_000)
 settings.load_profile("dev")
 
 
-def decode(model, obs, **kw):
-    """model.decode_chunk on an observation dict (policy.model_inputs turns it into the model's tensors)."""
-    return model.decode_chunk(*model_inputs(model, obs), **kw)
+GROUNDING = weakref.WeakKeyDictionary()     # the grounding part of each model make_model built
+
+
+def grounding_of(model):
+    return GROUNDING.get(model)
+
+
+def decode(model, obs, horizon=None, frozen=None, generator=None, decoding=None, mode_window=3,
+           temperature=0.0, soft=None, goal=None, **kw):
+    """The chunk of an observation dict (policy.model_inputs turns it into the model's tensors): the
+    variants' options as tbd_variants.decoder_options gives them, the grounding part's pass first."""
+    options = decoder_options(model, frozen, generator, decoding, mode_window, temperature, soft)
+    inputs = model_inputs(model, obs)
+    g = grounding_of(model)
+    if g is None:
+        return model.decode_chunk(*inputs, horizon=horizon, **options, **kw)
+    return g.decode_chunk(model, *inputs, horizon=horizon, goal=goal, **options, **kw)
 
 
 def batch_loss(model, batch, **kw):
-    """model.loss on a batch dict (policy.model_loss unpacks it)."""
-    return model_loss(model, batch, **kw)
+    """The loss of a batch dict (policy.model_loss unpacks it, with the model's grounding part)."""
+    return model_loss(model, batch, grounding=grounding_of(model), **kw)
 
 
 def goal_labels(model, goal):
     """The 'ground.*' labels of a goal answer [N, n_q]: the target's x y, then the agent's and the obstacle's
     where the model asks for them."""
-    keys = [k for k, on in (("ground.goal", True), ("ground.agent", model.cfg.agent_query),
-                            ("ground.obstacle", model.cfg.obstacle_query)) if on]
+    g = grounding_of(model).cfg
+    keys = [k for k, on in (("ground.goal", True), ("ground.agent", g.agent_query),
+                            ("ground.obstacle", g.obstacle_query)) if on]
     return {k: goal[:, 2 * i:2 * i + 2] for i, k in enumerate(keys)}
 
 
 def prefix_of(model, obs, goal=None):
     """The prefix embeddings, the grounding answer teacher-forced to goal [N, n_q] (None: MASK there)."""
-    return model.embed_prefix(*model_inputs(model, obs), None if goal is None else goal_labels(model, goal))
+    images, state, tasks = model_inputs(model, obs)
+    if grounding_of(model) is None:
+        return model.embed_prefix(images, state, tasks)
+    labels = {} if goal is None else goal_labels(model, goal)
+    ids = grounding_of(model).prompt_ids(model, state, tasks, labels)
+    return model.embed_prefix(images, state, tasks, ids)
+
+
+def tiny_options(**kw):
+    """A tiny model's TBDConfig and GroundingConfig fields, in one dict (tbd_grounding.build_model's)."""
+    base = dict(d_model=32, n_layer=2, n_head=2, N_b=16, words=("reach", "the", "red", "blue", "target"),
+                ground_colours=("red", "blue"), goal_query=True, goal_offset=True)
+    return {**base, **kw}
 
 
 def tiny_config(**kw):
-    base = dict(d_model=32, n_layer=2, n_head=2, N_b=16, words=("reach", "the", "red", "blue", "target"),
-                ground_colours=("red", "blue"), goal_query=True, goal_offset=True)
-    return TBDConfig(**{**base, **kw})
+    """The TBDConfig of tiny_options."""
+    return split_options(tiny_options(**kw))[0]
+
+
+def build(**options):
+    """tbd_grounding.build_model, its grounding part recorded for decode and batch_loss."""
+    model, grounding = build_model(options)
+    GROUNDING[model] = grounding
+    return model
 
 
 def make_model(seed=0, **kw):
     torch.manual_seed(seed)
-    model = TBDVLA(tiny_config(**kw)).eval()
+    model = build(**tiny_options(**kw)).eval()
     # An untrained model with a tied head gives every masked slot nearly the same logits (they are
     # dominated by the [MASK] embedding itself), so confidence ties would decide the commit order. The
     # behaviour tests need logits that depend clearly on the input: a separate random head, scaled up.
@@ -87,3 +123,11 @@ def model():
 @pytest.fixture
 def obs(model):
     return make_obs(model.cfg)
+
+
+def load(path):
+    """tbd_checkpoint.load_checkpoint -> (model, checkpoint), the model's grounding part recorded."""
+    from tbd_checkpoint import load_checkpoint
+    model, grounding, ckpt = load_checkpoint(path)
+    GROUNDING[model] = grounding
+    return model, ckpt

@@ -6,8 +6,7 @@ from hypothesis import given, settings, strategies as st
 
 from data import augment as A
 from data import reach2d as R
-from tbd_vla import Tokenizer, one_edit
-from tbd_variants import TBDConfig
+from tbd_vla import TBDConfig, Tokenizer, one_edit
 
 
 def centroid(image, rgb):

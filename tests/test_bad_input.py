@@ -3,7 +3,8 @@ import pytest
 import torch
 
 from conftest import batch_loss, decode, make_obs, prefix_of, tiny_config
-from tbd_variants import TBDConfig
+from tbd_grounding import GroundingConfig
+from tbd_vla import TBDConfig
 
 
 def test_images_in_neither_convention_or_out_of_range_are_refused_by_name(model, obs):
@@ -57,7 +58,6 @@ def test_an_empty_instruction_is_one_of_no_words_and_a_too_long_one_is_refused(m
 
 @pytest.mark.parametrize("kw, msg", [(dict(H_p=15), "not divisible by m"), (dict(H_a=17), "H_a=17"),
                                      (dict(n_d=9), "n_d=9"), (dict(decoding="median"), "decoding"),
-                                     (dict(mode_window=-1), "mode_window"),
                                      (dict(unknown_buckets=0), "unknown_buckets"),
                                      (dict(mask_rule="sometimes"), "mask_rule")])
 def test_configs_that_do_not_fit_are_refused(kw, msg):
@@ -102,7 +102,7 @@ def test_the_computed_offset_needs_a_position_in_the_state():
 
 def test_an_offset_without_the_goal_query_it_is_computed_from_is_refused():
     with pytest.raises(ValueError, match="goal_offset=True needs goal_query=True"):
-        TBDConfig(goal_offset=True)
+        GroundingConfig(goal_offset=True)
 
 
 @pytest.mark.parametrize("kw, msg",

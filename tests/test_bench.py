@@ -97,11 +97,11 @@ def test_design_table_block_sizes_make_valid_configs_on_both_worlds():
     tokens, so its m = 1 run trains with n_d = B (a config that train.py would otherwise refuse)."""
     import bench
     from data import reach2d
-    from tbd_variants import TBDConfig
+    from tbd_grounding import split_options
     for world in reach2d.WORLDS:
         for m in (1, 4, 16):
             over = bench.design_overrides(world, m)
-            cfg = TBDConfig.from_dict({**reach2d.WORLD_OPTIONS[world], **over})
+            cfg = split_options({**reach2d.WORLD_OPTIONS[world], **over})[0]
             assert cfg.m == m and 1 <= cfg.n_d <= cfg.m * cfg.D_a
     assert bench.design_overrides("detour", 1) == {"m": 1, "n_d": 2}
     assert bench.design_overrides("reach2d", 1) == {"m": 1}

@@ -56,10 +56,12 @@ def test_the_continuity_figure_draws_one_episode_per_rule_with_its_chunk_starts(
     import os
     import sys
     from conftest import ROOT
-    from sample import save_checkpoint
+    from conftest import grounding_of
+    from tbd_checkpoint import save_checkpoint
     sys.path.insert(0, os.path.join(ROOT, "docs"))
     import figures
-    save_checkpoint(tmp_path / "ckpt.pt", make_model(N_b=64))
+    model = make_model(N_b=64)
+    save_checkpoint(tmp_path / "ckpt.pt", model, grounding_of(model))
     traces = figures.continuity_traces(tmp_path / "ckpt.pt", seed=0, latency=2)
     assert list(traces) == ["naive", "rtc"]
     for actions, boundaries in traces.values():

@@ -166,7 +166,7 @@ def test_the_obstacle_answer_is_where_the_image_shows_the_obstacle(monkeypatch, 
 
 def test_the_detour_prompt_asks_where_the_obstacle_is_and_states_its_offset_from_the_agent():
     import torch
-    from conftest import make_model
+    from conftest import grounding_of, make_model
     from tbd_grounding import answer_bins
     model = make_model(agent_query=True, obstacle_query=True)
     spans, c = model.spans, model.centres
@@ -175,7 +175,7 @@ def test_the_detour_prompt_asks_where_the_obstacle_is_and_states_its_offset_from
     # their answers, then two offsets
     assert spans["answer"].stop - spans["answer"].start == 10
     answer = torch.tensor([[0.3, 0.2, -0.4, 0.6, 0.5, -0.5]])
-    bins = answer_bins(model, answer, torch.zeros(1, 4))[0]
+    bins = answer_bins(model, grounding_of(model).cfg, answer, torch.zeros(1, 4))[0]
     agent, obstacle = c[bins[2:4]], c[bins[4:6]]
     assert ((c[bins[6:8]] - (c[bins[:2]] - agent) / 2).abs() <= 1 / model.cfg.N_b + 1e-6).all()
     assert ((c[bins[8:10]] - (obstacle - agent) / 2).abs() <= 1 / model.cfg.N_b + 1e-6).all()

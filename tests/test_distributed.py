@@ -8,7 +8,7 @@ import torch
 
 from conftest import ROOT_ENV
 from data import reach2d as R
-from tbd_variants import TBDConfig, TBDVLA
+from tbd_grounding import build_model
 from train import rank_rng
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -40,7 +40,7 @@ def test_two_gloo_processes_end_with_identical_weights_that_have_moved(tmp_path)
                              2).bit_generator.state["state"]["inc"] for r in range(2)] and incs[0] != incs[1]
     w0, w1 = (torch.load(out / f"rank{i}.pt", weights_only=True) for i in range(2))
     torch.manual_seed(0)                                            # train.py's initialization, seed=0
-    init = TBDVLA(TBDConfig(d_model=32, n_layer=1, **R.MODEL_OPTIONS))
+    init, _ = build_model({**R.MODEL_OPTIONS, "d_model": 32, "n_layer": 1})
     params = {n: p for n, p in init.named_parameters()}
     assert all(torch.equal(w0[n], w1[n]) for n in params)                  # the ranks agree exactly
     matrices = [n for n, p in params.items() if p.dim() >= 2]

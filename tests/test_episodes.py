@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT, ROOT_ENV, decode
+from conftest import ROOT, ROOT_ENV, decode, grounding_of, load
 from data import episodes as E
 from data import reach2d as R
 from data.episodes import EpisodeDataset, build_reach2d, load_episodes, write_episodes
-from sample import load_checkpoint
 
 
 def gripper_world(n_episodes=4, T=10, seed=0):
@@ -37,13 +36,13 @@ def test_training_on_a_file_with_three_action_dims_works_end_to_end(tmp_path):
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "D_a=3, D_s=3, image 16px, grounding labels: no" in r.stdout and "success" not in r.stdout
-    model, _ = load_checkpoint(str(out / "ckpt.pt"))
-    assert (model.cfg.D_a, model.cfg.D_s, model.cfg.image_size, model.cfg.goal_query) == (3, 3, 16, False)
+    model, _ = load(str(out / "ckpt.pt"))
+    assert (model.cfg.D_a, model.cfg.D_s, model.cfg.image_size, grounding_of(model)) == (3, 3, 16, None)
     a = load_episodes(path)
     chunk = decode(model.eval(), {"observation.image": torch.from_numpy(a["observation.image"][:1]),
                                   "observation.state": torch.from_numpy(a["observation.state"][:1]),
                                   "task": "pick the cube"})
-    assert chunk["actions"].shape == (1, 4, 3) and chunk["grounding_passes"] == 0
+    assert chunk["actions"].shape == (1, 4, 3) and "grounding_passes" not in chunk
     lo, hi = model.action_lo.numpy(), model.action_hi.numpy()
     assert np.allclose(lo, a["action"].min(0)) and np.allclose(hi, a["action"].max(0))  # stats from the file
 
@@ -186,7 +185,7 @@ def test_a_file_with_two_cameras_and_stats_trains_a_two_camera_model(tmp_path):
                         "--image_size=16"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
-    model, _ = load_checkpoint(str(out / "ckpt.pt"))
+    model, _ = load(str(out / "ckpt.pt"))
     assert model.cfg.cameras == ("top", "wrist") and model.cfg.image_size == 16
     assert model.action_lo.tolist() == [-2] * 3 and model.state_hi.tolist() == [5] * 3      # the file's stats
     b = EpisodeDataset(load_episodes(path), 8).batch(np.random.default_rng(0), 2)

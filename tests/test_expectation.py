@@ -82,7 +82,7 @@ def test_each_decoding_rule_decodes_the_committed_distributions_the_decoder_retu
     from conftest import make_model, make_obs
     model = make_model()
     obs = make_obs(model.cfg)
-    for decoding, window in (("expectation", None), ("argmax", 0), ("mode", model.cfg.mode_window)):
+    for decoding, window in (("expectation", None), ("argmax", 0), ("mode", 3)):   # 3: mode_window's default
         out = decode(model, obs, horizon=8, decoding=decoding)
         # [N, K_exec*B] -> [N, K_exec*m, D_a]
         probs = out["probs"]

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import batch_loss, decode, make_model, make_obs
-from tbd_grounding import answer_bins
-from tbd_variants import TBDConfig, TBDVLA
+from conftest import batch_loss, decode, grounding_of, make_model, make_obs
+from tbd_grounding import GroundingConfig, answer_bins
+from tbd_vla import TBDConfig, TBDVLA
 from tbd_vla import bin_embedding_init
 from test_no_leakage import layout_logits, setup
 
@@ -55,13 +55,14 @@ def test_with_agent_query_the_offset_comes_from_the_agents_answer_not_the_state(
     model = make_model(agent_query=True)
     state = torch.tensor([[0.5, -0.5, 0.0, 0.0]])
     answer = torch.tensor([[0.3, 0.2, -0.4, 0.6]])                # target x y, then agent x y, as drawn
-    bins = answer_bins(model, answer, state)[0]
+    g = grounding_of(model).cfg
+    bins = answer_bins(model, g, answer, state)[0]
     c = model.centres
-    assert bins.shape == (6,) and torch.equal(bins[:4], answer_bins(model, answer, state * 0)[0][:4])
+    assert bins.shape == (6,) and torch.equal(bins[:4], answer_bins(model, g, answer, state * 0)[0][:4])
     offset = c[bins[4:]]
     expected = (c[bins[:2]] - c[bins[2:4]]) / 2                    # (target - agent) / 2, both as decoded
     assert (offset - expected).abs().max() <= 1 / model.cfg.N_b + 1e-6
-    moved = answer_bins(model, answer, torch.tensor([[-0.9, 0.9, 0.0, 0.0]]))[0]
+    moved = answer_bins(model, g, answer, torch.tensor([[-0.9, 0.9, 0.0, 0.0]]))[0]
     assert torch.equal(moved, bins)                               # the state plays no part in the answer
 
 
@@ -74,7 +75,7 @@ def test_agent_query_asks_four_values_and_needs_its_label(obs):
         batch_loss(model, batch)
     assert batch_loss(model, {**batch, "ground.agent": torch.zeros(3, 2)})["ground_loss"] > 0
     with pytest.raises(ValueError, match="agent_query=True needs goal_offset=True"):
-        TBDConfig(goal_query=True, agent_query=True)
+        GroundingConfig(goal_query=True, agent_query=True)
 
 
 def test_the_default_config_is_the_papers_prompt_and_trains_on_plain_lerobot_batches():
@@ -97,7 +98,7 @@ def test_the_default_config_is_the_papers_prompt_and_trains_on_plain_lerobot_bat
     obs = make_obs(c)
     out = batch_loss(plain, {**obs, "action": torch.zeros(3, c.H_p, c.D_a)})    # no grounding labels needed
     assert "ground_loss" not in out and torch.isfinite(out["loss"])
-    assert decode(plain, obs)["grounding_passes"] == 0
+    assert "grounding_passes" not in decode(plain, obs)
 
 
 def test_bin_embeddings_are_tied_to_the_output_head_and_start_ordered():
@@ -127,7 +128,8 @@ def test_the_grounding_probe_counts_the_misses_the_decoder_makes():
             named.append(bool((xy == env.goal).all()))
     far = float(np.median(dist))                        # splits them (an untrained model): the test can fail
     off = [d > far for d in dist]
-    got = grounding_misses(model, seeds, far=far)
+    got = grounding_misses(model, grounding_of(model), seeds, far=far)
     assert got["word"] == pytest.approx(sum(off) / len(off)) and 0 < got["word"] < 1
     assert got["goal"] == pytest.approx(sum(o for o, n in zip(off, named) if n) / sum(named))
-    assert grounding_misses(make_model(goal_query=False, goal_offset=False), seeds) is None
+    plain = make_model(goal_query=False, goal_offset=False)
+    assert grounding_misses(plain, grounding_of(plain), seeds) is None

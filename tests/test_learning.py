@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import batch_loss, tiny_config
+from conftest import batch_loss, build, tiny_options
 from data import reach2d as R
 from sample import to_torch
-from tbd_variants import TBDVLA
 from tbd_vla import mask_tokens, normalize, soft_bin_targets, to_bins
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -30,7 +29,7 @@ def test_loss_falls_clearly_within_a_few_dozen_steps(sigma):
     """With soft targets the cross-entropy cannot fall below the targets' entropy, so what must fall is
     the excess over that floor (the KL divergence to the target); for one-hot targets the floor is 0."""
     torch.manual_seed(0)
-    model = TBDVLA(tiny_config(words=R.VOCAB, ground_colours=R.COLOUR_NAMES, target_sigma=sigma))
+    model = build(**tiny_options(words=R.VOCAB, ground_colours=R.COLOUR_NAMES, target_sigma=sigma))
     model.set_stats([-1, -1, -R.VMAX, -R.VMAX], [1, 1, R.VMAX, R.VMAX], [-R.VMAX] * 2, [R.VMAX] * 2)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     b = batch(16, 0)

@@ -9,8 +9,8 @@ from hypothesis import given, settings, strategies as st
 
 from conftest import batch_loss, decode, make_model, prefix_of
 from policy import TBDPolicy, lerobot_ranges, prepare_image, task_words
-from tbd_variants import TBDConfig, TBDVLA
-from tbd_grounding import prompt_layout
+from tbd_grounding import GroundingConfig, grounded_layout
+from tbd_vla import TBDConfig, TBDVLA
 from tbd_vla import normalize
 
 CAMS = ("top", "wrist")
@@ -113,7 +113,8 @@ def test_two_cameras_double_the_visual_span_and_the_layout_follows():
     V = one.spans["visual"].stop
     assert two.spans["visual"] == slice(0, 2 * V) and two.P == one.P + V
     assert two.attn_mask.shape == (two.P + 2 * two.K * two.B,) * 2
-    assert sum(n for _, n in prompt_layout(two.cfg)) == two.P
+    g = GroundingConfig(ground_colours=("red", "blue"), goal_query=True, goal_offset=True)
+    assert sum(n for _, n in grounded_layout(two.cfg, g)) == two.P
     assert two.camera.shape == (2, two.cfg.d_model) and not hasattr(one, "camera")
 
 
@@ -383,7 +384,7 @@ def test_get_optim_params_decays_the_matrices_only_and_covers_every_parameter():
 def test_save_pretrained_and_from_pretrained_give_a_policy_that_acts_the_same(tmp_path):
     policy = robot_policy(H_a=4, latency=2, rtc="naive", temperature=1.0, decoding="mode")
     policy.save_pretrained(tmp_path / "policy")
-    loaded = TBDPolicy.from_pretrained(tmp_path / "policy", model_class=TBDVLA)
+    loaded = TBDPolicy.from_pretrained(tmp_path / "policy")
     assert loaded.options == policy.options and loaded.model.cfg == policy.model.cfg
     obs = observation(robot_batch(policy.model.cfg))
     a = [policy.select_action(obs) for _ in range(9)]                     # re-plans, sampling from the seed
@@ -398,7 +399,7 @@ def test_from_pretrained_refuses_weights_that_do_not_match_the_config(tmp_path):
     TBDPolicy(TBDVLA(TBDConfig(D_s=14, D_a=6, cameras=CAMS))).save_pretrained(tmp_path / "other")
     (tmp_path / "model.pt").write_bytes((tmp_path / "other" / "model.pt").read_bytes())
     with pytest.raises(ValueError, match="does not match"):
-        TBDPolicy.from_pretrained(tmp_path, model_class=TBDVLA)
+        TBDPolicy.from_pretrained(tmp_path)
     with pytest.raises(ValueError, match="config.json"):
         TBDPolicy.from_pretrained(tmp_path / "nowhere")
 

@@ -23,7 +23,8 @@ from data import episodes as E  # noqa: E402
 from data.episodes import build_reach2d, load_episodes, to_lerobot  # noqa: E402
 from lerobot_policy_tbd_vla import TBDVLAConfig, TBDVLAPolicy  # noqa: E402
 from policy import TBDPolicy  # noqa: E402
-from tbd_variants import TBDVLA  # noqa: E402
+from tbd_grounding import Grounding  # noqa: E402
+from tbd_vla import TBDVLA  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 KEYS = ("observation.image", "observation.state", "action", "task", "episode_index", "frame_index")
@@ -105,7 +106,8 @@ def test_every_feature_set_the_policy_cannot_read_is_refused_by_name(change, mes
     cfg.input_features, cfg.output_features = _features(**change)
     with pytest.raises(ValueError, match=message):
         cfg.validate_features()
-    cfg.input_features, cfg.output_features = _features(**{"observation.ground.goal": (FeatureType.STATE, (2,))})
+    labels = {"observation.ground.goal": (FeatureType.STATE, (2,))}
+    cfg.input_features, cfg.output_features = _features(**labels)
     cfg.validate_features()
 
 
@@ -190,7 +192,9 @@ def test_behind_lerobots_real_normalizer_every_declaration_is_right_or_an_error(
                                                  "ACTION": NormalizationMode(arrives),
                                                  "VISUAL": NormalizationMode.IDENTITY})
         batch = transition_to_batch(step(batch_to_transition(batch)))
-    policy = TBDPolicy(TBDVLA(make_cfg(ds).model_config()))
+    cfg, g = make_cfg(ds).model_config()                  # the dataset's: the grounding part on
+    grounding = Grounding(g, cfg)
+    policy = TBDPolicy(TBDVLA(cfg, tokenizer=grounding.tokenizer), grounding)
     policy.set_stats(ds.meta.stats, normalized_by=declared)
     if declared == arrives:
         with warnings.catch_warnings():

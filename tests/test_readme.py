@@ -61,7 +61,8 @@ def test_the_test_command_selects_the_derandomized_hypothesis_profile_that_ci_ru
 
     from hypothesis import settings
     readme = open(f"{ROOT}/README.md", encoding="utf-8").read()
-    command = re.search(r"^pip install -r requirements.txt && (python -m pytest[^#\n]*?)\s*(#|$)", readme, re.M)
+    command = re.search(r"^pip install -r requirements.txt && (python -m pytest[^#\n]*?)\s*(#|$)", readme,
+                        re.M)
     assert command and "--hypothesis-profile=ci" in command.group(1).split()
     assert command.group(1) in open(f"{ROOT}/.ci/run", encoding="utf-8").read()
     ci = settings.get_profile("ci")

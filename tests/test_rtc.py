@@ -202,11 +202,12 @@ def test_latency_gif_shows_rtc_replans_retracing_the_executed_path(tmp_path):
     sys.path.insert(0, os.path.join(ROOT, "docs"))
     import figures
     from PIL import Image
-    from sample import save_checkpoint
+    from conftest import grounding_of
+    from tbd_checkpoint import save_checkpoint
     model = make_model(N_b=64)
     c = model.cfg            # slow actions, so that no step is cut by the speed limit or the arena's walls
     model.set_stats([-1.0] * c.D_s, [1.0] * c.D_s, [-0.02] * c.D_a, [0.02] * c.D_a)
-    save_checkpoint(tmp_path / "ckpt.pt", model)
+    save_checkpoint(tmp_path / "ckpt.pt", model, grounding_of(model))
     gaps = figures.draw_latency_gif(tmp_path / "ckpt.pt", tmp_path / "lat.gif", [0], latency=2,
                                     world="reach2d")
     gif = Image.open(tmp_path / "lat.gif")

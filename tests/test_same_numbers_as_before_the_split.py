@@ -11,7 +11,7 @@ import torch
 from conftest import ROOT, decode, make_model, make_obs
 from data import reach2d
 from policy import model_loss
-from tbd_variants import TBDConfig, TBDVLA
+from tbd_grounding import build_model
 from sample import to_torch
 
 BEFORE = json.load(open(os.path.join(ROOT, "tests", "fixtures", "before_split.json")))
@@ -19,7 +19,7 @@ BEFORE = json.load(open(os.path.join(ROOT, "tests", "fixtures", "before_split.js
 
 def test_the_default_models_first_training_steps_give_the_recorded_losses():
     torch.manual_seed(0)
-    model = TBDVLA(TBDConfig.from_dict(reach2d.WORLD_OPTIONS["reach2d"]))
+    model, grounding = build_model(reach2d.WORLD_OPTIONS["reach2d"])
     s = reach2d.training_batch(np.random.default_rng(1), 256, 16, 0.6, 0.02)
     act = s["action"].reshape(-1, 2)
     model.set_stats(s["observation.state"].min(0), s["observation.state"].max(0), act.min(0), act.max(0))
@@ -27,7 +27,7 @@ def test_the_default_models_first_training_steps_give_the_recorded_losses():
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
     losses = []
     for step in range(3):
-        out = model_loss(model, batch, generator=torch.Generator().manual_seed(step))
+        out = model_loss(model, batch, generator=torch.Generator().manual_seed(step), grounding=grounding)
         opt.zero_grad()
         out["loss"].backward()
         opt.step()

@@ -80,9 +80,10 @@ def test_at_temperature_zero_the_decoder_is_the_papers_whatever_the_generator(mo
 
 
 def test_unknown_decoding_options_are_refused_by_name(model, obs):
+    from policy import TBDPolicy
     with pytest.raises(ValueError, match="temprature"):
-        decode(model, obs, temprature=1.0)
+        TBDPolicy(model, temprature=1.0)
     with pytest.raises(ValueError, match="temperature"):
         decode(model, obs, temperature=-1.0)
-    with pytest.raises(ValueError, match="commit_noise"):             # an option this decoder does not have
+    with pytest.raises(TypeError, match="commit_noise"):              # an option this decoder does not have
         decode(model, obs, commit_noise=1.0)

@@ -4,7 +4,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import decode, make_model, make_obs
+from conftest import decode, grounding_of, make_model, make_obs
 
 
 def random_bins(model, steps, seed):
@@ -12,7 +12,7 @@ def random_bins(model, steps, seed):
     g = torch.Generator().manual_seed(seed)
     return torch.randint(0, model.cfg.N_b, (3, steps * model.cfg.D_a), generator=g)
 from policy import TBDPolicy
-from tbd_variants import TBDVLA, in_painting_prior, soft_in_painting
+from tbd_variants import in_painting_prior, soft_in_painting
 
 
 @settings(max_examples=25)
@@ -88,10 +88,13 @@ def test_the_policy_passes_soft_on_to_each_in_painted_chunk_and_saves_it(tmp_pat
     seen = []
     decode_chunk = model.decode_chunk
     model.decode_chunk = lambda *a, **kw: seen.append(kw) or decode_chunk(*a, **kw)
-    policy = TBDPolicy(model, H_a=8, latency=4, rtc="rtc", soft=(2, 3.0))
+    policy = TBDPolicy(model, grounding_of(model), H_a=8, latency=4, rtc="rtc", soft=(2, 3.0))
     for t in range(8):
         policy.select_action(make_obs(model.cfg, n=2, seed=t))
-    assert [kw["soft"] for kw in seen] == [(2, 3.0), (2, 3.0)]
-    assert seen[0]["frozen"] is None and seen[1]["frozen"].shape == (2, 4 * model.cfg.D_a)
+    assert seen[0]["frozen"] is None and "prior" not in seen[0]          # the first chunk: nothing frozen
+    D_a, N_b = model.cfg.D_a, model.cfg.N_b
+    assert seen[1]["frozen"].shape == (2, 2 * D_a)                # 4 steps frozen, the last 2 of them soft
+    assert seen[1]["prior"].shape == (2, 4 * D_a, N_b)
+    assert torch.equal(seen[1]["prior"].argmax(-1)[:, :2 * D_a], seen[1]["frozen"])   # one plan for both
     policy.save_pretrained(tmp_path)
-    assert tuple(TBDPolicy.from_pretrained(tmp_path, model_class=TBDVLA).decode["soft"]) == (2, 3.0)
+    assert tuple(TBDPolicy.from_pretrained(tmp_path).decode_options["soft"]) == (2, 3.0)

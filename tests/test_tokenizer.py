@@ -5,12 +5,18 @@ import zlib
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import make_model, tiny_config
+from conftest import grounding_of, make_model, tiny_config, tiny_options
 from data import reach2d as R
-from tbd_grounding import Tokenizer as GroundingTokenizer, answer_bins
+from tbd_grounding import Grounding, answer_bins, split_options
 from tbd_vla import TBDConfig, Tokenizer, bin_centres, denormalize, normalize, one_edit, to_bins
 
 lo, hi = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 10.0])
+
+
+def grounding_tokenizer():
+    """The tokenizer the grounding part gives the tiny model: the paper's, with its query spans."""
+    cfg, g = split_options(tiny_options())
+    return Grounding(g, cfg).tokenizer
 
 
 @settings(max_examples=50)
@@ -117,35 +123,38 @@ def test_twelve_word_instructions_fit_the_default_prompt():
 
 
 def test_special_tokens_are_distinct_and_outside_the_bins():
-    tok = GroundingTokenizer(tiny_config())
-    specials = {tok.ABSENT, tok.MASK, tok.PAD, tok.PH, tok.where0, tok.goal0}
+    tok = grounding_tokenizer()
+    queries = tok.fill["colour_queries"][0], tok.fill["goal_queries"][0]
+    specials = {tok.ABSENT, tok.MASK, tok.PAD, tok.PH, *queries}
     assert len(specials) == 6 and tok.PAD != tok.MASK
     assert all(s >= tok.bin0 + tok.cfg.N_b for s in specials)
 
 
 def test_prompt_follows_the_paper_template():
     cfg = tiny_config()
-    tok = GroundingTokenizer(cfg)
+    tok = grounding_tokenizer()
+    goal0 = tok.fill["goal_queries"][0]
     ids = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["reach the red target"])[0].tolist()
-    G = 2 * len(cfg.ground_colours)
+    G = 2 * len(split_options(tiny_options())[1].ground_colours)
     body = ids[G:]
     assert body[0] == tok.word_id["State:"] and body[1:5] == [tok.bin0 + b for b in (1, 2, 3, 4)]
     assert body[5:7] == [tok.word_id[","], tok.word_id["Task:"]]
     assert words_of(tok, body[7: 7 + cfg.max_text]) == "reach the red target"
     # "where is the named target?"
-    assert body[7 + cfg.max_text: 9 + cfg.max_text] == [tok.goal0, tok.goal0 + 1]
+    assert body[7 + cfg.max_text: 9 + cfg.max_text] == [goal0, goal0 + 1]
     # its answer and offset, not yet known
     assert body[9 + cfg.max_text: 13 + cfg.max_text] == [tok.MASK] * 4
     assert body[13 + cfg.max_text: 15 + cfg.max_text] == [tok.word_id[","], tok.word_id["Actions:"]]
     assert body[15 + cfg.max_text:] == [tok.PH] * (cfg.H_p // cfg.m)
     # the grounding part's prompt step writes the (teacher-forced) answer there, and nothing else
     model = make_model()
+    g = grounding_of(model)
     state = torch.zeros(1, cfg.D_s)
     goal = torch.tensor([[0.5, -0.25]])
-    plain = tok.prompt_ids(torch.tensor([[1, 2, 3, 4]]), ["reach the red target"])
-    answered = model.ground_prompt(plain.clone(), state, {"ground.goal": goal})[0]
+    plain = model.prompt_ids(state, ["reach the red target"])
+    answered = g.prompt_ids(model, state, ["reach the red target"], {"ground.goal": goal})[0]
     span = slice(G + 9 + cfg.max_text, G + 13 + cfg.max_text)
-    assert answered[span].tolist() == tok.bin_token(answer_bins(model, goal, state))[0].tolist()
+    assert answered[span].tolist() == tok.bin_token(answer_bins(model, g.cfg, goal, state))[0].tolist()
     keep = torch.ones_like(answered, dtype=torch.bool)
     keep[span] = False
     assert torch.equal(answered[keep], plain[0][keep])

@@ -1,7 +1,7 @@
 """The central test: one pass over the doubled layout gives what K separate inference passes give."""
 import torch
 
-from conftest import batch_loss, decode, prefix_of
+from conftest import batch_loss, decode, grounding_of, prefix_of
 from policy import model_inputs
 from tbd_vla import (KVCache, mask_tokens, masked_cross_entropy, normalize, soft_bin_targets,
                      temporal_shift, to_bins)
@@ -16,7 +16,9 @@ def cached_block_losses(model, obs, x0, xt, masked, target=None):
     B = model.B
     cache = KVCache(len(model.blocks))
     labels = {k: v for k, v in obs.items() if k.startswith("ground.")}
-    prefix = model.embed_prefix(*model_inputs(model, obs), labels)
+    images, state, tasks = model_inputs(model, obs)
+    ids = grounding_of(model).prompt_ids(model, state, tasks, labels)
+    prefix = model.embed_prefix(images, state, tasks, ids)
     anchor = model.embed(torch.full((x0.shape[0], B), tok.MASK))
     idx = list(range(model.P)) + model.slot(0)
     model.forward(torch.cat([prefix, anchor], 1), idx, cache, len(idx))        # prefill: prefix and anchor

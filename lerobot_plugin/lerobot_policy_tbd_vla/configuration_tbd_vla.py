@@ -1,7 +1,8 @@
 """TBDVLAConfig: `--policy.type=tbd_vla`, everything a reload needs in one config.json.
 
-Its fields are LeRobot's (PreTrainedConfig), every field of tbd_variants.TBDConfig but the three
-that the dataset's features give (D_s, D_a and the cameras), the runtime's options (policy.py's
+Its fields are LeRobot's (PreTrainedConfig), every field of tbd_vla.TBDConfig but the three that
+the dataset's features give (D_s, D_a and the cameras), tbd_grounding.GroundingConfig's, the
+decoding variants' (mode_window, temperature), the runtime's options (policy.py's
 TBDPolicy) and the training recipe of train.py. The vocabulary (`words`, unless given) and the
 grounding part (`grounding='auto'`) come from the dataset when the policy is first made and are
 written back here, so a checkpoint reloads without the dataset.
@@ -17,7 +18,8 @@ from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import LRSchedulerConfig
 from torch.optim.lr_scheduler import LambdaLR
 
-from tbd_variants import TBDConfig
+from tbd_grounding import GroundingConfig, split_options
+from tbd_vla import TBDConfig
 
 from .runtime import IMAGE_FITS, warmup_stable_decay
 
@@ -46,9 +48,10 @@ class WarmupStableDecayConfig(LRSchedulerConfig):
 
 
 def model_fields():
-    """(name, type, field) of each TBDConfig field the config carries; tuples become lists."""
+    """(name, type, field) of each TBDConfig and GroundingConfig field the config carries; tuples
+    become lists."""
     out = []
-    for f in fields(TBDConfig):
+    for f in fields(TBDConfig) + fields(GroundingConfig):
         if f.name in FROM_FEATURES:
             continue
         if isinstance(f.default, tuple):
@@ -74,6 +77,9 @@ class TBDVLAConfig(PreTrainedConfig, ModelFields):
     freeze: str = "executed"
     seed: int = 0
     image_fit: str = "pad"
+    # tbd_variants.py's decoding options (decoding='mode' reads mode_window; temperature > 0 samples)
+    mode_window: int = 3
+    temperature: float = 0.0
     # 'auto': the grounding part when the dataset has its labels (observation.ground.*); 'off'
     grounding: str = "auto"
     # train.py's share of instructions re-pointed at another target in the scene (policy.repoint)
@@ -98,16 +104,17 @@ class TBDVLAConfig(PreTrainedConfig, ModelFields):
             raise ValueError(f"image_fit={self.image_fit!r} is not one of {IMAGE_FITS}")
         if self.grounding not in ("auto", "off"):
             raise ValueError(f"grounding={self.grounding!r} is not one of ('auto', 'off')")
-        self.model_config()                           # TBDConfig's own checks, now
+        self.model_config()                           # the configs' own checks, now
 
     def model_config(self):
-        """The tbd_vla.TBDConfig of this config and its features (a dataset's or a checkpoint's)."""
+        """(tbd_vla.TBDConfig, tbd_grounding.GroundingConfig) of this config and its features (a
+        dataset's or a checkpoint's)."""
         d = {f.name: getattr(self, f.name) for f in fields(ModelFields)}
         state = (self.input_features or {}).get("observation.state")
         action = (self.output_features or {}).get("action")
         if state is not None and action is not None:
             d.update(D_s=int(state.shape[0]), D_a=int(action.shape[0]), cameras=self.cameras())
-        return TBDConfig.from_dict(d)
+        return split_options(d)
 
     def cameras(self):
         """TBDConfig.cameras: () for one 'observation.image', else the observation.images.* names."""

@@ -1,19 +1,22 @@
-"""TBDVLAPolicy: tbd_variants.TBDVLA and policy.py's runtime (batches, the action queue, real-time
-chunking) behind LeRobot's PreTrainedPolicy, so that make_policy, lerobot-train and from_pretrained
-build, train and load it.
+"""TBDVLAPolicy: tbd_vla.TBDVLA with tbd_grounding.py's part, and policy.py's runtime (batches, the
+action queue, real-time chunking) behind LeRobot's PreTrainedPolicy, so that make_policy,
+lerobot-train and from_pretrained build, train and load it.
 
 The processors normalize (processor_tbd_vla.py); the model's own MinMax ranges stay [-1, 1], so
 there is one set of ranges, the processors'. The model's checks still run on what arrives: a batch
 that is clearly not MIN_MAX-normalized is refused with the space it fits.
 """
+import os
+
 import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 
-from tbd_variants import TBDVLA
+from tbd_grounding import Grounding, grounding_options, repoint
+from tbd_vla import TBDVLA
 
 from .configuration_tbd_vla import GROUND, TBDVLAConfig
-from .runtime import TBDPolicy, grounding_options, repoint, task_words
+from .runtime import TBDPolicy, task_words
 
 
 def dataset_tasks(meta):
@@ -53,15 +56,31 @@ class TBDVLAPolicy(PreTrainedPolicy):
         config.validate_features()
         if dataset_meta is not None:
             fill_from_dataset(config, dataset_meta)
-        model = TBDVLA(config.model_config())
-        self.runtime = TBDPolicy(model, latency=config.latency, rtc=config.rtc, freeze=config.freeze,
-                                 seed=config.seed, image_fit=config.image_fit)
+        cfg, g = config.model_config()
+        grounding = Grounding(g, cfg) if g.on() else None
+        model = TBDVLA(cfg, tokenizer=None if grounding is None else grounding.tokenizer)
+        decode = {k: getattr(config, k) for k in ("mode_window", "temperature")
+                  if getattr(config, k) != getattr(TBDVLAConfig, k)}     # the variants', when set
+        self.runtime = TBDPolicy(model, grounding, latency=config.latency, rtc=config.rtc,
+                                 freeze=config.freeze, seed=config.seed, image_fit=config.image_fit,
+                                 **decode)
         if dataset_stats is not None:     # then a raw batch (no processor in front) is told apart
             self.runtime.set_stats(dataset_stats, normalized_by="MIN_MAX")
         else:                             # from_pretrained: the weights bring the [-1, 1] ranges
             model.set_stats(model.state_lo, model.state_hi, model.action_lo, model.action_hi)
             self.runtime.declared = "MIN_MAX"             # a new TBDVLA's ranges are [-1, 1]
         self.rng = np.random.default_rng(config.seed)        # re-pointing's draws
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
+        """LeRobot's, after refusing by name the project's own checkpoints (train.py's ckpt.pt, a
+        TBDPolicy.save_pretrained folder), which policy.TBDPolicy.from_pretrained reads."""
+        path = str(pretrained_name_or_path)
+        if os.path.isfile(path) or os.path.isfile(os.path.join(path, "model.pt")):
+            raise ValueError(f"{path} is a checkpoint of this project's own format (train.py's, or "
+                             "TBDPolicy.save_pretrained's), not a LeRobot one: load it with "
+                             "policy.TBDPolicy.from_pretrained")
+        return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
 
     def get_optim_params(self):
         return self.runtime.get_optim_params(self.config.optimizer_weight_decay)
