@@ -310,6 +310,8 @@ def test_without_grounding_labels_the_policy_trains_without_the_grounding_part(t
 # ---- lerobot-train, from_pretrained, select_action
 # -----------------------------------------------------------
 def test_lerobot_train_trains_it_and_the_checkpoint_loads_and_acts_in_reach2d(toy):
+    """lerobot-train's checkpoint reloads with default arguments and acts; policy.py's and sample.py's
+    readers refuse it by name (LeRobot's folder), as the plugin refuses the project's own formats."""
     _, root, d = toy
     out = d / "run"
     cmd = ["lerobot-train", "--policy.type=tbd_vla", "--dataset.repo_id=local/toy", f"--dataset.root={root}",
@@ -338,6 +340,18 @@ def test_lerobot_train_trains_it_and_the_checkpoint_loads_and_acts_in_reach2d(to
     assert a.shape == (1, 2) and torch.isfinite(a).all() and torch.equal(a, runner.select_action(batch))
     again = TBDVLAPolicy.from_pretrained(str(saved))
     assert_same_policy(runner.policy, again)
+    # the other readers refuse this LeRobot folder by name, and the plugin the project's own formats
+    from tbd_checkpoint import load_checkpoint
+    for load in (load_checkpoint, TBDPolicy.from_pretrained):
+        with pytest.raises(ValueError, match="TBDVLAPolicy.from_pretrained"):
+            load(str(saved))
+    r = subprocess.run([sys.executable, "sample.py", f"--ckpt={saved}", "--episodes=1"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode != 0 and "TBDVLAPolicy.from_pretrained" in r.stderr, r.stderr[-2000:]
+    runner.policy.runtime.save_pretrained(str(d / "own"))
+    with pytest.raises(ValueError, match="policy.TBDPolicy.from_pretrained"):
+        TBDVLAPolicy.from_pretrained(str(d / "own"))
+    assert TBDPolicy.from_pretrained(str(d / "own")).options == runner.policy.runtime.options
 
 
 def assert_same_policy(a, b):
