@@ -116,7 +116,8 @@ def load_checkpoint(path, device="cpu"):
     reads formats 2 and 3 too."""
     kind = kind_of(path)
     if kind is None:
-        raise FileNotFoundError(f"{path}: no train.py checkpoint, nor a folder with model.pt")
+        raise FileNotFoundError(f"{path}: no train.py checkpoint, nor a folder with config.json and "
+                                "model.pt")
     if kind == "lerobot":
         refuse_lerobot(path)
     if kind == "pretrained":
@@ -160,7 +161,8 @@ def load_pretrained(directory, device="cpu"):
         model, grounding, _ = load_checkpoint(directory, device)
         return TBDPolicy(model.eval(), grounding)
     if kind is None:
-        raise FileNotFoundError(f"{directory}: no train.py checkpoint, nor a folder with model.pt")
+        raise FileNotFoundError(f"{directory}: no train.py checkpoint, nor a folder with config.json "
+                                "and model.pt")
     if kind == "lerobot":
         refuse_lerobot(directory)
     path = os.path.join(directory, "config.json")

@@ -400,7 +400,7 @@ def test_from_pretrained_refuses_weights_that_do_not_match_the_config(tmp_path):
     (tmp_path / "model.pt").write_bytes((tmp_path / "other" / "model.pt").read_bytes())
     with pytest.raises(ValueError, match="does not match"):
         TBDPolicy.from_pretrained(tmp_path)
-    with pytest.raises(ValueError, match="config.json"):
+    with pytest.raises(FileNotFoundError, match="config.json"):
         TBDPolicy.from_pretrained(tmp_path / "nowhere")
 
 
