@@ -10,10 +10,16 @@ load_checkpoint and load_pretrained each read both (a file: train.py's; a folder
 and refuse the plugin's LeRobot folders by name.
 
 Older files (formats 2 and 3 held one flat config of the method, the grounding part and the
-variants) are converted when read; a field this code no longer has is refused by name.
+variants) are converted when read, with a warning that names the command that converts them once:
+
+    python tbd_checkpoint.py OLD.pt NEW.pt      # or a save_pretrained folder: OLD_DIR NEW_DIR
+
+a field this code no longer has is refused by name.
 """
 import json
 import os
+import sys
+import warnings
 
 import torch
 
@@ -60,6 +66,25 @@ def from_flat(args, where):
     cfg, g = split_options(kept)
     part = {"class": "Grounding", "config": g.to_dict()} if g.on() else None
     return {"class": "TBDVLA", "config": cfg.to_dict(), "grounding": part}
+
+
+def warn_old(path, version):
+    warnings.warn(f"{path} is a format-{version} checkpoint, converted as it is read; convert it once "
+                  f"with `python tbd_checkpoint.py {path} NEW`", stacklevel=3)
+
+
+def convert(old, new):
+    """Write the checkpoint (train.py's file, or a save_pretrained folder) at `old` again at `new`,
+    in this format: the same weights, each part's class and config; the training state kept."""
+    if kind_of(old) == "pretrained":
+        save_pretrained(load_pretrained(old), new)
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model, grounding, ckpt = load_checkpoint(old)
+    extra = {k: v for k, v in ckpt.items() if k not in ("format_version", "class", "config",
+                                                         "grounding", "model")}
+    save_checkpoint(new, model, grounding, **extra)
 
 
 def build(record, where):
@@ -132,6 +157,7 @@ def load_checkpoint(path, device="cpu"):
                          f"{str(e).splitlines()[0][:200]})") from None
     version = ckpt.get("format_version") if isinstance(ckpt, dict) else type(ckpt).__name__
     if version in (2, 3):
+        warn_old(path, version)
         ckpt.update(from_flat(ckpt.pop("model_args"), path))
         if version == 2:
             ckpt["model"]["stats_set"] = torch.tensor(True)       # train.py always set them
@@ -173,6 +199,7 @@ def load_pretrained(directory, device="cpu"):
         raise ValueError(f"cannot read {path}: {e}") from None
     version = config.get("format_version") if isinstance(config, dict) else None
     if version == 3:
+        warn_old(directory, version)
         config.update(from_flat(config.pop("model"), path))
     elif version != FORMAT_VERSION:
         raise ValueError(f"{path} is not a TBD-VLA policy of format 3 or {FORMAT_VERSION}")
@@ -180,3 +207,11 @@ def load_pretrained(directory, device="cpu"):
     weights = os.path.join(directory, "model.pt")
     load_weights(model, torch.load(weights, map_location="cpu", weights_only=True), weights)
     return TBDPolicy(model.to(device).eval(), grounding, **config["policy"])
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 3:
+        raise SystemExit("usage: python tbd_checkpoint.py OLD NEW   (a train.py checkpoint or a "
+                         "save_pretrained folder, written again in format " f"{FORMAT_VERSION})")
+    convert(sys.argv[1], sys.argv[2])
+    print(f"wrote {sys.argv[2]} (format {FORMAT_VERSION})")

@@ -84,3 +84,25 @@ def test_a_lerobot_folder_or_nothing_is_refused_by_name(tmp_path):
         with pytest.raises(FileNotFoundError, match="no train.py checkpoint"):
             load(str(tmp_path / "nothing"))
     assert not os.path.exists(tmp_path / "nothing")
+
+
+def test_an_old_checkpoint_is_read_with_a_warning_and_converted_once_to_the_same_decoder(tmp_path):
+    """A format-3 checkpoint (one flat config) warns, naming the command that converts it; the converted
+    file is format 4, loads without a warning and decodes bitwise as the old one. Kills: a conversion that
+    drops the grounding part or the training state."""
+    import warnings
+    from conftest import decode, load
+    old = os.path.join(ROOT, "tests", "fixtures", "format3_tiny.pt")
+    with pytest.warns(UserWarning, match="python tbd_checkpoint.py"):
+        model, ckpt = load(old)
+    r = subprocess.run([sys.executable, "tbd_checkpoint.py", old, str(tmp_path / "new.pt")], cwd=ROOT,
+                       env=ROOT_ENV, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "format 4" in r.stdout, r.stderr[-2000:]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again, new = load(str(tmp_path / "new.pt"))
+    assert new["format_version"] == 4 and new["grounding"] == ckpt["grounding"]
+    assert {k for k in ckpt if k not in ("model_args",)} <= set(new)
+    obs = make_obs(model.cfg)
+    a, b = decode(model.eval(), obs, horizon=16), decode(again.eval(), obs, horizon=16)
+    assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
