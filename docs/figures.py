@@ -237,7 +237,8 @@ def draw_continuity(traces, path, title, W=640, panel=170):
 
 def draw_latency(table, path, size=(520, 360)):
     """Success against latency, one line per mode, each point with its 95% Wilson interval: the table
-    that `python bench.py --part=latency --plot=F` writes (world, seeds, episodes per point, successes)."""
+    that `python experiments/bench.py --part=latency --plot=F` writes (world, seeds, episodes per point,
+    successes)."""
     from sample import wilson_interval
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     img = Image.new("RGB", size, "white")

@@ -1,4 +1,5 @@
-"""bench.py runs end to end on a tiny budget, and its pass column is counted, equal to ceil(H_a/m) * n_d."""
+"""experiments/bench.py runs end to end on a tiny budget, and its pass column is counted, equal to
+ceil(H_a/m) * n_d."""
 import re
 import subprocess
 import sys
@@ -6,9 +7,12 @@ import sys
 from conftest import ROOT, ROOT_ENV
 from data.perturb import TYPES
 
+sys.path.insert(0, f"{ROOT}/experiments")       # `import bench`, as the experiments import each other
+BENCH = "experiments/bench.py"
+
 
 def test_bench_quick_runs_every_part_and_counts_passes(tmp_path):
-    r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
+    r = subprocess.run([sys.executable, BENCH, "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
                         "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4",
                         f"--plot={tmp_path / 'lat.json'}",
                         "--seeds=0", "--demo_counts=4"],                        # every part
@@ -59,7 +63,7 @@ def test_bench_quick_runs_the_detour_parts(tmp_path):
     """The decoders side by side, the going-round probes and the latency table run end to end on the detour
     world; the latency table executes --latency_H_a steps, so it reaches L=6 past the checkpoint's H_a=2,
     on the held-out block --seed_offset names."""
-    r = subprocess.run([sys.executable, "bench.py", "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
+    r = subprocess.run([sys.executable, BENCH, "--quick", f"--runs={tmp_path / 'runs'}", "--episodes=3",
                         "--train_args=--max_iters=2 --stats_samples=32 --batch_size=4", "--seeds=0",
                         "--world=detour",
                         "--part=decoders,detour,latency,paper_recipe", "--latencies=0,6", "--plot=",
@@ -82,7 +86,7 @@ def test_bench_quick_runs_the_detour_parts(tmp_path):
 
 
 def test_the_step_speed_part_times_an_older_model_file_beside_this_one():
-    r = subprocess.run([sys.executable, "bench.py", "--quick", "--part=step_speed",
+    r = subprocess.run([sys.executable, BENCH, "--quick", "--part=step_speed",
                         f"--before={ROOT}/tbd_vla.py"],
                        cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -108,9 +112,9 @@ def test_design_table_block_sizes_make_valid_configs_on_both_worlds():
 
 
 def test_bench_reads_the_command_line_of_every_script():
-    r = subprocess.run([sys.executable, "bench.py", "--part=design", "--bogus=1"], cwd=ROOT, env=ROOT_ENV,
+    r = subprocess.run([sys.executable, BENCH, "--part=design", "--bogus=1"], cwd=ROOT, env=ROOT_ENV,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "unknown config key 'bogus'" in r.stderr and "Valid keys: " in r.stderr
-    r = subprocess.run([sys.executable, "bench.py", "--help"], cwd=ROOT, env=ROOT_ENV, capture_output=True,
+    r = subprocess.run([sys.executable, BENCH, "--help"], cwd=ROOT, env=ROOT_ENV, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0 and "# ---- config" in r.stdout and "torch_compile=False" in r.stdout

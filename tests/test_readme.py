@@ -67,3 +67,15 @@ def test_the_test_command_selects_the_derandomized_hypothesis_profile_that_ci_ru
     assert command.group(1) in open(f"{ROOT}/.ci/run", encoding="utf-8").read()
     ci = settings.get_profile("ci")
     assert ci.derandomize and ci.deadline is not None and ci.deadline >= timedelta(seconds=5)
+
+
+def test_the_files_table_names_every_top_level_file_and_folder():
+    """The README's Files block is the layout at a glance: every tracked top-level entry in it. Kills: a new
+    top-level file left out of it."""
+    text = open(f"{ROOT}/README.md", encoding="utf-8").read()
+    block = re.search(r"## Files\n```\n(.*?)```", text, re.S).group(1)
+    named = set(re.findall(r"[\w.-]+\.(?:py|txt)|\w+/", block))
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    top = {p.split("/")[0] + ("/" if "/" in p else "") for p in tracked if not p.startswith(".")}
+    top -= {"README.md"}
+    assert top and top <= named, sorted(top - named)

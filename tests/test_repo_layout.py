@@ -1,6 +1,6 @@
 """The repository's shape, as the design card states it: tbd_vla.py can be copied alone (policy.py with it),
-data/ has no import circle, bench.py does not lean on the tests nor they on it, no line runs past 110
-characters,
+data/ has no import circle, experiments/bench.py does not lean on the tests nor they on it, no line runs
+past 110 characters,
 and the README's line counts are the files'."""
 import ast
 import glob
@@ -122,9 +122,10 @@ def test_the_data_modules_import_each_other_without_a_circle():
 
 def test_bench_imports_nothing_from_the_tests_and_the_tests_of_the_method_nothing_from_bench():
     for name in ("bench.py", "bench_rtc.py", "bench_speed.py"):
-        text = open(f"{ROOT}/{name}", encoding="utf-8").read()
+        text = open(f"{ROOT}/experiments/{name}", encoding="utf-8").read()
         assert not re.search(r"\btests\b.*sys\.path|import (test_|conftest)|from (test_|conftest)", text)
-        assert not any(n.startswith(("test_", "conftest", "tests")) for n in imports(f"{ROOT}/{name}"))
+        names = imports(f"{ROOT}/experiments/{name}")
+        assert not any(n.startswith(("test_", "conftest", "tests")) for n in names)
     for path in glob.glob(f"{ROOT}/tests/test_*.py"):
         if not path.endswith("test_bench.py"):                  # the benchmark's own tests
             assert not {n.split(".")[0] for n in imports(path)} & {"bench", "bench_rtc", "bench_speed"}, path
@@ -132,12 +133,13 @@ def test_bench_imports_nothing_from_the_tests_and_the_tests_of_the_method_nothin
 
 def test_no_python_line_is_over_110_characters_and_bench_stays_under_700_lines():
     paths = glob.glob(f"{ROOT}/*.py") + glob.glob(f"{ROOT}/data/*.py") + glob.glob(f"{ROOT}/tests/*.py") \
+        + glob.glob(f"{ROOT}/experiments/*.py") \
         + glob.glob(f"{ROOT}/docs/*.py") + glob.glob(f"{ROOT}/lerobot_plugin/**/*.py", recursive=True)
     long = {os.path.relpath(p, ROOT): [i + 1 for i,
                                        line in enumerate(open(p, encoding="utf-8")) if len(line) > 111]
             for p in paths}
     assert not {p: v for p, v in long.items() if v}, long
-    assert len(open(f"{ROOT}/bench.py", encoding="utf-8").read().splitlines()) <= 700
+    assert len(open(f"{ROOT}/experiments/bench.py", encoding="utf-8").read().splitlines()) <= 700
 
 
 def test_the_readme_line_counts_are_the_files():

@@ -1,5 +1,5 @@
-"""The timing parts of bench.py (`python bench.py --part=speed,growth,step_speed`): inference speed,
-its growth with the prefix, and one training step side by side. Medians of many calls after a warm-up;
+"""The timing parts of bench.py (`python experiments/bench.py --part=speed,growth,step_speed`): inference
+speed, its growth with the prefix, and one training step side by side. Medians of many calls after a warm-up;
 run one job at a time, as two on the same cores spoil both.
 """
 import contextlib

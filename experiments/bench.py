@@ -1,7 +1,7 @@
 """Reproduce the paper's analyses on the toy world, and this project's own; prints markdown tables.
 
-    python bench.py --part=design,latency   # some parts; each trains what it needs into --runs
-    python bench.py --quick                 # a smoke run of every part (tiny models, 2 steps, 3 episodes)
+    python experiments/bench.py --part=design,latency   # some parts; each trains what it needs into --runs
+    python experiments/bench.py --quick     # a smoke run of every part (tiny models, 2 steps, 3 episodes)
 
 Parts: design, decoders, latency, training, robustness (the paper's analyses); modes, detour (the detour
 world's, with --world=detour), rtc_diagnosis (bench_rtc.py), paper_recipe, demos (this project's); speed,
@@ -23,17 +23,19 @@ import types
 import numpy as np
 import torch
 
-import bench_rtc
-import bench_speed
-import sample
-from bench_speed import GROUNDING, decode, grounding_of
-from data import reach2d
-from policy import DECODE_OPTIONS
-from sample import load_checkpoint, pick_device, to_batch, wilson_interval
-from tbd_variants import mode_expectation
-from tbd_vla import TBDConfig, denormalize, expectation_decode
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)                   # the project: train.py runs there, its modules come from there
+sys.path[:0] = [p for p in (ROOT, HERE) if p not in sys.path]
 
-ROOT = os.path.dirname(os.path.abspath(__file__))
+import bench_rtc  # noqa: E402
+import bench_speed  # noqa: E402
+import sample  # noqa: E402
+from bench_speed import GROUNDING, decode, grounding_of  # noqa: E402
+from data import reach2d  # noqa: E402
+from policy import DECODE_OPTIONS  # noqa: E402
+from sample import load_checkpoint, pick_device, to_batch, wilson_interval  # noqa: E402
+from tbd_variants import mode_expectation  # noqa: E402
+from tbd_vla import TBDConfig, denormalize, expectation_decode  # noqa: E402
 
 
 def world_of(args):
@@ -591,7 +593,7 @@ QUICK = dict(episodes=3, latencies="0,4", seeds="0", demo_counts="4", repeats=3,
 FULL = dict(episodes=200, latencies="0,1,2,4,6,8", seeds="0,1,2", demo_counts="500,1000,2000,4000",
             repeats=100, image_sizes=[32, 64, 96, 128], eval_interval=500, levels=[0, 1, 2, 3, 4, 5],
             budget=[])
-# ---- config (python bench.py --key=value; --quick alone is --quick=True) -----------------------------
+# ---- config (python experiments/bench.py --key=value; --quick alone is --quick=True) --------------------
 CONFIG = dict(
     part="",                 # comma-separated parts ('': all of them, bench.PARTS)
     quick=False,             # a smoke run of every part: tiny models, 2 training steps, 3 episodes

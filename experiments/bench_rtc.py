@@ -1,6 +1,6 @@
-"""The real-time chunking diagnosis of bench.py (`python bench.py --part=rtc_diagnosis`): where RTC loses
-to naive switching, by how far each executed action lies from the expert's, position by position in its
-chunk. The latency table itself, with continuity at chunk boundaries, is bench.py's part latency.
+"""The real-time chunking diagnosis of bench.py (`python experiments/bench.py --part=rtc_diagnosis`): where
+RTC loses to naive switching, by how far each executed action lies from the expert's, position by position in
+its chunk. The latency table itself, with continuity at chunk boundaries, is bench.py's part latency.
 """
 import numpy as np
 
