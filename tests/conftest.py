@@ -35,6 +35,11 @@ def grounding_of(model):
     return GROUNDING.get(model)
 
 
+def grounded(model):
+    """(model, its grounding part): TBDPolicy's first two arguments."""
+    return model, grounding_of(model)
+
+
 def decode(model, obs, horizon=None, frozen=None, generator=None, decoding=None, mode_window=3,
            temperature=0.0, soft=None, goal=None, **kw):
     """The chunk of an observation dict (policy.model_inputs turns it into the model's tensors): the

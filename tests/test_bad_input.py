@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from conftest import batch_loss, decode, make_obs, prefix_of, tiny_config
+from conftest import batch_loss, decode, grounded, make_obs, prefix_of, tiny_config
 from tbd_grounding import GroundingConfig
 from tbd_vla import TBDConfig
 
@@ -74,7 +74,7 @@ def test_a_config_value_of_the_wrong_type_is_named():
 def test_latency_that_does_not_fit_the_chunk_is_refused(model):
     from policy import TBDPolicy
     with pytest.raises(ValueError, match=r"H_a \+ latency <= H_p"):
-        TBDPolicy(model, H_a=14, latency=4)
+        TBDPolicy(*grounded(model), H_a=14, latency=4)
 
 
 def test_unknown_config_keys_are_named():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from conftest import make_model
+from conftest import grounded, make_model
 from policy import TBDPolicy
 from sample import boundary_continuity, evaluate
 
@@ -41,7 +41,7 @@ def test_a_step_change_counts_at_the_boundary_it_falls_on_and_nowhere_else():
 def test_a_chunk_planned_at_step_t_takes_over_at_t_plus_latency_so_every_H_a_steps(rtc, latency):
     """The queue plans when `latency` actions are left, which run while the chunk is computed: a re-plan
     at step H_a - latency takes over at H_a, whatever the RTC rule (which only changes what it executes)."""
-    policy = TBDPolicy(make_model(), H_a=4, latency=latency, rtc=rtc)
+    policy = TBDPolicy(*grounded(make_model()), H_a=4, latency=latency, rtc=rtc)
     outcomes = {}
     evaluate(policy, [0, 1], outcomes=outcomes, max_steps=14)
     assert outcomes["boundaries"] == [b for b in (4, 8, 12, 16) if b - latency < 14]   # planned in time
@@ -83,6 +83,6 @@ def test_a_chunks_side_of_the_obstacle_is_read_where_it_takes_over_not_where_it_
     record = lambda env, actions: read_at.append(env.t) or side(env, actions)      # the step it is read at
     monkeypatch.setattr(sample, "chunk_side", record)
     outcomes = {}
-    evaluate(TBDPolicy(make_model(), H_a=4, latency=latency, rtc="naive"), [0], outcomes=outcomes,
+    evaluate(TBDPolicy(*grounded(make_model()), H_a=4, latency=latency, rtc="naive"), [0], outcomes=outcomes,
              world="detour", max_steps=14)
     assert read_at == [0] + [b for b in outcomes["boundaries"] if b < 14]

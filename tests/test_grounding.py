@@ -133,3 +133,18 @@ def test_the_grounding_probe_counts_the_misses_the_decoder_makes():
     assert got["goal"] == pytest.approx(sum(o for o, n in zip(off, named) if n) / sum(named))
     plain = make_model(goal_query=False, goal_offset=False)
     assert grounding_misses(plain, grounding_of(plain), seeds) is None
+
+
+def test_a_policy_refuses_a_grounded_model_without_its_grounding_part_and_the_part_without_its_prompt():
+    """Without its Grounding, a model built with the grounding prompt would decode with the answer span left
+    MASK: a silent wrong answer. Kills: a TBDPolicy that takes the model alone, or a grounding part beside a
+    model of the paper's prompt."""
+    from policy import TBDPolicy
+    model = make_model()
+    with pytest.raises(ValueError, match="give TBDPolicy the grounding part"):
+        TBDPolicy(model)
+    plain = make_model(goal_query=False, goal_offset=False, ground_colours=())
+    with pytest.raises(ValueError, match="give TBDPolicy the grounding part"):
+        TBDPolicy(plain, grounding_of(model))
+    assert TBDPolicy(model, grounding_of(model)).grounding is grounding_of(model)
+    assert TBDPolicy(plain).grounding is None

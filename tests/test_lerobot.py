@@ -7,7 +7,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import batch_loss, decode, make_model, prefix_of
+from conftest import batch_loss, decode, grounded, make_model, prefix_of
 from policy import TBDPolicy, lerobot_ranges, prepare_image, task_words
 from tbd_grounding import GroundingConfig, grounded_layout
 from tbd_vla import TBDConfig, TBDVLA
@@ -157,7 +157,7 @@ def test_a_missing_camera_is_named():
 # ---- statistics
 # ---------------------------------------------------------------------------------------------
 def test_dataset_stats_set_the_min_and_max_of_each_feature():
-    policy = TBDPolicy(make_model())
+    policy = TBDPolicy(*grounded(make_model()))
     s_lo, s_hi, a_lo, a_hi = [-1.0, -2, -3, -4], [1.0, 2, 3, 4], [-0.5, -0.4], [0.5, 0.6]
     policy.set_stats({"observation.state": {"min": torch.tensor(s_lo), "max": torch.tensor(s_hi),
                                             "mean": 0, "std": 1},

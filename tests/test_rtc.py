@@ -7,7 +7,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import ROOT, batch_loss, decode, make_model, make_obs, prefix_of
+from conftest import ROOT, batch_loss, decode, grounded, grounding_of, make_model, make_obs, prefix_of
 from policy import TBDPolicy
 from tbd_variants import in_paint_prefix
 from tbd_vla import normalize, to_bins
@@ -84,7 +84,7 @@ class Recorder:
 
 def run_policy(model, steps, **kw):
     rec = Recorder(model)
-    policy = TBDPolicy(rec, **kw)
+    policy = TBDPolicy(rec, grounding_of(model), **kw)
     obs_seq = [make_obs(model.cfg, n=2, seed=t) for t in range(steps)]
     actions = [policy.select_action(o) for o in obs_seq]
     return rec, obs_seq, actions
@@ -138,7 +138,7 @@ def test_naive_async_executes_from_L_without_in_painting_and_none_from_zero():
 def test_policy_queue_replans_every_H_a_steps_and_reset_clears_it():
     model = make_model()
     rec = Recorder(model)
-    policy = TBDPolicy(rec, H_a=5)
+    policy = TBDPolicy(rec, grounding_of(model), H_a=5)
     for t in range(11):
         policy.select_action(make_obs(model.cfg, n=1, seed=t))
     assert len(rec.calls) == math.ceil(11 / 5)
@@ -151,7 +151,7 @@ def test_single_observation_gives_a_single_action(model):
     o = make_obs(model.cfg, n=1)
     single = {"observation.image": o["observation.image"][0], "observation.state": o["observation.state"][0],
               "task": o["task"][0]}
-    assert TBDPolicy(model).select_action(single).shape == (model.cfg.D_a,)
+    assert TBDPolicy(*grounded(model)).select_action(single).shape == (model.cfg.D_a,)
 
 
 @pytest.mark.parametrize("kw",
@@ -159,7 +159,7 @@ def test_single_observation_gives_a_single_action(model):
                           dict(freeze="argmax")])
 def test_impossible_latency_settings_are_refused(model, kw):
     with pytest.raises(ValueError):
-        TBDPolicy(model, **kw)
+        TBDPolicy(*grounded(model), **kw)
 
 
 @settings(max_examples=40)
