@@ -159,9 +159,10 @@ class TBDPolicy(nn.Module):
         unknown = sorted(set(decode) - set(DECODE_OPTIONS))
         check(not unknown, f"unknown policy options {unknown}; decoding: {DECODE_OPTIONS}")
         want = (Tokenizer(model.cfg) if grounding is None else grounding.tokenizer).spans
-        check(list(model.spans) == list(want), f"the model's prompt has the spans {list(model.spans)}, "
-              f"its {'grounding part' if grounding else 'paper prompt'} {list(want)}: give TBDPolicy "
-              "the grounding part the model was built with (tbd_checkpoint.load_checkpoint returns it)")
+        given = "grounding part" if grounding else "paper prompt"
+        check(list(model.spans) == list(want), f"the model's prompt has the spans "
+              f"{list(model.spans)}, its {given} {list(want)}: give TBDPolicy the grounding "
+              "part the model was built with (tbd_checkpoint.load_checkpoint returns it)")
         self.model = model
         self.grounding = grounding
         self.H_a = H_a or model.cfg.H_a

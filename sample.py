@@ -7,6 +7,7 @@ policy.py), and the command line that every script reads (parse_config).
     python sample.py --perturb=camera --level=3        # robustness: a perturbation at evaluation time only
     python sample.py --ckpt=out/ckpt.pt --world=detour # another world (default: the one it was trained on)
     python sample.py --decoding=mode --temperature=1   # sample one way per token, act on that way alone
+    python sample.py metaworld --ckpt=out/ckpt.pt      # Meta-World's unseen configurations (--help: more)
 
 Prints the success rate with its 95% Wilson interval, the median latency per chunk (batch 1) and the
 denoising passes per chunk (counted; plus the one grounding pass); --json writes the same numbers (with
@@ -26,10 +27,11 @@ import time
 import numpy as np
 import torch
 
+from data import metaworld as MW
 from data import reach2d
 from data.perturb import Perturbation
 from policy import TBDPolicy, model_inputs
-from tbd_checkpoint import load_checkpoint, save_checkpoint  # noqa: F401  (the scripts' checkpoints)
+from tbd_checkpoint import load_checkpoint
 from tbd_vla import denormalize
 
 DECODE_KEYS = ("n_d", "decoding", "temperature", "mode_window")   # sample.py's decoding options
@@ -257,6 +259,137 @@ def grounding_misses(model, grounding, seeds, device="cpu", world="reach2d", far
     return {"goal": off[torch.tensor(named)].float().mean().item(), "word": off.float().mean().item()}
 
 
+# ---- Meta-World: the same closed loop for every policy (the world is data/metaworld.py's) ------------
+
+def metaworld_rollout(policy, task, episodes=MW.EVAL_EPISODES, device="cpu", image_size=MW.IMAGE_SIZE,
+                      camera=MW.CAMERA, split="test", max_steps=MW.MAX_STEPS, batch=25):
+    """Closed loop on unseen episodes of one task, the same code for every policy: this project's
+    TBDPolicy, or a LeRobot policy between its processors (lerobot_plugin/evaluate.Processed). Each step
+    the policy gets LeRobot's batch (sample.to_batch) and returns one action per episode; `batch`
+    episodes run at a time, in lockstep. Episode i: configuration i % 50 of the evaluation block `split`,
+    reset seed MW.EVAL_SEEDS[split] + i. Returns [(success, steps)] per episode."""
+    worlds = [MW.MetaWorld(task, split, image_size, camera, max_steps) for _ in range(min(batch, episodes))]
+    first = MW.EVAL_SEEDS[split]
+    out = []
+    for start in range(0, episodes, batch):
+        seeds = range(first + start, first + min(episodes, start + batch))
+        obs = [w.reset(s) for w, s in zip(worlds, seeds)]
+        ended = [None] * len(obs)                                    # (success, steps) once it ends
+        policy.reset()
+        while any(e is None for e in ended):
+            actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
+            for i in range(len(obs)):
+                if ended[i] is None:
+                    obs[i], _, done, truncated, info = worlds[i].step(actions[i])
+                    ended[i] = (info["is_success"], worlds[i].t) if done or truncated else None
+        out += ended
+    for w in worlds:
+        w.close()
+    return out
+
+
+def metaworld_chunk_ms(policy, task, device="cpu", image_size=MW.IMAGE_SIZE, camera=MW.CAMERA,
+                       repeats=20):
+    """Median wall time of planning one chunk at batch 1 on a test scene: the first select_action after
+    reset(), which plans for every policy here (its action queue is empty), LeRobot's ones included."""
+    world = MW.MetaWorld(task, "test", image_size, camera)
+    b = to_batch([world.reset(MW.EVAL_SEED)], device)
+    world.close()
+    times = []
+    for _ in range(repeats + 1):                       # the first one warms up
+        policy.reset()
+        t0 = time.perf_counter()
+        policy.select_action(b)
+        times.append(time.perf_counter() - t0)
+    return 1000 * float(np.median(times[1:]))
+
+
+def metaworld_evaluate(policy, tasks=tuple(MW.TASKS), episodes=MW.EVAL_EPISODES, device="cpu",
+                       image_size=MW.IMAGE_SIZE, camera=MW.CAMERA, log=print, max_steps=MW.MAX_STEPS,
+                       split="test"):
+    """Success per task over `episodes` unseen episodes of the block `split` (rollout), its Wilson
+    interval, the steps of the successful ones, the mean over the tasks and the time per chunk (chunk_ms,
+    on the first task)."""
+    r = {"tasks": {}, "episodes_per_task": episodes, "image_size": image_size, "camera": camera,
+         "split": split}
+    for task in tasks:
+        t0 = time.time()
+        ends = metaworld_rollout(policy, task, episodes, device, image_size, camera, split, max_steps)
+        wins = sum(s for s, _ in ends)
+        steps = [n for s, n in ends if s]
+        r["tasks"][task] = {"successes": wins, "episodes": episodes, "success_rate": wins / episodes,
+                            "ci95": list(wilson_interval(wins, episodes)),
+                            "mean_steps": float(np.mean(steps)) if steps else None}
+        lo, hi = r["tasks"][task]["ci95"]
+        log(f"{task}: success {wins}/{episodes} = {wins / episodes:.0%} (95% CI {lo:.0%}-{hi:.0%}), "
+            f"{time.time() - t0:.0f}s")
+    rates = [v["success_rate"] for v in r["tasks"].values()]
+    wins = sum(v["successes"] for v in r["tasks"].values())
+    r["mean_success"] = float(np.mean(rates))
+    r["pooled_ci95"] = list(wilson_interval(wins, episodes * len(tasks)))
+    r["chunk_ms_median"] = metaworld_chunk_ms(policy, tasks[0], device, image_size, camera)
+    return r
+
+
+def metaworld_load_policy(ckpt="", lerobot="", device="cpu", **decode):
+    """(policy, image_size, camera): a train.py checkpoint as a TBDPolicy (with the decoding options
+    `decode`: H_a, n_d, ...) and the camera of its file, or a LeRobot pretrained_model folder (any policy
+    type) between its saved processors, with MW.CAMERA (data/metaworld_benchmark.sh's datasets)."""
+    if bool(ckpt) == bool(lerobot):
+        raise SystemExit("give one of --ckpt=<train.py checkpoint> or --lerobot=<pretrained_model folder>")
+    if ckpt:
+        model, grounding, saved = load_checkpoint(ckpt, device)
+        camera = saved.get("camera", MW.CAMERA)
+        return TBDPolicy(model.eval(), grounding, **decode), model.cfg.image_size, camera
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "lerobot_plugin"))
+    from evaluate import load
+    runner = load(lerobot, device)
+    return runner, runner.policy.config.input_features["observation.image"].shape[-1], MW.CAMERA
+
+
+def metaworld_main(argv):
+    """python sample.py metaworld --ckpt=CKPT | --lerobot=DIR [--episodes=50 --split=test2 --json=OUT]"""
+    args = {"ckpt": "", "lerobot": "", "episodes": MW.EVAL_EPISODES, "tasks": ",".join(MW.TASKS),
+            "json": "", "device": "cpu", "camera": None,
+            "H_a": None, "n_d": None, "decoding": None,                 # None: the checkpoint's
+            "max_steps": MW.MAX_STEPS, "split": "test"}                    # test2: the second block
+    if "-h" in argv or "--help" in argv:
+        print(METAWORLD_USAGE + "\nkeys (--key=value): " + ", ".join(f"{k}={v!r}" for k, v in args.items()))
+        raise SystemExit(0)
+    parse_config(args, argv)
+    tasks = tuple(args["tasks"].split(","))
+    decode = {k: args[k] for k in ("H_a", "n_d", "decoding") if args[k] is not None}
+    if decode and not args["ckpt"]:
+        raise SystemExit(f"{sorted(decode)}: decoding options of a --ckpt (train.py's), not of --lerobot")
+    policy, size, trained_on = metaworld_load_policy(args["ckpt"], args["lerobot"], args["device"], **decode)
+    camera = args["camera"] or trained_on             # None: the camera of the training file
+    if camera != trained_on:
+        print(f"note: evaluating through camera {camera!r}, trained through {trained_on!r}")
+    if args["split"] not in MW.EVAL_SEEDS:
+        raise SystemExit(f"--split={args['split']!r}: evaluate on one of {list(MW.EVAL_SEEDS)}")
+    r = metaworld_evaluate(policy, tasks, args["episodes"], args["device"], size, camera,
+                           max_steps=args["max_steps"], split=args["split"])
+    lo, hi = r["pooled_ci95"]
+    print(f"{args['split']}: mean success over {len(tasks)} tasks: {r['mean_success']:.1%} (pooled 95% CI "
+          f"{lo:.1%}-{hi:.1%}), "
+          f"{r['chunk_ms_median']:.1f} ms per chunk (batch 1)")
+    if args["json"]:
+        with open(args["json"], "w") as f:
+            json.dump({**r, "ckpt": args["ckpt"], "lerobot": args["lerobot"], "decode": decode}, f, indent=2)
+    return r
+
+
+
+
+METAWORLD_USAGE = """Evaluate a policy on Meta-World's unseen configurations (data/metaworld.py's world).
+
+    python sample.py metaworld --ckpt=out/ckpt.pt --json=eval.json   # a train.py checkpoint
+    python sample.py metaworld --ckpt=out/ckpt.pt --split=test2      # the second block of unseen ones
+    python sample.py metaworld --lerobot=OUT/checkpoints/last/pretrained_model   # act, diffusion, tbd_vla
+A checkpoint is evaluated through the camera its file was recorded with (--camera overrides it).
+"""
+
+
 def format_result(r):
     return (f"success {r['success_rate']:.1%} over {r['episodes']} episodes (95% CI "
             f"{r['ci95'][0]:.1%}-{r['ci95'][1]:.1%}) | "
@@ -382,8 +515,11 @@ def config_usage(doc, path):
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["metaworld"]:
+        return metaworld_main(argv[1:])
     args = dict(CONFIG)
-    parse_config(args, sys.argv[1:] if argv is None else argv, script=(__doc__, __file__))
+    parse_config(args, argv, script=(__doc__, __file__))
     device = pick_device(args["device"])
     model, grounding, ckpt = load_checkpoint(args["ckpt"], device)
     model.eval()

@@ -26,10 +26,11 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 from data import episodes, reach2d
 from policy import TBDPolicy, lerobot_ranges, task_words, warmup_stable_decay
-from sample import format_result, grounding_misses, parse_config, pick_device, run_eval, to_torch
+from sample import (format_result, grounding_misses, metaworld_evaluate, parse_config, pick_device, run_eval,
+                    to_torch)
 from tbd_checkpoint import load_checkpoint, save_checkpoint
 from tbd_grounding import GroundingConfig, build_model as build_toy_model, grounding_options
-from tbd_vla import TBDConfig, TBDVLA
+from tbd_vla import TBDConfig
 
 _names_before_config = set(globals())
 # ---- config ------------------------------------------------------------------------------------------
@@ -242,7 +243,7 @@ def final_evaluation(model, grounding, it, train_seconds, dev):
 
 
 def metaworld_evaluation(model, grounding, a, dev):
-    """A Meta-World file: success per task over both blocks of unseen configurations (metaworld.evaluate,
+    """A Meta-World file: success per task over both blocks of unseen configurations (metaworld_evaluate,
     EVAL_EPISODES a task), written to out_dir/eval_metaworld.json ({"test": ..., "test2": ...})."""
     from data import metaworld
     ok, why = metaworld.available()
@@ -253,7 +254,7 @@ def metaworld_evaluation(model, grounding, a, dev):
     tasks = tuple(t for t, text in metaworld.TASKS.items() if text in texts)
     r = {}
     for split in metaworld.EVAL_SEEDS:                    # 'test', then the second block 'test2'
-        r[split] = metaworld.evaluate(TBDPolicy(model.eval(), grounding), tasks, device=dev, split=split,
+        r[split] = metaworld_evaluate(TBDPolicy(model.eval(), grounding), tasks, device=dev, split=split,
                                       image_size=model.cfg.image_size,
                                       camera=str(a.get("camera", metaworld.CAMERA)))
         lo, hi = r[split]["pooled_ci95"]

@@ -20,19 +20,18 @@ lies 23 mm off for reach and pick-place, 11 mm for push, 0.8 mm for button-press
 drawer-open, whose configuration is one number (the drawer's x); of a block-2 one 16 / 4.8 / 16 / 1.4 /
 0.05 mm.
 
-One rollout for every policy (`rollout`, `evaluate`): this project's checkpoints and LeRobot's (ACT, Diffusion
-Policy, tbd_vla) run the same episodes through the same calls; `python -m data.metaworld` records the
-demonstrations or evaluates a checkpoint (data/metaworld_benchmark.sh runs the side-by-side table).
+One rollout for every policy (sample.py's `metaworld_rollout`, `metaworld_evaluate`): this project's
+checkpoints and LeRobot's (ACT, Diffusion Policy, tbd_vla) run the same episodes through the same calls;
+`python -m data.metaworld --build=FILE` records the demonstrations, `python sample.py metaworld --ckpt=...`
+evaluates (data/metaworld_benchmark.sh runs the side-by-side table).
 
 Needs the extras (requirements-metaworld.txt: metaworld, mujoco) and the system's OSMesa for rendering on a
 CPU: `bash data/metaworld_setup.sh VENV` installs both. Rendering follows the measured cheap settings: a
 mujoco.Renderer without shadows, reflections, skybox or multisampling (about 12-15 ms a 64 x 64 frame,
 against 150-210 ms for env.render()), the `corner` views turned upright.
 """
-import json
 import os
 import pickle
-import sys
 import time
 
 import numpy as np
@@ -201,143 +200,29 @@ def build_metaworld(path, episodes_per_task=100, tasks=tuple(TASKS), image_size=
 EVAL_EPISODES = 50                                 # per task: each of the 50 test configurations once
 
 
-def rollout(policy, task, episodes=EVAL_EPISODES, device="cpu", image_size=IMAGE_SIZE, camera=CAMERA,
-            split="test", max_steps=MAX_STEPS, batch=25):
-    """Closed loop on unseen episodes of one task, the same code for every policy: this project's
-    TBDPolicy, or a LeRobot policy between its processors (lerobot_plugin/evaluate.Processed). Each step
-    the policy gets LeRobot's batch (sample.to_batch) and returns one action per episode; `batch`
-    episodes run at a time, in lockstep. Episode i: configuration i % 50 of the evaluation block `split`,
-    reset seed EVAL_SEEDS[split] + i. Returns [(success, steps)] per episode."""
-    from sample import to_batch
-    worlds = [MetaWorld(task, split, image_size, camera, max_steps) for _ in range(min(batch, episodes))]
-    first = EVAL_SEEDS[split]
-    out = []
-    for start in range(0, episodes, batch):
-        seeds = range(first + start, first + min(episodes, start + batch))
-        obs = [w.reset(s) for w, s in zip(worlds, seeds)]
-        ended = [None] * len(obs)                                    # (success, steps) once it ends
-        policy.reset()
-        while any(e is None for e in ended):
-            actions = policy.select_action(to_batch(obs, device)).float().cpu().numpy()
-            for i in range(len(obs)):
-                if ended[i] is None:
-                    obs[i], _, done, truncated, info = worlds[i].step(actions[i])
-                    ended[i] = (info["is_success"], worlds[i].t) if done or truncated else None
-        out += ended
-    for w in worlds:
-        w.close()
-    return out
-
-
-def chunk_ms(policy, task, device="cpu", image_size=IMAGE_SIZE, camera=CAMERA, repeats=20):
-    """Median wall time of planning one chunk at batch 1 on a test scene: the first select_action after
-    reset(), which plans for every policy here (its action queue is empty), LeRobot's ones included."""
-    from sample import to_batch
-    world = MetaWorld(task, "test", image_size, camera)
-    b = to_batch([world.reset(EVAL_SEED)], device)
-    world.close()
-    times = []
-    for _ in range(repeats + 1):                       # the first one warms up
-        policy.reset()
-        t0 = time.perf_counter()
-        policy.select_action(b)
-        times.append(time.perf_counter() - t0)
-    return 1000 * float(np.median(times[1:]))
-
-
-def evaluate(policy, tasks=tuple(TASKS), episodes=EVAL_EPISODES, device="cpu", image_size=IMAGE_SIZE,
-             camera=CAMERA, log=print, max_steps=MAX_STEPS, split="test"):
-    """Success per task over `episodes` unseen episodes of the block `split` (rollout), its Wilson
-    interval, the steps of the successful ones, the mean over the tasks and the time per chunk (chunk_ms,
-    on the first task)."""
-    from sample import wilson_interval
-    r = {"tasks": {}, "episodes_per_task": episodes, "image_size": image_size, "camera": camera,
-         "split": split}
-    for task in tasks:
-        t0 = time.time()
-        ends = rollout(policy, task, episodes, device, image_size, camera, split, max_steps)
-        wins = sum(s for s, _ in ends)
-        steps = [n for s, n in ends if s]
-        r["tasks"][task] = {"successes": wins, "episodes": episodes, "success_rate": wins / episodes,
-                            "ci95": list(wilson_interval(wins, episodes)),
-                            "mean_steps": float(np.mean(steps)) if steps else None}
-        lo, hi = r["tasks"][task]["ci95"]
-        log(f"{task}: success {wins}/{episodes} = {wins / episodes:.0%} (95% CI {lo:.0%}-{hi:.0%}), "
-            f"{time.time() - t0:.0f}s")
-    rates = [v["success_rate"] for v in r["tasks"].values()]
-    wins = sum(v["successes"] for v in r["tasks"].values())
-    r["mean_success"] = float(np.mean(rates))
-    r["pooled_ci95"] = list(wilson_interval(wins, episodes * len(tasks)))
-    r["chunk_ms_median"] = chunk_ms(policy, tasks[0], device, image_size, camera)
-    return r
-
-
-def load_policy(ckpt="", lerobot="", device="cpu", **decode):
-    """(policy, image_size, camera): a train.py checkpoint as a TBDPolicy (with the decoding options
-    `decode`: H_a, n_d, ...) and the camera of its file, or a LeRobot pretrained_model folder (any policy
-    type) between its saved processors, with CAMERA (data/metaworld_benchmark.sh's datasets)."""
-    if bool(ckpt) == bool(lerobot):
-        raise SystemExit("give one of --ckpt=<train.py checkpoint> or --lerobot=<pretrained_model folder>")
-    if ckpt:
-        from policy import TBDPolicy
-        from sample import load_checkpoint
-        model, grounding, saved = load_checkpoint(ckpt, device)
-        return TBDPolicy(model.eval(), grounding, **decode), model.cfg.image_size, saved.get("camera", CAMERA)
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                                    "lerobot_plugin"))
-    from evaluate import load
-    runner = load(lerobot, device)
-    return runner, runner.policy.config.input_features["observation.image"].shape[-1], CAMERA
-
-
 def main(argv=None):
-    """python -m data.metaworld --build=FILE | --ckpt=CKPT | --lerobot=DIR [--episodes=50 --json=OUT]"""
-    from sample import parse_config
-    args = {"build": "", "ckpt": "", "lerobot": "", "episodes": EVAL_EPISODES, "tasks": ",".join(TASKS),
-            "json": "", "device": "cpu", "episodes_per_task": 100, "image_size": IMAGE_SIZE, "camera": None,
-            "H_a": None, "n_d": None, "decoding": None,                 # None: the checkpoint's
-            "max_steps": MAX_STEPS, "split": "test"}                    # test2: the second block
-    argv = sys.argv[1:] if argv is None else argv
-    if "-h" in argv or "--help" in argv:
-        print(USAGE + "\nkeys (--key=value): " + ", ".join(f"{k}={v!r}" for k, v in args.items()))
-        raise SystemExit(0)
-    parse_config(args, argv)
-    tasks = tuple(args["tasks"].split(","))
-    if args["build"]:
-        t0 = time.time()
-        build_metaworld(args["build"], args["episodes_per_task"], tasks, args["image_size"],
-                        args["camera"] or CAMERA)
-        print(f"wrote {args['build']} in {time.time() - t0:.0f}s")
-        return None
-    decode = {k: args[k] for k in ("H_a", "n_d", "decoding") if args[k] is not None}
-    if decode and not args["ckpt"]:
-        raise SystemExit(f"{sorted(decode)}: decoding options of a --ckpt (train.py's), not of --lerobot")
-    policy, size, trained_on = load_policy(args["ckpt"], args["lerobot"], args["device"], **decode)
-    camera = args["camera"] or trained_on             # None: the camera of the training file
-    if camera != trained_on:
-        print(f"note: evaluating through camera {camera!r}, trained through {trained_on!r}")
-    if args["split"] not in EVAL_SEEDS:
-        raise SystemExit(f"--split={args['split']!r}: evaluate on one of {list(EVAL_SEEDS)}")
-    r = evaluate(policy, tasks, args["episodes"], args["device"], size, camera,
-                 max_steps=args["max_steps"], split=args["split"])
-    lo, hi = r["pooled_ci95"]
-    print(f"{args['split']}: mean success over {len(tasks)} tasks: {r['mean_success']:.1%} (pooled 95% CI "
-          f"{lo:.1%}-{hi:.1%}), "
-          f"{r['chunk_ms_median']:.1f} ms per chunk (batch 1)")
-    if args["json"]:
-        with open(args["json"], "w") as f:
-            json.dump({**r, "ckpt": args["ckpt"], "lerobot": args["lerobot"], "decode": decode}, f, indent=2)
-    return r
+    """python -m data.metaworld --build=FILE [--episodes_per_task=100 --tasks=... --image_size=64
+    --camera=corner]: the experts' demonstrations (evaluation: python sample.py metaworld --ckpt=...)."""
+    import argparse
+    p = argparse.ArgumentParser(prog="python -m data.metaworld", description=USAGE,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--build", required=True, help="the .npz file to write")
+    p.add_argument("--episodes_per_task", type=int, default=100)
+    p.add_argument("--tasks", default=",".join(TASKS))
+    p.add_argument("--image_size", type=int, default=IMAGE_SIZE)
+    p.add_argument("--camera", default=CAMERA, choices=CAMERAS)
+    args = p.parse_args(argv)
+    t0 = time.time()
+    build_metaworld(args.build, args.episodes_per_task, tuple(args.tasks.split(",")), args.image_size,
+                    args.camera)
+    print(f"wrote {args.build} in {time.time() - t0:.0f}s")
 
 
-USAGE = """Record the experts' demonstrations, or evaluate a policy on the unseen test configurations.
+USAGE = """Record the experts' demonstrations of the five tasks (100 each by default) into one .npz file.
 
-    python -m data.metaworld --build=runs/metaworld/demos.npz      # 100 per task, the five tasks
-    python -m data.metaworld --ckpt=out/ckpt.pt --json=eval.json   # a train.py checkpoint
-    python -m data.metaworld --ckpt=out/ckpt.pt --split=test2      # the second block of unseen ones
-    python -m data.metaworld --lerobot=OUT/checkpoints/last/pretrained_model   # act, diffusion, tbd_vla
+    python -m data.metaworld --build=runs/metaworld/demos.npz
     python -m data.metaworld --build=FILE --camera=topview --image_size=32    # another view or size
-A checkpoint is evaluated through the camera its file was recorded with (--camera overrides it).
+Evaluate a policy on the unseen configurations with `python sample.py metaworld --ckpt=... | --lerobot=...`.
 """
 
 if __name__ == "__main__":

@@ -2,8 +2,8 @@
 # Meta-World side by side (docs/results.md): the experts' demonstrations (100 per task, the five tasks), then
 # per training seed this project (train.py --dataset) and LeRobot's ACT and Diffusion Policy (lerobot-train on
 # the same episodes as a LeRobotDataset, backbones from scratch), each 5400 steps of batch 32, one run at a
-# time; each evaluated by data/metaworld.py's rollout on both blocks of unseen configurations, 50 episodes a
-# task each.
+# time; each evaluated by sample.py's Meta-World rollout on both blocks of unseen configurations, 50 episodes
+# a task each.
 #     bash lerobot_plugin/venv.sh && bash data/metaworld_setup.sh .venv-lerobot
 #     bash data/metaworld_benchmark.sh                       # into runs/metaworld; SEEDS, SYSTEMS, RUNS, VENV
 #     SEEDS="0" SYSTEMS="act" ACT_ARGS="..." bash data/metaworld_benchmark.sh   # TBD_ARGS, ACT_ARGS, DIFFUSION_ARGS
@@ -69,7 +69,7 @@ to_lerobot('$runs/demos.npz', '$runs/demos_lerobot', 'local/metaworld')"
     for split in test test2; do                            # the two blocks of unseen configurations
       json="$out/eval_$split.json"
       if [ ! -f "$json" ]; then
-        "$py" -m data.metaworld "${policy[@]}" --split="$split" --json="$json" | tee "$out.$split.log" | tail -n 1
+        "$py" sample.py metaworld "${policy[@]}" --split="$split" --json="$json" | tee "$out.$split.log" | tail -n 1
       fi
     done
   done

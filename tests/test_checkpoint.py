@@ -5,7 +5,7 @@ import os
 import pytest
 import torch
 
-from conftest import ROOT, build, decode, grounding_of, load, make_model, tiny_options
+from conftest import ROOT, build, decode, grounding_of, load, tiny_options
 from tbd_checkpoint import FORMAT_VERSION, load_checkpoint, save_checkpoint
 from tbd_vla import TBDConfig
 

@@ -78,11 +78,11 @@ def test_a_lerobot_folder_or_nothing_is_refused_by_name(tmp_path):
     nothing to read."""
     (tmp_path / "lr").mkdir()
     (tmp_path / "lr" / "model.safetensors").write_bytes(b"")
-    for load in (load_checkpoint, load_pretrained, TBDPolicy.from_pretrained):
+    for reader in (load_checkpoint, load_pretrained, TBDPolicy.from_pretrained):
         with pytest.raises(ValueError, match="TBDVLAPolicy.from_pretrained"):
-            load(str(tmp_path / "lr"))
+            reader(str(tmp_path / "lr"))
         with pytest.raises(FileNotFoundError, match="no train.py checkpoint"):
-            load(str(tmp_path / "nothing"))
+            reader(str(tmp_path / "nothing"))
     assert not os.path.exists(tmp_path / "nothing")
 
 

@@ -342,9 +342,9 @@ def test_lerobot_train_trains_it_and_the_checkpoint_loads_and_acts_in_reach2d(to
     assert_same_policy(runner.policy, again)
     # the other readers refuse this LeRobot folder by name, and the plugin the project's own formats
     from tbd_checkpoint import load_checkpoint
-    for load in (load_checkpoint, TBDPolicy.from_pretrained):
+    for reader in (load_checkpoint, TBDPolicy.from_pretrained):
         with pytest.raises(ValueError, match="TBDVLAPolicy.from_pretrained"):
-            load(str(saved))
+            reader(str(saved))
     r = subprocess.run([sys.executable, "sample.py", f"--ckpt={saved}", "--episodes=1"], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode != 0 and "TBDVLAPolicy.from_pretrained" in r.stderr, r.stderr[-2000:]

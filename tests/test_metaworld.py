@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from conftest import ROOT, ROOT_ENV
+import sample
 from data import metaworld as MW
 
 ok, why = MW.available()
@@ -92,10 +93,10 @@ def test_demonstrations_round_trip_through_the_episode_format_and_train(tmp_path
                          cwd=ROOT, env=ROOT_ENV, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     assert "D_a=4, D_s=39" in run.stdout and (tmp_path / "out" / "ckpt.pt").exists()
-    policy, size, camera = MW.load_policy(ckpt=str(tmp_path / "out" / "ckpt.pt"))
+    policy, size, camera = sample.metaworld_load_policy(ckpt=str(tmp_path / "out" / "ckpt.pt"))
     assert camera == "corner2"                       # evaluated through the view it was trained on
-    r = MW.evaluate(policy, ("reach-v3",), episodes=2, image_size=size, camera=camera, log=lambda *a: None,
-                    max_steps=4)
+    r = sample.metaworld_evaluate(policy, ("reach-v3",), episodes=2, image_size=size, camera=camera,
+                                  log=lambda *a: None, max_steps=4)
     assert r["tasks"]["reach-v3"]["episodes"] == 2 and r["chunk_ms_median"] > 0 and size == 64
     assert r["mean_success"] == r["tasks"]["reach-v3"]["success_rate"]
 
@@ -145,16 +146,17 @@ class Scripted:
 
 def test_the_rollout_scores_the_expert_a_success_and_a_still_arm_a_timeout():
     expert = Scripted("reach-v3")
-    ends = MW.rollout(expert, "reach-v3", episodes=3, batch=2)
+    ends = sample.metaworld_rollout(expert, "reach-v3", episodes=3, batch=2)
     assert [s for s, _ in ends] == [True, True, True] and all(1 < n < 200 for _, n in ends)
-    assert MW.rollout(Scripted(), "reach-v3", episodes=2, max_steps=15) == [(False, 15), (False, 15)]
+    still = sample.metaworld_rollout(Scripted(), "reach-v3", episodes=2, max_steps=15)
+    assert still == [(False, 15), (False, 15)]
 
 
 @pytest.mark.parametrize("split", ["test", "test2"])
 def test_rollout_episode_i_runs_configuration_i_of_its_block(split):
     """Its goal (the state's last 3 values) is the i-th configuration of the block, not a training one's."""
     still = Scripted()
-    MW.rollout(still, "reach-v3", episodes=4, batch=2, max_steps=1, split=split)
+    sample.metaworld_rollout(still, "reach-v3", episodes=4, batch=2, max_steps=1, split=split)
     goals = np.concatenate(still.first)[:, -3:]
     test = MW.rand_vecs("reach-v3", split)[:4, -3:]
     assert np.allclose(goals, test, atol=1e-5)
@@ -187,6 +189,7 @@ def test_a_lerobot_policy_runs_the_same_rollout_between_its_processors():
     calls = []
     original = policy.select_action
     policy.select_action = lambda batch: calls.append(original(batch)) or calls[-1]
-    assert MW.rollout(policy, "reach-v3", episodes=2, batch=2, max_steps=5) == [(False, 5), (False, 5)]
+    ends = sample.metaworld_rollout(policy, "reach-v3", episodes=2, batch=2, max_steps=5)
+    assert ends == [(False, 5), (False, 5)]
     assert len(calls) == 5 and all(a.shape == (2, 4) and torch.isfinite(a).all() for a in calls)
-    assert MW.chunk_ms(policy, "reach-v3", repeats=2) > 0
+    assert sample.metaworld_chunk_ms(policy, "reach-v3", repeats=2) > 0

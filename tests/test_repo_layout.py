@@ -191,3 +191,13 @@ print(sum(losses[:5]) / 5, sum(losses[-5:]) / 5, list(chunk["actions"].shape), "
     last = float(run.stdout.split()[1])
     assert last < 0.7 * first, run.stdout
     assert "[4, 8, 2] False True" in run.stdout, run.stdout   # H_a = 8 actions of D_a = 2, no grounding loss
+
+
+def test_data_imports_nothing_from_the_scripts():
+    """data/ is the worlds and the episode format: it may use the method's files, never train.py, sample.py,
+    the experiments or the tests (it once imported sample.py, which imported it back). Kills:
+    data/metaworld.py evaluating with sample.py's helpers again."""
+    scripts = {"train", "sample", "experiments", "bench", "bench_rtc", "bench_speed", "conftest", "tests"}
+    found = {os.path.relpath(p, ROOT): {n.split(".")[0] for n in imports(p)} & scripts
+             for p in glob.glob(f"{ROOT}/data/*.py")}
+    assert found and not {p: v for p, v in found.items() if v}, found
