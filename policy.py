@@ -19,7 +19,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from tbd_variants import decoder_options, given_prefix_mask
-from tbd_vla import Tokenizer, check, normalize, to_bins
+from tbd_vla import Tokenizer, check, normalize, prompt_layout, to_bins
 
 DECODE_OPTIONS = ("n_d", "decoding", "mode_window", "temperature", "soft", "goal", "use_cache")
 NORMALIZED_BY = (None, "MIN_MAX", "MEAN_STD")
@@ -158,7 +158,8 @@ class TBDPolicy(nn.Module):
         super().__init__()
         unknown = sorted(set(decode) - set(DECODE_OPTIONS))
         check(not unknown, f"unknown policy options {unknown}; decoding: {DECODE_OPTIONS}")
-        want = (Tokenizer(model.cfg) if grounding is None else grounding.tokenizer).spans
+        want = (grounding.tokenizer.spans if grounding is not None
+                else [n for n, _ in prompt_layout(model.cfg)])
         given = "grounding part" if grounding else "paper prompt"
         check(list(model.spans) == list(want), f"the model's prompt has the spans "
               f"{list(model.spans)}, its {given} {list(want)}: give TBDPolicy the grounding "

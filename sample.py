@@ -32,10 +32,10 @@ from data import reach2d
 from data.perturb import Perturbation
 from policy import TBDPolicy, model_inputs
 from tbd_checkpoint import load_checkpoint
+from tbd_variants import DEFAULTS
 from tbd_vla import denormalize
 
 DECODE_KEYS = ("n_d", "decoding", "temperature", "mode_window")   # sample.py's decoding options
-DECODE_DEFAULTS = {"temperature": 0.0, "mode_window": 3}            # the variants' (others: the config's)
 
 
 def pick_device(device):
@@ -219,7 +219,7 @@ def run_eval(model, episodes=200, H_a=None, latency=0, rtc="rtc", device="cpu", 
                                                   frozen_steps=latency if rtc == "rtc" else 0, world=world),
             "forward_passes_per_chunk": outcomes["passes"] / chunks,                 # denoising passes
             "grounding_passes_per_chunk": outcomes["grounding_passes"] / chunks,
-            **{k: decode.get(k, DECODE_DEFAULTS[k] if k in DECODE_DEFAULTS else getattr(model.cfg, k))
+            **{k: decode.get(k, DEFAULTS[k] if k in DEFAULTS else getattr(model.cfg, k))
                for k in DECODE_KEYS},
             "H_a": policy.H_a,
             "latency": latency, "rtc": rtc, "freeze": freeze, "soft": soft,

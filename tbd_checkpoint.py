@@ -23,13 +23,12 @@ import warnings
 
 import torch
 
-from tbd_grounding import Grounding, GroundingConfig, split_options
-from tbd_vla import TBDVLA, TBDConfig
+from tbd_variants import DEFAULTS
+from tbd_grounding import GroundingConfig, compose, split_options
+from tbd_vla import TBDConfig
 
 FORMAT_VERSION = 4      # 4: the class and the config of each part; 3: one flat config
-MODELS = {"TBDVLA": TBDVLA}
-PARTS = {"Grounding": (Grounding, GroundingConfig)}
-RETIRED = {"commit_noise": 0.0, "first_commit": 0, "mode_window": 3, "temperature": 0.0}
+RETIRED = {"commit_noise": 0.0, "first_commit": 0, **DEFAULTS}   # no-ops of fields no config has
 
 
 def atomic_save(obj, path):
@@ -88,19 +87,13 @@ def convert(old, new):
 
 
 def build(record, where):
-    """(model, grounding or None) of describe()'s record; an unknown class is refused by name."""
-    if record.get("class") not in MODELS:
-        raise ValueError(f"{where} holds a {record.get('class')!r} model; this code builds "
-                         f"{sorted(MODELS)}")
-    cfg = TBDConfig.from_dict(record["config"])
-    part = record.get("grounding")
-    if part is None:
-        return MODELS[record["class"]](cfg), None
-    if part.get("class") not in PARTS:
-        raise ValueError(f"{where} holds a {part.get('class')!r} part; this code has {sorted(PARTS)}")
-    cls, config_cls = PARTS[part["class"]]
-    grounding = cls(config_cls.from_dict(part["config"]), cfg)
-    return MODELS[record["class"]](cfg, tokenizer=grounding.tokenizer), grounding
+    """(model, grounding or None) of describe()'s record (tbd_grounding.compose); a class this code
+    does not have is refused by name."""
+    part = record.get("grounding") or {"class": "Grounding", "config": {}}
+    if record.get("class") != "TBDVLA" or part.get("class") != "Grounding":
+        raise ValueError(f"{where} holds a {record.get('class')!r} model with a "
+                         f"{part.get('class')!r} part; this code builds TBDVLA with Grounding")
+    return compose(TBDConfig.from_dict(record["config"]), GroundingConfig.from_dict(part["config"]))
 
 
 def load_weights(model, state, path):

@@ -229,11 +229,15 @@ def split_options(options):
     return cfg, GroundingConfig.from_dict({k: v for k, v in options.items() if k in g_keys})
 
 
-def build_model(options):
-    """(TBDVLA, Grounding or None) of split_options(options): the grounding part when it asks
-    anything, its prompt the model's."""
-    cfg, g = split_options(options)
+def compose(cfg, g):
+    """(TBDVLA, Grounding or None) of a TBDConfig and a GroundingConfig: the grounding part when
+    it asks anything, its prompt the model's; the one place the two are put together."""
     if not g.on():
         return TBDVLA(cfg), None
     grounding = Grounding(g, cfg)
     return TBDVLA(cfg, tokenizer=grounding.tokenizer), grounding
+
+
+def build_model(options):
+    """compose() of split_options(options)."""
+    return compose(*split_options(options))

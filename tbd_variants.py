@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from tbd_vla import check, mask_tokens, uniform
 
 DECODINGS = ("expectation", "argmax", "mode")
+DEFAULTS = {"mode_window": 3, "temperature": 0.0}   # the options' values when not given: no variant
 
 
 def sampled_commit(probs, masked, n, temperature, generator=None):
@@ -88,8 +89,9 @@ def soft_in_painting(frozen, soft, N_b, D_a):
     return frozen[:, :max(frozen.shape[1] - soft[0] * D_a, 0)], prior
 
 
-def decoder_options(model, frozen=None, generator=None, decoding=None, mode_window=3,
-                    temperature=0.0, soft=None):
+def decoder_options(model, frozen=None, generator=None, decoding=None,
+                    mode_window=DEFAULTS["mode_window"], temperature=DEFAULTS["temperature"],
+                    soft=None):
     """TBDVLA.decode_chunk's arguments for the variants' options: decoding='mode' (within
     mode_window bins of the committed one), temperature > 0 (sampling from `generator`),
     soft=(steps, width) (the last `steps` frozen timesteps a prior of `width` bins)."""

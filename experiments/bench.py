@@ -34,7 +34,7 @@ from bench_speed import GROUNDING, decode, grounding_of  # noqa: E402
 from data import reach2d  # noqa: E402
 from policy import DECODE_OPTIONS  # noqa: E402
 from sample import load_checkpoint, pick_device, to_batch, wilson_interval  # noqa: E402
-from tbd_variants import mode_expectation  # noqa: E402
+from tbd_variants import DEFAULTS, mode_expectation  # noqa: E402
 from tbd_vla import TBDConfig, denormalize, expectation_decode  # noqa: E402
 
 
@@ -270,7 +270,7 @@ def part_modes(args):
         cells = "-"
         if args.world == "detour":                             # expectation, mode-local, argmax (window 0)
             across = []
-            for window in (None, 3, 0):                  # 3: tbd_variants' default mode_window
+            for window in (None, DEFAULTS["mode_window"], 0):
                 c = model.centres.cpu()
                 u0 = expectation_decode(p0, c) if window is None else mode_expectation(p0, c, window)
                 a0 = denormalize(u0, model.action_lo.cpu(), model.action_hi.cpu())  # |lateral| per episode:

@@ -52,11 +52,11 @@ def part_speed(args):
     env = reach2d.Reach2D(world=args.world)
     obs = to_batch([env.reset(0)], args.device)
     c = model.cfg
-    cached = lambda obs, **kw: decode(model, obs, **kw)
-    uncached = lambda obs, **kw: decode(model, obs, use_cache=False, **kw)
-    steps = [("baseline: all K blocks, no cache", lambda: uncached(obs, horizon=c.H_p)),
-             ("+ decode as needed (ceil(H_a/m) blocks)", lambda: uncached(obs, horizon=c.H_a)),
-             ("+ prefix KV cache", lambda: cached(obs, horizon=c.H_a))]
+    cached = TBDPolicy(model, grounding_of(model))                # made once: the loop times decoding
+    uncached = TBDPolicy(model, grounding_of(model), use_cache=False)
+    steps = [("baseline: all K blocks, no cache", lambda: uncached.decode(obs, c.H_p)),
+             ("+ decode as needed (ceil(H_a/m) blocks)", lambda: uncached.decode(obs, c.H_a)),
+             ("+ prefix KV cache", lambda: cached.decode(obs, c.H_a))]
     print(f"\n### Inference speed breakdown (batch 1, median of {args.repeats} chunks after warm-up, "
           f"{torch.get_num_threads()} threads, {args.device})\n")
     print("| step | ms/chunk | speed-up vs previous | vs baseline |")
@@ -79,8 +79,8 @@ def part_speed(args):
     # exactness of the cache on the held-out first observations, one batch: the same tokens, the same probs
     held_out = to_batch([env.reset(s) for s in range(args.episodes)], args.device)
     with torch.no_grad():
-        fast = cached(held_out, horizon=c.H_a)
-        slow = uncached(held_out, horizon=c.H_a)
+        fast = cached.decode(held_out, c.H_a)
+        slow = uncached.decode(held_out, c.H_a)
     same = (fast["tokens"] == slow["tokens"]).all(dim=1).sum().item()
     gap = (fast["probs"] - slow["probs"]).abs().max().item()
     print(f"KV cache against recomputing, the first chunk of held-out seeds 0-{args.episodes - 1}: "
@@ -226,12 +226,14 @@ def part_growth(args):
     for size in args.image_sizes:
         torch.manual_seed(0)
         model, grounding = build_model({**reach2d.MODEL_OPTIONS, "image_size": size})
-        GROUNDING[model.eval()] = grounding
+        model.eval()
         obs = {"observation.image": torch.randint(0, 256, (1, size, size, 3), dtype=torch.uint8),
                "observation.state": torch.zeros(1, 4), "task": ["reach the red target"]}
         with torch.no_grad():
-            t_nc = median_ms(lambda: decode(model, obs, use_cache=False), args.repeats)
-            t_c = median_ms(lambda: decode(model, obs), args.repeats)
+            uncached = TBDPolicy(model, grounding, use_cache=False)    # made once: the loop times decoding
+            cached = TBDPolicy(model, grounding)
+            t_nc = median_ms(lambda: uncached.decode(obs, model.cfg.H_a), args.repeats)
+            t_c = median_ms(lambda: cached.decode(obs, model.cfg.H_a), args.repeats)
         print(f"| {model.spans['visual'].stop} | {model.P} | {t_nc:.2f} | {t_c:.2f} | {t_nc / t_c:.2f}x |",
               flush=True)
 

@@ -19,6 +19,7 @@ from lerobot.optim.schedulers import LRSchedulerConfig
 from torch.optim.lr_scheduler import LambdaLR
 
 from tbd_grounding import GroundingConfig, split_options
+from tbd_variants import DEFAULTS
 from tbd_vla import TBDConfig
 
 from .runtime import IMAGE_FITS, warmup_stable_decay
@@ -78,8 +79,8 @@ class TBDVLAConfig(PreTrainedConfig, ModelFields):
     seed: int = 0
     image_fit: str = "pad"
     # tbd_variants.py's decoding options (decoding='mode' reads mode_window; temperature > 0 samples)
-    mode_window: int = 3
-    temperature: float = 0.0
+    mode_window: int = DEFAULTS["mode_window"]
+    temperature: float = DEFAULTS["temperature"]
     # 'auto': the grounding part when the dataset has its labels (observation.ground.*); 'off'
     grounding: str = "auto"
     # train.py's share of instructions re-pointed at another target in the scene (policy.repoint)

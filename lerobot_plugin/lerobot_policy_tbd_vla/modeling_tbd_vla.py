@@ -12,8 +12,8 @@ import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 
-from tbd_grounding import Grounding, grounding_options, repoint
-from tbd_vla import TBDVLA
+from tbd_grounding import compose, grounding_options, repoint
+from tbd_variants import DEFAULTS
 
 from .configuration_tbd_vla import GROUND, TBDVLAConfig
 from .runtime import TBDPolicy, task_words
@@ -56,11 +56,9 @@ class TBDVLAPolicy(PreTrainedPolicy):
         config.validate_features()
         if dataset_meta is not None:
             fill_from_dataset(config, dataset_meta)
-        cfg, g = config.model_config()
-        grounding = Grounding(g, cfg) if g.on() else None
-        model = TBDVLA(cfg, tokenizer=None if grounding is None else grounding.tokenizer)
-        decode = {k: getattr(config, k) for k in ("mode_window", "temperature")
-                  if getattr(config, k) != getattr(TBDVLAConfig, k)}     # the variants', when set
+        model, grounding = compose(*config.model_config())
+        decode = {k: getattr(config, k) for k, v in DEFAULTS.items()
+                  if getattr(config, k) != v}                            # the variants', when set
         self.runtime = TBDPolicy(model, grounding, latency=config.latency, rtc=config.rtc,
                                  freeze=config.freeze, seed=config.seed, image_fit=config.image_fit,
                                  **decode)
